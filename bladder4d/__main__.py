@@ -1,0 +1,3 @@
+from bladder4d.cli import main
+
+main()

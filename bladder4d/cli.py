@@ -1,0 +1,155 @@
+"""The ``bladder4d`` command line: a thin click layer over the stage functions.
+
+Conventions (every subcommand): ``-o/--output``, ``--config``, ``--threads``, ``-v/-q``, ``--json``
+(one-line JSON summary on stdout; logs and progress on stderr). Exit codes: 0 success, 2 usage
+error, 1 bad input or failed run (one-line message; traceback only with ``-v``).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import os
+import sys
+import traceback
+from pathlib import Path
+
+import click
+
+from bladder4d import __version__
+from bladder4d.errors import BadInput, RunFailed
+
+log = logging.getLogger("bladder4d")
+
+
+def _setup(threads: int | None, verbose: int, quiet: bool) -> None:
+    level = logging.ERROR if quiet else (logging.DEBUG if verbose > 1 else
+                                         logging.INFO if verbose else logging.WARNING)
+    logging.basicConfig(level=level, stream=sys.stderr, format="bladder4d: %(message)s",
+                        force=True)
+    if threads:
+        os.environ["OMP_NUM_THREADS"] = str(threads)
+        import torch
+
+        torch.set_num_threads(threads)
+    elif os.environ.get("SLURM_CPUS_PER_TASK"):
+        import torch
+
+        torch.set_num_threads(int(os.environ["SLURM_CPUS_PER_TASK"]))
+
+
+def common(func):
+    """Add the shared options and the error handling to a subcommand."""
+
+    @click.option("-o", "--output", type=click.Path(), default=None,
+                  help="Output path (default: next to the input).")
+    @click.option("--config", "config_path", type=click.Path(), default=None,
+                  help="TOML parameter file (see configs/paper.toml); flags override it.")
+    @click.option("--threads", type=click.IntRange(1, 1024), default=None,
+                  help="Torch/BLAS threads (default: torch's; SLURM_CPUS_PER_TASK if set).")
+    @click.option("-v", "--verbose", count=True, help="More logging; tracebacks on errors.")
+    @click.option("-q", "--quiet", is_flag=True, help="Only errors on stderr; no progress bar.")
+    @click.option("--json", "as_json", is_flag=True,
+                  help="Print a one-line JSON summary on stdout.")
+    @functools.wraps(func)
+    def wrapper(*args, threads, verbose, quiet, as_json, **kwargs):
+        _setup(threads, verbose, quiet)
+        kwargs["progress"] = not quiet
+        name = click.get_current_context().info_name
+        try:
+            summary = func(*args, **kwargs)
+        except (BadInput, RunFailed) as exc:
+            if verbose:
+                traceback.print_exc()
+            click.echo(f"bladder4d {name}: error: {exc}", err=True)
+            sys.exit(1)
+        except KeyboardInterrupt:
+            click.echo(f"bladder4d {name}: interrupted; earlier outputs left intact", err=True)
+            sys.exit(130)
+        except click.exceptions.Exit:
+            raise
+        except click.ClickException:
+            raise
+        except Exception as exc:  # an unexpected failure is still a one-line error
+            if verbose:
+                traceback.print_exc()
+            click.echo(f"bladder4d {name}: error: {type(exc).__name__}: {exc} "
+                       "(run with -v for the traceback)", err=True)
+            sys.exit(1)
+        if summary is not None:
+            if as_json:
+                click.echo(json.dumps(summary, default=_json_default))
+            elif not quiet:
+                click.echo(_human(summary), err=True)
+
+    return wrapper
+
+
+def _json_default(value):
+    import numpy as np
+
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(type(value).__name__)
+
+
+def _human(summary: dict) -> str:
+    lines = []
+    for key, value in summary.items():
+        if isinstance(value, float):
+            value = f"{value:.4g}"
+        elif isinstance(value, dict):
+            value = json.dumps(value, default=_json_default)
+        lines.append(f"  {key}: {value}")
+    return "\n".join(lines)
+
+
+def default_output(source: str | Path, suffix: str) -> Path:
+    """``seq.nii.gz`` + ``_track.h5`` -> ``seq_track.h5`` beside the input."""
+    path = Path(source)
+    stem = path.name
+    for ext in (".nii.gz", ".nii", ".h5", ".ply", ".obj", ".stl", ".vtk", ".vtu", ".off"):
+        if stem.lower().endswith(ext):
+            stem = stem[: -len(ext)]
+            break
+    for stage in ("_mesh", "_track", "_features"):
+        if stem.endswith(stage):
+            stem = stem[: -len(stage)]
+    return path.parent / f"{stem}{suffix}"
+
+
+def parse_frames(text: str | None, n_frames: int) -> range:
+    """``A:B`` (Python slice semantics, B exclusive; either side may be empty) -> frame range."""
+    if text is None:
+        return range(n_frames)
+    try:
+        parts = text.split(":")
+        if len(parts) == 1:
+            start, stop = int(parts[0]), int(parts[0]) + 1
+        else:
+            start = int(parts[0]) if parts[0] else 0
+            stop = int(parts[1]) if parts[1] else n_frames
+    except ValueError:
+        raise click.BadParameter(f"{text!r} is not A:B", param_hint="--frames") from None
+    start, stop, _ = slice(start, stop).indices(n_frames)
+    if stop <= start:
+        raise BadInput(f"--frames {text}: no frames selected (sequence has {n_frames})")
+    return range(start, stop)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="bladder4d")
+def main() -> None:
+    """Track a soft organ through a 4D segmentation and characterise how it deforms.
+
+    Stages: mesh -> track -> feature -> correlate (or all at once: run). Method of Makki et al.,
+    "A new geodesic-based feature for characterization of 3D shapes", ICPR 2020.
+    """
+
+
+from bladder4d import commands  # noqa: E402,F401  (registers the subcommands)

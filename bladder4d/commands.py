@@ -1,0 +1,74 @@
+"""Subcommands of ``bladder4d`` (registered on :data:`bladder4d.cli.main`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from bladder4d import config as config_mod
+from bladder4d import pipeline
+from bladder4d.cli import common, default_output, main
+
+existing = click.Path(exists=False, dir_okay=True, path_type=Path)
+
+
+def not_built(name: str, issue: int):
+    @main.command(name, help=f"(not built yet: issue #{issue})",
+                  context_settings={"ignore_unknown_options": True})
+    @click.argument("args", nargs=-1, type=click.UNPROCESSED)
+    def stub(args):
+        click.echo(f"bladder4d {name}: not built yet (issue #{issue})", err=True)
+        raise SystemExit(2)
+
+    return stub
+
+
+@main.command()
+@click.argument("destination", metavar="OUTPUT", type=click.Path(path_type=Path))
+@click.option("--truth", type=click.Path(path_type=Path), default=None,
+              help="Ground-truth motion file (default: OUTPUT stem + _truth.h5).")
+@click.option("--frames", type=click.IntRange(1), default=None, help="Number of frames.")
+@click.option("--period", type=click.IntRange(2), default=None, help="Frames per breathing cycle.")
+@click.option("--shape", type=(int, int, int), default=None, help="Grid size X Y Z (voxels).")
+@click.option("--voxel-size", type=(float, float, float), default=None, help="Voxel size in mm.")
+@click.option("--noise", type=click.FloatRange(0, 1), default=None,
+              help="Probability of flipping a voxel near the boundary.")
+@click.option("--seed", type=int, default=None, help="Random seed of the noise.")
+@common
+def phantom(destination, truth, frames, period, shape, voxel_size, noise, seed, config_path,
+            output, **_):
+    """Write a synthetic 4D bladder-like mask sequence with known motion (OUTPUT.nii.gz)."""
+    cfg = config_mod.load(config_path, {"phantom": {
+        "frames": frames, "period": period, "shape": list(shape) if shape else None,
+        "voxel_size": list(voxel_size) if voxel_size else None, "noise": noise, "seed": seed}})
+    target = Path(output) if output else destination
+    if not str(target).endswith((".nii", ".nii.gz")):
+        raise click.BadParameter("must end in .nii or .nii.gz", param_hint="OUTPUT")
+    truth = truth or default_output(target, "_truth.h5")
+    return pipeline.make_phantom(target, truth, cfg)
+
+
+@main.command()
+@click.argument("source", type=existing)
+@click.option("--frame", type=click.IntRange(0), default=0, help="Frame of the sequence to mesh.")
+@click.option("--label", type=int, default=None, help="Organ label of a label map.")
+@click.option("--vertices", type=int, default=None, help="Target vertex count (±20 %).")
+@click.option("--edge-length", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Target edge length in mm (instead of --vertices).")
+@click.option("--export", type=click.Path(path_type=Path), default=None,
+              help="Also write .vtk/.vtu/.obj/.ply for ParaView or 3D Slicer.")
+@common
+def mesh(source, frame, label, vertices, edge_length, export, output, config_path, **_):
+    """Regular pure-quad mesh of the organ surface (mask frame or mesh file) -> mesh.h5."""
+    if vertices is not None and edge_length is not None:
+        raise click.UsageError("give --vertices or --edge-length, not both")
+    cfg = config_mod.load(config_path, {"mesh": {"vertices": vertices, "edge_length": edge_length}})
+    output = Path(output) if output else default_output(source, "_mesh.h5")
+    return pipeline.mesh_stage(Path(source), output, cfg, frame, label, export)
+
+
+for _name, _issue in (("track", 4), ("feature", 5), ("correlate", 6), ("run", 2),
+                      ("score", 2)):
+    if _name not in main.commands:
+        not_built(_name, _issue)

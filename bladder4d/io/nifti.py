@@ -1,0 +1,178 @@
+"""NIfTI mask sequences read lazily through nibabel; the one place that owns voxel <-> world.
+
+Everything downstream of this module speaks world millimetres (the NIfTI affine's frame).
+"""
+
+from __future__ import annotations
+
+import glob as globmod
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import nibabel as nib
+import numpy as np
+
+from bladder4d.errors import BadInput
+
+_TIME_UNITS_S = {"sec": 1.0, "msec": 1e-3, "usec": 1e-6}
+
+
+def apply_affine(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Map (..., 3) points through a 4x4 affine: ``A[:3,:3] @ p + A[:3,3]``.
+
+    >>> apply_affine(np.diag([2.0, 1.0, 1.0, 1.0]), np.array([[1.0, 1.0, 1.0]]))
+    array([[2., 1., 1.]])
+    """
+    points = np.asarray(points, dtype=np.float64)
+    return points @ affine[:3, :3].T + affine[:3, 3]
+
+
+def voxel_sizes(affine: np.ndarray) -> np.ndarray:
+    """(3,) lengths of the affine's columns: the voxel edge lengths in mm."""
+    return np.sqrt((np.asarray(affine)[:3, :3] ** 2).sum(axis=0))
+
+
+def natural_key(text: str) -> list:
+    """Sort key that orders ``frame2`` before ``frame10``."""
+    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", text)]
+
+
+@dataclass
+class Sequence:
+    """A 4D sequence of binary masks, read one frame at a time.
+
+    Attributes: ``shape`` (X, Y, Z) voxels, ``n_frames`` T, ``affine`` (4, 4) voxel index -> world
+    mm, ``frame_interval`` seconds between frames or ``None`` when the header gives no time unit.
+    """
+
+    sources: list[Path]
+    shape: tuple[int, int, int]
+    n_frames: int
+    affine: np.ndarray
+    frame_interval: float | None
+    label: int | None = None
+    threshold: float = 0.5
+    _images: list = field(default_factory=list, repr=False)
+
+    @property
+    def spacing(self) -> np.ndarray:
+        """(3,) voxel sizes in mm."""
+        return voxel_sizes(self.affine)
+
+    @property
+    def name(self) -> str:
+        return str(self.sources[0]) if len(self.sources) == 1 else str(self.sources[0].parent)
+
+    def raw_frame(self, t: int) -> np.ndarray:
+        """The stored values of frame ``t`` as a float or integer array (X, Y, Z)."""
+        if not 0 <= t < self.n_frames:
+            raise BadInput(f"{self.name}: frame {t} out of range (0..{self.n_frames - 1})")
+        try:
+            if len(self._images) > 1:
+                data = np.asarray(self._images[t].dataobj)
+            elif len(self._images[0].shape) == 4:
+                data = np.asarray(self._images[0].dataobj[..., t])
+            else:
+                data = np.asarray(self._images[0].dataobj)
+        except Exception as exc:  # nibabel/gzip/zlib raise many types for a damaged file
+            raise BadInput(
+                f"{self.name}: cannot read frame {t} ({type(exc).__name__}: {exc}); "
+                "truncated or corrupt file?"
+            ) from None
+        return data.reshape(self.shape)
+
+    def frame(self, t: int) -> np.ndarray:
+        """Boolean mask (X, Y, Z) of frame ``t``: ``== label`` if a label is set, else > threshold.
+
+        Raises BadInput for NaN voxels, a label map without ``label``, or an empty frame.
+        """
+        data = self.raw_frame(t)
+        if np.issubdtype(data.dtype, np.floating) and np.isnan(data).any():
+            raise BadInput(f"{self.name}: frame {t} contains NaN voxels")
+        if self.label is not None:
+            mask = data == self.label
+            if not mask.any():
+                raise BadInput(f"{self.name}: label {self.label} not found in frame {t}")
+            return mask
+        values = np.unique(data) if data.size <= 64**3 * 8 else np.unique(data[::2, ::2, ::2])
+        if len(values) > 2 and (np.issubdtype(data.dtype, np.integer) or values.max() > 1):
+            shown = ", ".join(str(v) for v in values[:8]) + (" ..." if len(values) > 8 else "")
+            raise BadInput(
+                f"{self.name}: frame {t} looks like a label map (values {shown}); "
+                "choose an organ with --label N"
+            )
+        mask = data > (0 if len(values) <= 2 else self.threshold)
+        if not mask.any():
+            raise BadInput(f"{self.name}: frame {t} is empty (no voxel inside the mask)")
+        return mask
+
+    def world(self, ijk: np.ndarray) -> np.ndarray:
+        """Voxel indices (..., 3) -> world mm (..., 3)."""
+        return apply_affine(self.affine, ijk)
+
+    def to_voxel(self, xyz: np.ndarray) -> np.ndarray:
+        """World mm (..., 3) -> continuous voxel indices (..., 3)."""
+        return apply_affine(np.linalg.inv(self.affine), xyz)
+
+
+def _load(path: Path):
+    if not path.exists():
+        raise BadInput(f"{path}: file not found")
+    if path.is_dir():
+        raise BadInput(f"{path}: is a folder with no NIfTI frames")
+    try:
+        return nib.load(str(path))
+    except Exception as exc:
+        raise BadInput(f"{path}: not a readable NIfTI image ({exc})") from None
+
+
+def _time_interval(img) -> float | None:
+    try:
+        unit = img.header.get_xyzt_units()[1]
+        step = float(img.header["pixdim"][4])
+    except Exception:
+        return None
+    if unit in _TIME_UNITS_S and step > 0:
+        return step * _TIME_UNITS_S[unit]
+    return None
+
+
+def open_sequence(
+    source: str | Path, label: int | None = None, threshold: float = 0.5
+) -> Sequence:
+    """Open a 4D NIfTI, a 3D NIfTI (one frame), or a folder/glob of 3D NIfTI frames.
+
+    Only headers are read here; frames are read on demand by :meth:`Sequence.frame`.
+    """
+    text = str(source)
+    path = Path(text)
+    if path.is_dir() or any(ch in text for ch in "*?["):
+        pattern = str(path / "*.nii*") if path.is_dir() else text
+        files = sorted((Path(p) for p in globmod.glob(pattern)), key=lambda p: natural_key(p.name))
+        if not files:
+            raise BadInput(f"{source}: no NIfTI frames (*.nii, *.nii.gz) found")
+        images = [_load(p) for p in files]
+        shapes = {img.shape for img in images}
+        if len(shapes) != 1 or len(images[0].shape) != 3:
+            raise BadInput(f"{source}: frames must all be 3D with one shape, got {sorted(shapes)}")
+        affine = np.asarray(images[0].affine, dtype=np.float64)
+        for p, img in zip(files, images, strict=True):
+            if not np.allclose(img.affine, affine, atol=1e-4):
+                raise BadInput(f"{p}: affine differs from the first frame's")
+        return Sequence(files, tuple(images[0].shape), len(files), affine,
+                        _time_interval(images[0]), label, threshold, images)
+    img = _load(path)
+    shape = img.shape
+    if len(shape) < 3 or len(shape) > 4:
+        raise BadInput(f"{path}: expected a 3D or 4D image, got {len(shape)}-D shape {shape}")
+    if min(shape[:3]) < 2:
+        raise BadInput(f"{path}: image is flat (shape {shape}); a 3D mask is needed")
+    n_frames = shape[3] if len(shape) == 4 else 1
+    if n_frames < 1:
+        raise BadInput(f"{path}: image has no frames")
+    affine = np.asarray(img.affine, dtype=np.float64)
+    if not np.isfinite(affine).all() or abs(np.linalg.det(affine[:3, :3])) < 1e-12:
+        raise BadInput(f"{path}: the affine is singular or not finite")
+    return Sequence([path], tuple(shape[:3]), n_frames, affine, _time_interval(img),
+                    label, threshold, [img])

@@ -1,0 +1,125 @@
+"""HDF5 stage files: the contract between stages (see docs/formats.md).
+
+Every file carries provenance attrs: ``bladder4d_version``, ``format_version``, ``stage``,
+``command``, ``config`` (JSON), ``source`` / ``source_sha256`` (JSON lists, one per input) and
+``created`` (ISO 8601). Writes are atomic.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from bladder4d import FORMAT_VERSION, __version__
+from bladder4d.errors import BadInput
+from bladder4d.io.atomic import atomic_path
+
+STAGES = ("phantom_truth", "mesh", "track", "features", "correlation", "score")
+
+
+def sha256(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes (folders: of their sorted file list and contents)."""
+    digest = hashlib.sha256()
+    path = Path(path)
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    for file in files:
+        with open(file, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                digest.update(block)
+    return digest.hexdigest()
+
+
+@dataclass
+class StageFile:
+    """A stage file read back: ``data`` maps dataset paths ("covariance/planarity") to arrays."""
+
+    path: Path
+    stage: str
+    data: dict[str, np.ndarray]
+    attrs: dict[str, Any]
+
+    @property
+    def config(self) -> dict:
+        return json.loads(self.attrs.get("config", "{}"))
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        try:
+            return self.data[key]
+        except KeyError:
+            raise BadInput(f"{self.path}: missing dataset /{key}") from None
+
+
+def write_stage(
+    path: str | Path,
+    stage: str,
+    data: dict[str, np.ndarray],
+    *,
+    config: dict | None = None,
+    sources: list[str | Path] = (),
+    attrs: dict[str, Any] | None = None,
+) -> Path:
+    """Write ``data`` (dataset path -> array) and provenance to ``path`` atomically."""
+    assert stage in STAGES, stage
+    path = Path(path)
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as fh:
+        for key, value in data.items():
+            value = np.asarray(value)
+            fh.create_dataset(key, data=value, compression="gzip" if value.size > 4096 else None)
+        fh.attrs["bladder4d_version"] = __version__
+        fh.attrs["format_version"] = FORMAT_VERSION
+        fh.attrs["stage"] = stage
+        fh.attrs["command"] = " ".join(["bladder4d", *sys.argv[1:]])
+        fh.attrs["config"] = json.dumps(config or {}, sort_keys=True)
+        fh.attrs["source"] = json.dumps([str(Path(s).resolve()) for s in sources])
+        fh.attrs["source_sha256"] = json.dumps([sha256(s) for s in sources])
+        fh.attrs["created"] = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+        for key, value in (attrs or {}).items():
+            fh.attrs[key] = json.dumps(value) if isinstance(value, (dict, list)) else value
+    return path
+
+
+def read_stage(path: str | Path, stage: str | tuple[str, ...]) -> StageFile:
+    """Read a stage file, refusing a missing file, a non-HDF5 file, another stage or format."""
+    path = Path(path)
+    wanted = (stage,) if isinstance(stage, str) else stage
+    if not path.is_file():
+        raise BadInput(f"{path}: file not found")
+    try:
+        with h5py.File(path, "r") as fh:
+            attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in fh.attrs.items()}
+            found = attrs.get("stage")
+            if found not in wanted:
+                what = f"a '{found}' file" if found else "not a bladder4d stage file"
+                raise BadInput(f"{path}: {what}; expected a '{' or '.join(wanted)}' file")
+            version = int(attrs.get("format_version", -1))
+            if version != FORMAT_VERSION:
+                raise BadInput(
+                    f"{path}: format version {version}, this bladder4d reads {FORMAT_VERSION}"
+                )
+            data: dict[str, np.ndarray] = {}
+            fh.visititems(
+                lambda name, obj: data.__setitem__(name, obj[()])
+                if isinstance(obj, h5py.Dataset) else None
+            )
+    except OSError as exc:
+        raise BadInput(f"{path}: not a readable HDF5 file ({exc})") from None
+    return StageFile(path, found, data, attrs)
+
+
+def same_inputs(path: str | Path, stage: str, config: dict, sources: list[Path]) -> bool:
+    """True when ``path`` is a ``stage`` file made from these inputs with this config."""
+    try:
+        existing = read_stage(path, stage)
+    except BadInput:
+        return False
+    return existing.attrs.get("config") == json.dumps(config, sort_keys=True) and existing.attrs.get(
+        "source_sha256"
+    ) == json.dumps([sha256(s) for s in sources])

@@ -1,0 +1,161 @@
+"""Regular pure-quad remeshing with Instant Meshes, then cleanup, relaxation and checks."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import time
+
+import numpy as np
+
+from bladder4d.errors import BadInput
+from bladder4d.geometry import TriangleSurface
+from bladder4d.mesh.quadmesh import QuadMesh, vertex_normals
+
+
+@contextlib.contextmanager
+def _quiet_c_stdout():
+    """Instant Meshes prints on C-level stdout: send file descriptor 1 to stderr meanwhile,
+    so that our stdout stays clean for --json pipelines."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 1)
+            yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def instant_meshes(verts: np.ndarray, tris: np.ndarray, request: int) -> QuadMesh:
+    """One deterministic Instant Meshes run; ``request`` is its own vertex-count goal (the
+    final pure-quad subdivision roughly quadruples it)."""
+    import pynanoinstantmeshes as pim
+
+    centre = verts.mean(axis=0)
+    with _quiet_c_stdout():
+        v, f = pim.remesh(np.ascontiguousarray(verts - centre, dtype=np.float32),
+                          np.ascontiguousarray(tris, dtype=np.uint32),
+                          int(request), deterministic=True)
+    return QuadMesh(np.asarray(v, dtype=np.float64) + centre, np.asarray(f, dtype=np.int64))
+
+
+def remove_degenerate(mesh: QuadMesh) -> QuadMesh:
+    """Drop quads with a repeated corner and merge the two quads at each valence-2 vertex
+    into one quad (a valence-2 vertex v in (v,a,x,b) and (v,b,y,a) -> quad (a,x,b,y))."""
+    faces = mesh.faces
+    faces = faces[np.array([len(set(f)) == 4 for f in faces.tolist()], dtype=bool)]
+    for _ in range(len(faces)):
+        val = QuadMesh(mesh.vertices, faces).valence
+        bad = np.nonzero(val == 2)[0]
+        if len(bad) == 0:
+            break
+        v = bad[0]
+        rows = np.nonzero((faces == v).any(axis=1))[0]
+        if len(rows) != 2:
+            break
+        quads = [np.roll(faces[r], -int(np.nonzero(faces[r] == v)[0][0])) for r in rows]
+        (_, a, x, b), (_, b2, y, a2) = quads
+        if a2 != a or b2 != b:
+            break
+        faces = np.vstack([np.delete(faces, rows, axis=0), [[a, x, b, y]]])
+    used = np.unique(faces)
+    remap = np.full(len(mesh.vertices), -1)
+    remap[used] = np.arange(len(used))
+    return QuadMesh(mesh.vertices[used], remap[faces])
+
+
+def relax_on_surface(mesh: QuadMesh, surface: TriangleSurface, iterations: int) -> QuadMesh:
+    """Tangential Laplacian relaxation, each sweep projected back onto ``surface``."""
+    verts = mesh.vertices.copy()
+    edges = mesh.edges
+    degree = np.bincount(edges.ravel(), minlength=len(verts))[:, None]
+    for _ in range(iterations):
+        mean = np.zeros_like(verts)
+        np.add.at(mean, edges[:, 0], verts[edges[:, 1]])
+        np.add.at(mean, edges[:, 1], verts[edges[:, 0]])
+        step = mean / degree - verts
+        n = vertex_normals(verts, mesh.faces)
+        step -= (step * n).sum(1, keepdims=True) * n
+        verts, _ = surface.closest(verts + 0.5 * step)
+    if iterations == 0:
+        verts, _ = surface.closest(verts)
+    return mesh.with_vertices(verts)
+
+
+def quality(mesh: QuadMesh, surface: TriangleSurface) -> dict:
+    """Counts, topology and shape figures of a quad mesh (distances in mm, angles in degrees)."""
+    v = mesh.vertices[mesh.faces]  # (F, 4, 3)
+    angles = []
+    for k in range(4):
+        e1 = v[:, (k + 1) % 4] - v[:, k]
+        e2 = v[:, k - 1] - v[:, k]
+        cos = (e1 * e2).sum(-1) / (np.linalg.norm(e1, axis=-1) * np.linalg.norm(e2, axis=-1))
+        angles.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+    lengths = np.linalg.norm(v - np.roll(v, -1, axis=1), axis=-1)
+    dist = surface.distance(mesh.vertices)
+    hist = np.bincount(mesh.valence)
+    return {
+        "vertices": int(len(mesh.vertices)),
+        "quads": int(len(mesh.faces)),
+        "euler_characteristic": int(mesh.euler_characteristic),
+        "closed_manifold": bool(mesh.is_closed_manifold),
+        "signed_volume_mm3": float(mesh.signed_volume),
+        "valence_histogram": {str(k): int(c) for k, c in enumerate(hist) if c},
+        "irregular_vertices": int((mesh.valence != 4).sum()),
+        "mean_edge_mm": float(lengths.mean()),
+        "surface_distance_mean_mm": float(dist.mean()),
+        "surface_distance_max_mm": float(dist.max()),
+        "min_quad_angle_deg": float(np.min(angles)),
+        "max_aspect_ratio": float((lengths.max(1) / np.maximum(lengths.min(1), 1e-12)).max()),
+    }
+
+
+def quad_remesh(
+    verts: np.ndarray,
+    tris: np.ndarray,
+    *,
+    vertices: int = 342,
+    edge_length: float = 0.0,
+    relax_iterations: int = 10,
+    name: str = "surface",
+) -> tuple[QuadMesh, dict]:
+    """Pure-quad, closed, outward mesh of a closed triangle surface (world mm).
+
+    The target is ``vertices`` (± 20 %) or, when ``edge_length`` > 0, a mean edge of that many mm.
+    Returns the mesh and its quality record. Raises BadInput when no valid mesh comes out.
+    """
+    started = time.perf_counter()
+    surface = TriangleSurface(verts, tris)
+    expected_chi = len(verts) - len(np.unique(np.sort(np.concatenate(
+        [tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1), axis=0)) + len(tris)
+    if edge_length > 0:
+        area = np.linalg.norm(np.cross(verts[tris[:, 1]] - verts[tris[:, 0]],
+                                       verts[tris[:, 2]] - verts[tris[:, 0]]), axis=1).sum() / 2
+        vertices = max(8, int(round(area / edge_length**2)))
+    request = max(4, vertices // 4)
+    best = None
+    for _attempt in range(8):
+        mesh = remove_degenerate(instant_meshes(verts, tris, request))
+        ok = (len(mesh.faces) > 0 and mesh.is_closed_manifold
+              and mesh.euler_characteristic == expected_chi and (mesh.valence > 2).all())
+        if ok:
+            ratio = len(mesh.vertices) / vertices
+            best = mesh
+            if 0.9 <= ratio <= 1.1:
+                break
+            request = max(4, int(round(request / ratio)))
+        else:
+            request += 1  # a neighbouring goal gives Instant Meshes another extraction
+    if best is None:
+        raise BadInput(f"{name}: Instant Meshes gave no closed manifold quad mesh "
+                       f"with Euler characteristic {expected_chi}")
+    mesh = relax_on_surface(best, surface, relax_iterations)
+    if mesh.signed_volume < 0:
+        mesh = QuadMesh(mesh.vertices, mesh.faces[:, ::-1].copy())
+    record = quality(mesh, surface)
+    record["expected_euler_characteristic"] = int(expected_chi)
+    record["seconds"] = time.perf_counter() - started
+    return mesh, record

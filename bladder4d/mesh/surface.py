@@ -1,0 +1,111 @@
+"""The organ's closed triangle surface in world mm: from a mask (marching cubes) or a mesh file."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+from skimage.measure import marching_cubes
+
+from bladder4d.errors import BadInput
+from bladder4d.geometry import signed_volume
+from bladder4d.io.nifti import apply_affine, voxel_sizes
+
+log = logging.getLogger("bladder4d")
+
+MIN_VOXELS = 27  # fewer voxels than a 3x3x3 cube cannot make a meaningful organ surface
+
+
+def largest_component(mask: np.ndarray, name: str = "mask") -> np.ndarray:
+    """The largest 6-connected component with its internal cavities filled."""
+    labels, n = ndimage.label(mask)
+    if n == 0:
+        raise BadInput(f"{name}: empty mask")
+    sizes = np.bincount(labels.ravel())[1:]
+    keep = int(sizes.argmax()) + 1
+    if n > 1:
+        log.warning("%s: kept the largest of %d components (%d voxels), dropped %d voxels",
+                    name, n, sizes.max(), sizes.sum() - sizes.max())
+    if sizes.max() < MIN_VOXELS:
+        raise BadInput(f"{name}: only tiny specks ({sizes.max()} voxels at most); no organ found")
+    return ndimage.binary_fill_holes(labels == keep)
+
+
+def mask_surface(
+    mask: np.ndarray, affine: np.ndarray, smoothing_mm: float = 0.0, name: str = "mask"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Marching-cubes surface of a binary mask: vertices (V, 3) world mm, triangles (F, 3).
+
+    The mask is reduced to its largest component, cavities are filled, it is padded so that an
+    organ touching the border still closes, optionally smoothed (Gaussian, sigma in mm), and
+    contoured at 0.5. Triangles are oriented outward also when det(affine) < 0.
+    """
+    solid = largest_component(mask, name).astype(np.float32)
+    pad = 2 + int(np.ceil(3 * smoothing_mm / voxel_sizes(affine).min())) if smoothing_mm else 2
+    solid = np.pad(solid, pad)
+    if smoothing_mm > 0:
+        solid = ndimage.gaussian_filter(solid, smoothing_mm / voxel_sizes(affine))
+    verts, faces, _, _ = marching_cubes(solid, 0.5, allow_degenerate=False)
+    world = apply_affine(affine, verts - pad)
+    faces = faces.astype(np.int64)
+    if signed_volume(world, faces) < 0:
+        faces = faces[:, ::-1].copy()
+    return world, faces
+
+
+def load_mesh_file(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """A triangle surface (V, 3), (F, 3) from PLY/OBJ/STL/VTK/OFF; holes closed, outward."""
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise BadInput(f"{path}: file not found")
+    try:
+        if path.suffix.lower() in (".vtk", ".vtu"):
+            import meshio
+
+            m = meshio.read(path)
+            tris = np.concatenate([c.data for c in m.cells if c.type == "triangle"]) if any(
+                c.type == "triangle" for c in m.cells) else None
+            quads = [c.data for c in m.cells if c.type == "quad"]
+            parts = ([tris] if tris is not None else []) + [
+                np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]]) for q in quads]
+            mesh = trimesh.Trimesh(m.points, np.concatenate(parts), process=True)
+        else:
+            mesh = trimesh.load(path, force="mesh", process=True)
+    except Exception as exc:
+        raise BadInput(f"{path}: not a readable surface mesh ({exc})") from None
+    if len(mesh.faces) == 0:
+        raise BadInput(f"{path}: mesh has no faces")
+    mesh.merge_vertices()
+    parts = mesh.split(only_watertight=False)
+    if len(parts) > 1:
+        mesh = max(parts, key=lambda m: len(m.faces))
+        log.warning("%s: kept the largest of %d connected parts", path, len(parts))
+    if not mesh.is_watertight:
+        mesh.fill_holes()
+    if not mesh.is_watertight:
+        mesh = _close_by_voxelising(mesh, path)
+    mesh.fix_normals()
+    if mesh.volume < 0:
+        mesh.invert()
+    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
+
+
+def _close_by_voxelising(mesh, path: Path):
+    """Close large holes: voxelise the open surface, close morphologically, fill, re-contour."""
+    import trimesh
+
+    extent = float(mesh.extents.max())
+    pitch = extent / 120.0
+    voxels = mesh.voxelized(pitch)
+    closed = ndimage.binary_closing(np.pad(voxels.matrix, 4), iterations=3)
+    filled = ndimage.binary_fill_holes(closed)
+    if filled.sum() <= closed.sum():
+        raise BadInput(f"{path}: the mesh is open and its holes cannot be closed")
+    affine = np.array(voxels.transform, dtype=np.float64)
+    affine[:3, 3] -= affine[:3, :3] @ np.full(3, 4.0)  # undo the padding
+    verts, faces = mask_surface(filled, affine, smoothing_mm=pitch, name=str(path))
+    return trimesh.Trimesh(verts, faces, process=True)
