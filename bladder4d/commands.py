@@ -68,6 +68,45 @@ def mesh(source, frame, label, vertices, edge_length, export, output, config_pat
     return pipeline.mesh_stage(Path(source), output, cfg, frame, label, export)
 
 
+
+
+@main.command()
+@click.argument("source", type=existing)
+@click.option("-m", "--mesh", "mesh_path", type=click.Path(path_type=Path), default=None,
+              help="mesh.h5 of frame 0 (default: built from the first frame).")
+@click.option("--frames", "frames_text", default=None, help="Frames A:B (B exclusive).")
+@click.option("--label", type=int, default=None, help="Organ label of a label map.")
+@click.option("--resume", is_flag=True, help="Continue an interrupted run from its checkpoint.")
+@click.option("--mode", type=click.Choice(["anchored", "sequential"]), default=None)
+@click.option("--attachment", type=click.Choice(["varifold", "pointcloud", "chamfer"]),
+              default=None)
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu",
+              help="Torch device (the CUDA path is the same code).")
+@common
+def track(source, mesh_path, frames_text, label, resume, mode, attachment, device, output,
+          config_path, progress, **_):
+    """Track the frame-0 mesh vertices through the sequence (LDDMM) -> track.h5."""
+    if device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise click.UsageError("--device cuda: no CUDA device available")
+    cfg = config_mod.load(config_path, {"track": {"mode": mode, "attachment": attachment}})
+    output = Path(output) if output else default_output(source, "_track.h5")
+    return pipeline.track_stage(Path(source), output, cfg, mesh_path, frames_text, label,
+                                resume, progress)
+
+
+@main.command()
+@click.argument("track_path", metavar="TRACK", type=click.Path(path_type=Path))
+@click.argument("truth_path", metavar="TRUTH", type=click.Path(path_type=Path))
+@common
+def score(track_path, truth_path, output, **_):
+    """Per-frame vertex error (mm) of a track.h5 against a phantom's truth.h5."""
+    output = Path(output) if output else default_output(track_path, "_score.h5")
+    return pipeline.score_stage(track_path, truth_path, output)
+
+
 for _name, _issue in (("track", 4), ("feature", 5), ("correlate", 6), ("run", 2),
                       ("score", 2)):
     if _name not in main.commands:

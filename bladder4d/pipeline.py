@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import logging
+import sys
 import time
 from pathlib import Path
 
@@ -104,3 +106,106 @@ def mesh_stage(source: Path, output: Path, config: dict, frame: int, label: int 
         export_mesh(export, mesh)
     log.info("mesh: %d vertices, %d quads -> %s", record["vertices"], record["quads"], output)
     return {"output": str(output), **record, "seconds": time.perf_counter() - started}
+
+
+# ----------------------------------------------------------------------------- track
+def _progress(total: int, desc: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="frame", disable=not enabled, file=sys.stderr,
+                dynamic_ncols=True, leave=False)
+
+
+def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None,
+                frames_text: str | None, label: int | None, resume: bool,
+                progress: bool = True) -> dict:
+    from bladder4d.cli import parse_frames
+    from bladder4d.tracking.sequence import TrackState, track
+
+    started = time.perf_counter()
+    seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
+    frames = parse_frames(frames_text, seq.n_frames)
+    if len(frames) < 2:
+        raise BadInput(f"{source}: {len(frames)} frame(s) selected; tracking needs at least 2")
+    if mesh_path is not None:
+        mesh = read_mesh(mesh_path)
+        mesh_record = {}
+    else:
+        mesh, mesh_record, _ = mesh_from(source, config, frames[0], label)
+    sources = [source] + ([mesh_path] if mesh_path else [])
+    checkpoint = output.with_name(output.name + ".partial")
+    state = None
+    if resume and checkpoint.exists():
+        ck = read_stage(checkpoint, "track")
+        if ck.attrs.get("config") != json.dumps(config, sort_keys=True):
+            raise BadInput(f"{checkpoint}: made with other parameters; rerun without --resume")
+        state = TrackState(list(ck["frames"].astype(int)), list(ck["trajectories"]),
+                           {k.split("/", 1)[1]: list(v) for k, v in ck.data.items()
+                            if k.startswith("diagnostics/")}, ck.data.get("momenta"))
+        mesh = QuadMesh(ck["trajectories"][0], ck["faces"])
+        log.info("resuming from frame %d (%s)", state.frames[-1] + 1, checkpoint)
+    elif checkpoint.exists():
+        log.warning("%s: an unfinished run exists; --resume continues it", checkpoint)
+
+    bar = _progress(len(frames), "track", progress)
+    bar.update(len(state.frames) if state else 0)
+
+    def on_frame(st: TrackState) -> None:
+        bar.update(1)
+        bar.set_postfix(frame=st.frames[-1], error_mm=f"{st.diagnostics['error'][-1]:.3f}")
+        if len(st.frames) % config["track"]["checkpoint_every"] == 0:
+            _write_track(checkpoint, st, mesh, seq, config, sources, mesh_record)
+
+    try:
+        state = track(seq, mesh, frames, config, state, on_frame)
+    finally:
+        bar.close()
+    _write_track(output, state, mesh, seq, config, sources, mesh_record)
+    checkpoint.unlink(missing_ok=True)
+    err = np.array(state.diagnostics["error"])
+    return {"output": str(output), "frames": len(state.frames), "vertices": len(mesh.vertices),
+            "error_mean_mm": float(err[1:].mean()), "error_last_mm": float(err[-1]),
+            "error_max_mm": float(np.max(state.diagnostics["error_max"])),
+            "inverted_quads": int(np.sum(state.diagnostics["inverted_quads"])),
+            "seconds_per_frame": float(np.mean(state.diagnostics["seconds"][1:])),
+            "seconds": time.perf_counter() - started}
+
+
+def _write_track(path, state, mesh, seq, config, sources, mesh_record):
+    data = {"trajectories": np.stack(state.trajectories), "faces": mesh.faces,
+            "frames": np.array(state.frames, dtype=np.int64), "affine": seq.affine,
+            "grid_shape": np.array(seq.shape), "time": _times(seq, state.frames)}
+    for key, values in state.diagnostics.items():
+        data[f"diagnostics/{key}"] = np.array(values)
+    data["error"] = data["diagnostics/error"]  # the contract's /error: mean contour distance
+    if state.momenta is not None:
+        data["momenta"] = state.momenta
+    write_stage(path, "track", data, config=config, sources=sources,
+                attrs={"mesh_quality": mesh_record, "n_frames_sequence": seq.n_frames})
+
+
+def _times(seq, frames) -> np.ndarray:
+    """Frame times in s (header interval), or frame indices when the header gives no unit."""
+    step = seq.frame_interval if seq.frame_interval else 1.0
+    return np.asarray(frames, dtype=np.float64) * step
+
+
+# ----------------------------------------------------------------------------- score
+def score_stage(track_path: Path, truth_path: Path, output: Path | None) -> dict:
+    tr = read_stage(track_path, "track")
+    truth = read_stage(truth_path, "phantom_truth")
+    motion = phantom_mod.Motion.from_arrays(truth.data)
+    traj, frames = tr["trajectories"], tr["frames"].astype(int)
+    if frames.max() >= motion.n_frames:
+        raise BadInput(f"{truth_path}: has {motion.n_frames} frames, the track reaches frame "
+                       f"{frames.max()}: not this sequence's truth")
+    reference = motion.inverse(traj[0], int(frames[0])) if frames[0] else traj[0]
+    true = np.stack([motion.forward(reference, int(t)) for t in frames])
+    err = np.linalg.norm(traj - true, axis=-1)
+    data = {"frames": frames, "vertex_error_mean": err.mean(1), "vertex_error_max": err.max(1)}
+    if output is not None:
+        write_stage(output, "score", data, sources=[track_path, truth_path])
+    return {"output": str(output) if output else None,
+            "vertex_error_mean_mm": float(err.mean()), "vertex_error_worst_frame_mean_mm":
+            float(err.mean(1).max()), "vertex_error_max_mm": float(err.max()),
+            "per_frame_mean_mm": [round(float(x), 4) for x in err.mean(1)]}
