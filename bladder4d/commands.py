@@ -107,6 +107,36 @@ def score(track_path, truth_path, output, **_):
     return pipeline.score_stage(track_path, truth_path, output)
 
 
+
+
+@main.command()
+@click.argument("source", type=existing)
+@click.option("-t", "--track", "track_path", type=click.Path(path_type=Path), default=None,
+              help="track.h5: features at every tracked frame.")
+@click.option("-m", "--mesh", "mesh_path", type=click.Path(path_type=Path), default=None,
+              help="mesh.h5: features of one shape at its vertices.")
+@click.option("--points", "points_path", type=click.Path(path_type=Path), default=None,
+              help="Text/CSV file of x y z world points (mm) instead of a mesh.")
+@click.option("--frames", "frames_text", default=None, help="Frames A:B of the track.")
+@click.option("--label", type=int, default=None, help="Organ label of a label map.")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu")
+@common
+def feature(source, track_path, mesh_path, points_path, frames_text, label, device, output,
+            config_path, progress, **_):
+    """Geodesic feature f = R/G, thickness, covariance features and strain -> features.h5."""
+    if sum(p is not None for p in (track_path, mesh_path, points_path)) != 1:
+        raise click.UsageError("give exactly one of -t/--track, -m/--mesh, --points")
+    if device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise click.UsageError("--device cuda: no CUDA device available")
+    cfg = config_mod.load(config_path)
+    output = Path(output) if output else default_output(source, "_features.h5")
+    return pipeline.feature_stage(Path(source), output, cfg, track_path, mesh_path, points_path,
+                                  frames_text, label, device, progress)
+
+
 for _name, _issue in (("track", 4), ("feature", 5), ("correlate", 6), ("run", 2),
                       ("score", 2)):
     if _name not in main.commands:

@@ -112,7 +112,9 @@ def mesh_stage(source: Path, output: Path, config: dict, frame: int, label: int 
 def _progress(total: int, desc: str, enabled: bool):
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit="frame", disable=not enabled, file=sys.stderr,
+    # disable=None: tqdm shows the bar only on a terminal (clean logs in pipelines and on clusters)
+    return tqdm(total=total, desc=desc, unit="frame", disable=None if enabled else True,
+                file=sys.stderr,
                 dynamic_ncols=True, leave=False)
 
 
@@ -209,3 +211,80 @@ def score_stage(track_path: Path, truth_path: Path, output: Path | None) -> dict
             "vertex_error_mean_mm": float(err.mean()), "vertex_error_worst_frame_mean_mm":
             float(err.mean(1).max()), "vertex_error_max_mm": float(err.max()),
             "per_frame_mean_mm": [round(float(x), 4) for x in err.mean(1)]}
+
+
+# ----------------------------------------------------------------------------- feature
+def feature_stage(source: Path, output: Path, config: dict, track_path: Path | None,
+                  mesh_path: Path | None, points_path: Path | None, frames_text: str | None,
+                  label: int | None, device: str = "cpu", progress: bool = True) -> dict:
+    from bladder4d.cli import parse_frames
+    from bladder4d.features import covariance_features, geodesic_field, strain
+
+    started = time.perf_counter()
+    seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
+    faces = None
+    if track_path is not None:
+        tr = read_stage(track_path, "track")
+        traj, frame_ids, faces = tr["trajectories"], tr["frames"].astype(int), tr["faces"]
+        if tuple(tr["grid_shape"]) != seq.shape or not np.allclose(tr["affine"], seq.affine,
+                                                                   atol=1e-4):
+            raise BadInput(f"{track_path}: made from another sequence (grid or affine differs "
+                           f"from {source})")
+        if frame_ids.max() >= seq.n_frames:
+            raise BadInput(f"{track_path}: tracks frame {frame_ids.max()}, {source} has "
+                           f"{seq.n_frames} frames")
+    elif mesh_path is not None or points_path is not None:
+        if points_path is not None:
+            pts = np.loadtxt(points_path, delimiter="," if str(points_path).endswith(".csv")
+                             else None, ndmin=2)
+            if pts.shape[1] != 3:
+                raise BadInput(f"{points_path}: expected 3 columns x y z (mm)")
+        else:
+            mesh = read_mesh(mesh_path)
+            pts, faces = mesh.vertices, mesh.faces
+        traj, frame_ids = pts[None], np.array([0])
+    else:
+        raise BadInput("give -t track.h5, or -m mesh.h5 / --points FILE for a single shape")
+    selected = parse_frames(frames_text, len(frame_ids))
+    traj, frame_ids = traj[list(selected)], frame_ids[list(selected)]
+    reference = QuadMesh(traj[0], faces) if faces is not None else None
+    out: dict[str, list] = {}
+    bar = _progress(len(frame_ids), "feature", progress)
+    try:
+        for i, t in enumerate(frame_ids):
+            mask = seq.frame(int(t))
+            field = geodesic_field(mask, seq.affine, config["feature"], f"{source} frame {t}",
+                                   device)
+            values = field.sample(traj[i])
+            surface = TriangleSurface(*mask_surface(mask, seq.affine, 0.0))
+            far = surface.distance(traj[i]).mean()
+            if far > 2 * seq.spacing.max():
+                raise BadInput(f"frame {t}: the points are {far:.1f} mm from the surface on "
+                               "average: made from another sequence?")
+            values.update({f"covariance/{k}": v for k, v in
+                           covariance_features(traj[i], config["feature"]["knn"]).items()})
+            if reference is not None:
+                values.update(strain(reference, traj[i]))
+            values["radius"] = field.radius
+            for key, value in field.diagnostics.items():
+                if not isinstance(value, list):
+                    values[f"diagnostics/{key}"] = value
+            for key, value in values.items():
+                out.setdefault(key, []).append(value)
+            bar.update(1)
+            bar.set_postfix(frame=int(t), f_mean=f"{values['geodesic'].mean():.3f}")
+    finally:
+        bar.close()
+    data = {k: np.asarray(v, dtype=np.float64) for k, v in out.items()}
+    data["frames"] = frame_ids
+    data["vertices"] = traj
+    data["time"] = _times(seq, frame_ids)
+    if faces is not None:
+        data["faces"] = faces
+    sources = [source] + [p for p in (track_path, mesh_path, points_path) if p is not None]
+    write_stage(output, "features", data, config=config, sources=sources)
+    return {"output": str(output), "frames": len(frame_ids), "points": int(traj.shape[1]),
+            "geodesic_mean": float(data["geodesic"].mean()),
+            "radius_mm": float(data["radius"][0]),
+            "seconds_per_frame": float(data["diagnostics/seconds"].mean()),
+            "seconds": time.perf_counter() - started}
