@@ -137,6 +137,47 @@ def feature(source, track_path, mesh_path, points_path, frames_text, label, devi
                                   frames_text, label, device, progress)
 
 
+
+
+def _point(text: str) -> tuple[float, float, float]:
+    try:
+        x, y, z = (float(v) for v in text.split(","))
+    except ValueError:
+        raise click.BadParameter(f"{text!r} is not X,Y,Z", param_hint="--point") from None
+    return x, y, z
+
+
+@main.command()
+@click.argument("features", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--feature", default="geodesic", help="Feature of the regional curves and maps.")
+@click.option("--reference", type=click.IntRange(0), default=None, help="Reference frame index.")
+@click.option("--vertex", "vertex_ids", type=int, multiple=True, help="Vertex id (repeatable).")
+@click.option("--point", "points", multiple=True, help="World point X,Y,Z mm -> nearest vertex.")
+@common
+def correlate(features, feature, reference, vertex_ids, points, output, config_path, **_):
+    """Correlation curves, regional evolution, plots, VTU series and report -> OUTDIR."""
+    from bladder4d.analysis.report import correlate_stage
+
+    cfg = config_mod.load(config_path, {"correlate": {"reference": reference}})
+    outdir = Path(output) if output else default_output(features[0], "_correlate")
+    return correlate_stage(list(features), outdir, feature, cfg["correlate"]["reference"],
+                           cfg["correlate"]["ring"], vertex_ids, tuple(_point(p) for p in points))
+
+
+
+
+@main.command()
+@click.argument("source", type=existing)
+@click.option("--label", type=int, default=None, help="Organ label of a label map.")
+@click.option("--force", is_flag=True, help="Redo every stage even when its output is current.")
+@common
+def run(source, label, force, output, config_path, progress, **_):
+    """The whole pipeline (mesh, track, feature, correlate) with the defaults -> OUTDIR."""
+    cfg = config_mod.load(config_path)
+    outdir = Path(output) if output else default_output(source, "_bladder4d")
+    return pipeline.run_all(Path(source), outdir, cfg, label, force, progress)
+
+
 for _name, _issue in (("track", 4), ("feature", 5), ("correlate", 6), ("run", 2),
                       ("score", 2)):
     if _name not in main.commands:

@@ -288,3 +288,36 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
             "radius_mm": float(data["radius"][0]),
             "seconds_per_frame": float(data["diagnostics/seconds"].mean()),
             "seconds": time.perf_counter() - started}
+
+
+# ----------------------------------------------------------------------------- run
+def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: bool,
+            progress: bool = True) -> dict:
+    """mesh -> track -> feature -> correlate into ``outdir``; a stage whose output exists and
+    was made from the same inputs and parameters is skipped (``force`` redoes it)."""
+    from bladder4d.analysis.report import correlate_stage
+    from bladder4d.io.stagefile import same_inputs
+
+    outdir.mkdir(parents=True, exist_ok=True)
+    mesh_h5, track_h5, feat_h5 = outdir / "mesh.h5", outdir / "track.h5", outdir / "features.h5"
+    done: dict[str, str] = {}
+
+    def fresh(path, stage, sources):
+        ok = not force and same_inputs(path, stage, config, sources)
+        done[stage] = "skipped (up to date)" if ok else "computed"
+        return ok
+
+    if not fresh(mesh_h5, "mesh", [source]):
+        mesh_stage(source, mesh_h5, config, 0, label, None)
+    if not fresh(track_h5, "track", [source, mesh_h5]):
+        track_stage(source, track_h5, config, mesh_h5, None, label, False, progress)
+    if not fresh(feat_h5, "features", [source, track_h5]):
+        feature_stage(source, feat_h5, config, track_h5, None, None, None, label, "cpu", progress)
+    summary = correlate_stage([feat_h5], outdir / "correlate", "geodesic",
+                              config["correlate"]["reference"], config["correlate"]["ring"])
+    done["correlation"] = "computed"
+    tr = read_stage(track_h5, "track")
+    return {"output": str(outdir), "stages": done, "frames": int(len(tr["frames"])),
+            "tracking_error_mean_mm": float(np.mean(tr["error"][1:])),
+            "min_correlation": summary["min_correlation"],
+            "report": str(outdir / "correlate" / "report.html")}

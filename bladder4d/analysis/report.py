@@ -1,0 +1,189 @@
+"""The correlate stage: curves, phases, pictures, a 4D VTU series and a one-page HTML report."""
+
+from __future__ import annotations
+
+import base64
+import csv
+import html
+import json
+import time
+from pathlib import Path
+
+import meshio
+import numpy as np
+
+from bladder4d.analysis.correlation import (pearson_over_time, phases, regional_curve,
+                                            stable_and_deforming)
+from bladder4d.analysis import plots
+from bladder4d.errors import BadInput
+from bladder4d.io.atomic import atomic_path
+from bladder4d.io.stagefile import StageFile, read_stage, write_stage
+from bladder4d.mesh.quadmesh import QuadMesh
+from bladder4d.geometry import signed_volume
+
+PER_VERTEX_SKIP = ("vertices", "faces", "frames", "time", "radius", "l0", "l1")
+
+
+def feature_maps(stage: StageFile) -> dict[str, np.ndarray]:
+    """Every (T, N) feature dataset of a features file, by name."""
+    n = stage["vertices"].shape[1]
+    return {k: v for k, v in stage.data.items()
+            if not k.startswith("diagnostics/") and k not in PER_VERTEX_SKIP
+            and v.ndim == 2 and v.shape[1] == n}
+
+
+def resolve_vertices(mesh_vertices: np.ndarray, ids: tuple[int, ...],
+                     points: tuple[tuple[float, float, float], ...], path: Path) -> list[int]:
+    n = len(mesh_vertices)
+    chosen = []
+    for i in ids:
+        if not 0 <= i < n:
+            raise BadInput(f"{path}: --vertex {i} out of range (mesh has {n} vertices)")
+        chosen.append(int(i))
+    scale = np.ptp(mesh_vertices, axis=0).max()
+    for p in points:
+        d = np.linalg.norm(mesh_vertices - np.asarray(p), axis=1)
+        if d.min() > 0.25 * scale:
+            raise BadInput(f"{path}: --point {p} is {d.min():.1f} mm from the mesh")
+        chosen.append(int(d.argmin()))
+    return chosen
+
+
+def correlate_subject(path: Path, outdir: Path, feature: str, reference: int, ring: int,
+                      vertex_ids=(), points=()) -> dict:
+    started = time.perf_counter()
+    stage = read_stage(path, "features")
+    maps = feature_maps(stage)
+    if feature not in maps:
+        raise BadInput(f"{path}: no feature '{feature}' (has {', '.join(sorted(maps))})")
+    n_frames = len(stage["frames"])
+    if not 0 <= reference < n_frames:
+        raise BadInput(f"--reference {reference}: file has {n_frames} frames")
+    time_s = stage["time"]
+    vertices = stage["vertices"]
+    faces = stage.data.get("faces")
+    curves = {name: pearson_over_time(m, reference) for name, m in maps.items()}
+    volume = (np.array([signed_volume(v, np.concatenate([faces[:, [0, 1, 2]],
+                                                        faces[:, [0, 2, 3]]]))
+                        for v in vertices]) if faces is not None else None)
+    phase = phases(curves[feature], volume)
+    phase_frames = {"rest": reference, "max inspiration": phase["inspiration"],
+                    "max expiration": phase["expiration"]}
+    mesh = QuadMesh(vertices[0], faces) if faces is not None else None
+    chosen = resolve_vertices(vertices[0], vertex_ids, points, path)
+    stable, deforming = stable_and_deforming(maps[feature])
+    regions = {f"vertex {i}": i for i in chosen}
+    regions.update({f"most stable (vertex {stable})": stable,
+                    f"most deforming (vertex {deforming})": deforming})
+    regional = {name: regional_curve(maps[feature], mesh.ring(v, ring) if mesh else
+                                     np.array([v])) for name, v in regions.items()}
+    outdir.mkdir(parents=True, exist_ok=True)
+    data = {f"correlation/{k}": v for k, v in curves.items()}
+    data.update({f"regional/{k}": v for k, v in regional.items()})
+    data.update({"frames": stage["frames"], "time": time_s})
+    write_stage(outdir / "correlation.h5", "correlation", data, sources=[path],
+                config=stage.config, attrs={"phases": phase_frames, "feature": feature})
+    with atomic_path(outdir / "correlation.csv") as tmp, open(tmp, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["frame", "time_s", *curves])
+        for i, t in enumerate(stage["frames"]):
+            writer.writerow([int(t), f"{time_s[i]:.6g}", *(f"{curves[k][i]:.8g}" for k in curves)])
+    label = "time (s)" if stage.config.get("phantom") or np.any(time_s != stage["frames"]) \
+        else "frame"
+    pngs = [plots.correlation_plot(outdir / "correlation.png", time_s, curves, label),
+            plots.regional_plot(outdir / "regional.png", time_s, regional, feature, label)]
+    if faces is not None:
+        pngs.append(plots.mesh_maps(outdir / "maps.png", vertices, faces, phase_frames,
+                                    maps[feature], feature))
+        write_series(outdir / "series", vertices, faces, maps, time_s)
+    corr = curves[feature]
+    summary = {
+        "output": str(outdir), "frames": n_frames, "vertices": int(vertices.shape[1]),
+        "feature": feature, "min_correlation": float(np.nanmin(corr)) if np.isfinite(corr).any()
+        else None, "min_correlation_frame": int(np.nanargmin(corr)) if np.isfinite(corr).any()
+        else None, "phases": phase_frames, "stable_vertex": stable,
+        "deforming_vertex": deforming, "seconds": time.perf_counter() - started,
+    }
+    if n_frames == 1:
+        summary["note"] = "one frame: the correlation of a frame with itself is 1 by definition"
+    write_report(outdir / "report.html", path, summary, pngs, stage)
+    return summary
+
+
+def write_series(folder: Path, vertices, faces, maps: dict[str, np.ndarray], time_s) -> Path:
+    """One VTU per frame (quads, every feature and the displacement from frame 0 as point
+    data) and a ParaView ``.pvd`` collection listing them with their times."""
+    folder.mkdir(parents=True, exist_ok=True)
+    entries = []
+    for t in range(len(vertices)):
+        point_data = {k.replace("/", "_"): np.ascontiguousarray(v[t]) for k, v in maps.items()}
+        point_data["displacement"] = vertices[t] - vertices[0]
+        name = f"frame_{t:04d}.vtu"
+        with atomic_path(folder / name) as tmp:
+            meshio.write(tmp, meshio.Mesh(vertices[t], [("quad", faces)], point_data=point_data),
+                         file_format="vtu")
+        entries.append(f'    <DataSet timestep="{time_s[t]:.6g}" part="0" file="{name}"/>')
+    pvd = ('<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n  <Collection>\n'
+           + "\n".join(entries) + "\n  </Collection>\n</VTKFile>\n")
+    with atomic_path(folder / "series.pvd") as tmp:
+        tmp.write_text(pvd)
+    return folder / "series.pvd"
+
+
+def write_report(path: Path, source: Path, summary: dict, pngs: list[Path], stage) -> Path:
+    def img(p: Path) -> str:
+        return (f'<figure><img src="data:image/png;base64,'
+                f'{base64.b64encode(p.read_bytes()).decode()}" alt="{p.name}"></figure>')
+
+    rows = "".join(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(json.dumps(v))}</td></tr>"
+                   for k, v in summary.items() if k != "output")
+    errors = stage.data.get("diagnostics/seconds")
+    page = f"""<!doctype html><html><head><meta charset="utf-8">
+<title>bladder4d report: {html.escape(source.name)}</title>
+<style>body{{font-family:sans-serif;max-width:960px;margin:2em auto}}
+img{{max-width:100%}} th{{text-align:left;padding-right:1em}}</style></head><body>
+<h1>bladder4d report</h1><p>Features file: <code>{html.escape(str(source))}</code></p>
+<table>{rows}</table>{''.join(img(p) for p in pngs)}
+<h2>Parameters</h2><pre>{html.escape(json.dumps(stage.config, indent=1))}</pre>
+<p>Feature seconds per frame: {html.escape(str(None if errors is None else
+                                                 round(float(np.mean(errors)), 3)))}</p>
+</body></html>"""
+    with atomic_path(path) as tmp:
+        tmp.write_text(page)
+    return path
+
+
+def compare_subjects(summaries: list[dict], curves: list[np.ndarray], names: list[str],
+                     outdir: Path) -> Path:
+    """Inter-subject distances |min r_a - min r_b| of the correlation curves (CSV + heatmap)."""
+    mins = np.array([np.nanmin(c) if np.isfinite(c).any() else np.nan for c in curves])
+    matrix = np.abs(mins[:, None] - mins[None, :])
+    with atomic_path(outdir / "subjects.csv") as tmp, open(tmp, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["subject", *names])
+        for name, row in zip(names, matrix, strict=True):
+            writer.writerow([name, *(f"{x:.6g}" for x in row)])
+    plots.heatmap(outdir / "subjects.png", matrix, names,
+                  "Inter-subject distance |min r_a - min r_b|")
+    return outdir / "subjects.csv"
+
+
+def correlate_stage(paths: list[Path], outdir: Path, feature: str, reference: int, ring: int,
+                    vertex_ids=(), points=()) -> dict:
+    if len(paths) == 1:
+        return correlate_subject(paths[0], outdir, feature, reference, ring, vertex_ids, points)
+    names = [p.parent.name if p.stem in ("features",) else p.stem for p in paths]
+    if len(set(names)) != len(names):
+        names = [f"{i}_{n}" for i, n in enumerate(names)]
+    summaries, curves = [], []
+    for name, p in zip(names, paths, strict=True):
+        summaries.append(correlate_subject(p, outdir / name, feature, reference, ring,
+                                           vertex_ids, points))
+        curves.append(read_stage(outdir / name / "correlation.h5", "correlation")
+                      [f"correlation/{feature}"])
+    compare_subjects(summaries, curves, names, outdir)
+    return {"output": str(outdir), "subjects": names,
+            "min_correlation": {n: s["min_correlation"] for n, s in zip(names, summaries,
+                                                                         strict=True)}}
+
+
