@@ -102,6 +102,43 @@ def _march(values: np.ndarray, flat, nbrs, wts, tol: float, max_iter: int, chunk
     return L.numpy().reshape(values.shape), sweeps, change
 
 
+def thickness_between(inner, fixed, values, guess, l0_start, l1_start, spacing, params,
+                      device="cpu"):
+    """G = L0 + L1 (mm) on a grid (X, Y, Z) between the inner set and the other fixed voxels.
+
+    inner (bool): S_in, h = 0; fixed (bool): S_in, the outer region and the grid's faces, with
+    Dirichlet ``values``; ``guess``: initial h. L0 starts from ``l0_start`` on S_in, L1 from
+    ``l1_start`` on the fixed voxels outside S_in (exact signed distances there remove the
+    staircase bias). Returns (G, L0, L1, diagnostics); G off the shell is the nearest shell value.
+    """
+    dtype = torch.float64 if params["dtype"] == "float64" else torch.float32
+    t = lambda a: torch.as_tensor(a, dtype=dtype, device=device)  # noqa: E731
+    lap = solve_laplace(torch.as_tensor(fixed, device=device), t(values), spacing, t(guess),
+                        params["laplace_tolerance"], params["max_iterations"], "cg")
+    h = lap.h.double().cpu().numpy()
+    cross = ndimage.generate_binary_structure(3, 1)
+    shell = ~fixed
+    l0 = np.where(inner, l0_start, 0.0)
+    l1 = np.where(fixed & ~inner, l1_start, 0.0)
+    # L1 is also needed on the inner rim so that vertices next to S_in interpolate cleanly
+    rim = inner & ndimage.binary_dilation(shell, cross)
+    tol, cap = params["length_tolerance"], params["max_iterations"]
+    chunks = int(max(16, 2 * max(h.shape)))
+    flat0, nb0, w0 = _upwind_tables(h, shell, spacing, lower=True)
+    l0, sweeps0, change0 = _march(l0, flat0, nb0, w0, tol, cap, chunks)
+    flat1, nb1, w1 = _upwind_tables(h, shell | rim, spacing, lower=False)
+    l1, sweeps1, change1 = _march(l1, flat1, nb1, w1, tol, cap, chunks)
+    thickness = l0 + l1
+    # fill voxels off the shell with the nearest shell value (for interpolation at the surface)
+    _, nearest = ndimage.distance_transform_edt(~(shell | rim), sampling=spacing,
+                                                return_indices=True)
+    thickness = thickness[tuple(nearest)]
+    diagnostics = {"laplace_iterations": lap.iterations, "laplace_residual": lap.residual,
+                   "l0_sweeps": sweeps0, "l1_sweeps": sweeps1,
+                   "length_change": max(change0, change1)}
+    return thickness, l0, l1, diagnostics
+
+
 def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
                    name: str = "mask", device: str = "cpu") -> GeodesicField:
     """Compute G, L0, L1 for a boolean mask (X, Y, Z) with a (4, 4) voxel -> world affine."""
@@ -140,40 +177,19 @@ def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
     fixed = inner | outside
     fixed[[0, -1], :, :] = fixed[:, [0, -1], :] = fixed[:, :, [0, -1]] = True
 
-    dtype = torch.float64 if params["dtype"] == "float64" else torch.float32
     outer = float(params["outer_value"])
     values = np.where(inner, 0.0, outer)
     r_in = max(0.0, float(np.cbrt(inner.sum() * np.prod(spacing) * 3 / (4 * np.pi))))
     guess = outer * np.clip((dist - r_in) / max(radius - r_in, 1e-6), 0, 1)  # radial shell
-    t = lambda a: torch.as_tensor(a, dtype=dtype, device=device)  # noqa: E731
-    lap = solve_laplace(torch.as_tensor(fixed, device=device), t(values), spacing, t(guess),
-                        params["laplace_tolerance"], params["max_iterations"], "cg")
-    h = lap.h.double().cpu().numpy()
-
     # sub-voxel start values: depth of S_in voxels below the smoothed inner surface
     smooth = ndimage.gaussian_filter(inner.astype(np.float64), 1.0 / spacing)
     gsm = np.sqrt(sum(g**2 for g in np.gradient(smooth, *spacing))) + 1e-12
-    depth = np.clip((smooth - 0.5) / gsm, 0.0, None)
-    shell = ~fixed
-    l0 = np.where(inner, -depth, 0.0)
-    l1 = np.where(outside, radius - dist, 0.0)
-    # L1 is also needed on the inner rim so that vertices next to S_in interpolate cleanly
-    rim = inner & ndimage.binary_dilation(shell, cross)
-    tol, cap = params["length_tolerance"], params["max_iterations"]
-    chunks = int(max(16, 4 * np.ceil(radius / spacing.min())))
-    flat0, nb0, w0 = _upwind_tables(h, shell, spacing, lower=True)
-    l0, sweeps0, change0 = _march(l0, flat0, nb0, w0, tol, cap, chunks)
-    flat1, nb1, w1 = _upwind_tables(h, shell | rim, spacing, lower=False)
-    l1, sweeps1, change1 = _march(l1, flat1, nb1, w1, tol, cap, chunks)
-    thickness = l0 + l1
-    # fill voxels off the shell with the nearest shell value (for interpolation at the surface)
-    off = ~(shell | rim)
-    _, nearest = ndimage.distance_transform_edt(off, sampling=spacing, return_indices=True)
-    thickness = thickness[tuple(nearest)]
+    l0_start = -np.clip((smooth - 0.5) / gsm, 0.0, None)
+    l1_start = radius - dist
+    thickness, l0, l1, diagnostics = thickness_between(
+        inner, fixed, values, guess, l0_start, l1_start, spacing, params, device)
+    diagnostics.update({"grid": list(map(int, shape)), "erosion": erosion,
+                        "seconds": time.perf_counter() - started})
     to_grid = np.linalg.inv(affine)
     to_grid[:3, 3] -= lo
-    diagnostics = {"laplace_iterations": lap.iterations, "laplace_residual": lap.residual,
-                   "l0_sweeps": sweeps0, "l1_sweeps": sweeps1,
-                   "length_change": max(change0, change1), "grid": list(map(int, shape)),
-                   "erosion": erosion, "seconds": time.perf_counter() - started}
     return GeodesicField(thickness, l0, l1, radius, centre, to_grid, diagnostics)

@@ -1,0 +1,50 @@
+"""Shared fixtures: a small phantom (built in code) and the shared real shapes (skipped if absent)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bladder4d import config, pipeline
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared" / "data"
+
+
+def shared_file(relative: str) -> Path:
+    path = SHARED / relative
+    if not path.exists():
+        pytest.skip(f"shared data {path} not found (../shared/data beside the checkout)")
+    return path
+
+
+def quick_config() -> dict:
+    return config.load(REPO / "configs" / "quick.toml")
+
+
+@pytest.fixture(scope="session")
+def phantom_files(tmp_path_factory):
+    """(sequence path, truth path, config) of a 12-frame 48^3 phantom: two breathing cycles."""
+    folder = tmp_path_factory.mktemp("phantom")
+    cfg = quick_config()
+    seq, truth = folder / "seq.nii.gz", folder / "truth.h5"
+    pipeline.make_phantom(seq, truth, cfg)
+    return seq, truth, cfg
+
+
+@pytest.fixture(scope="session")
+def tracked(phantom_files, tmp_path_factory):
+    """The phantom run through mesh -> track -> feature -> correlate once for all tests."""
+    seq, truth, cfg = phantom_files
+    out = tmp_path_factory.mktemp("run")
+    summary = pipeline.run_all(seq, out, cfg, None, False, progress=False)
+    return out, summary, seq, truth, cfg
+
+
+def ball(n: int, radius: float, centre=None) -> np.ndarray:
+    c = (n - 1) / 2 if centre is None else centre
+    g = np.indices((n, n, n)).astype(float)
+    return ((g - np.asarray(c, dtype=float).reshape(-1, 1, 1, 1) if np.ndim(c) else g - c) ** 2
+            ).sum(0) <= radius**2

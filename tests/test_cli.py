@@ -1,0 +1,98 @@
+import gzip
+import json
+
+import nibabel as nib
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from bladder4d.cli import main
+
+SUBCOMMANDS = ("phantom", "mesh", "track", "feature", "correlate", "run", "score")
+
+
+def invoke(*args):
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+def test_help_lists_every_subcommand():
+    result = invoke("--help")
+    assert result.exit_code == 0
+    for name in SUBCOMMANDS:
+        assert name in result.output
+
+
+def test_usage_error_exits_2():
+    assert invoke("mesh").exit_code == 2
+    assert invoke("mesh", "x.nii", "--vertices", "abc").exit_code == 2
+    assert invoke("nonsense").exit_code == 2
+
+
+def _save(tmp_path, name, data, affine=None):
+    path = tmp_path / name
+    nib.save(nib.Nifti1Image(data, np.eye(4) if affine is None else affine), str(path))
+    return path
+
+
+def _one_line_error(result, *needles):
+    assert result.exit_code == 1, result.output
+    lines = [line for line in result.output.strip().splitlines() if line]
+    assert len(lines) == 1 and "error" in lines[0] and "Traceback" not in result.output
+    for needle in needles:
+        assert needle in lines[0]
+
+
+def test_bad_inputs_give_one_line_and_exit_1(tmp_path):
+    cube = np.zeros((20, 20, 20), np.uint8)
+    cube[5:15, 5:15, 5:15] = 1
+    _one_line_error(invoke("mesh", tmp_path / "missing.nii.gz"), "not found")
+    (tmp_path / "text.nii").write_text("not an image")
+    _one_line_error(invoke("mesh", tmp_path / "text.nii"), "NIfTI")
+    good = _save(tmp_path, "good.nii.gz", np.stack([cube] * 4, -1))
+    truncated = tmp_path / "truncated.nii.gz"
+    truncated.write_bytes(good.read_bytes()[: len(good.read_bytes()) // 2])
+    _one_line_error(invoke("mesh", truncated, "--frame", 3))
+    _one_line_error(invoke("mesh", _save(tmp_path, "flat.nii", np.ones((20, 20), np.uint8))),
+                    "2-D")
+    _one_line_error(invoke("mesh", _save(tmp_path, "five.nii",
+                                         np.ones((8, 8, 8, 2, 2), np.uint8))), "5-D")
+    seq = np.stack([cube, cube * 0, cube], -1)
+    _one_line_error(invoke("mesh", _save(tmp_path, "empty.nii.gz", seq), "--frame", 1),
+                    "frame 1", "empty")
+    nan = cube.astype(np.float32)
+    nan[0, 0, 0] = np.nan
+    _one_line_error(invoke("mesh", _save(tmp_path, "nan.nii.gz", nan)), "NaN")
+    labels = cube.copy()
+    labels[5:10] = 2
+    _one_line_error(invoke("mesh", _save(tmp_path, "labels.nii.gz", labels)), "--label")
+    _one_line_error(invoke("mesh", _save(tmp_path, "labels2.nii.gz", labels), "--label", 7),
+                    "label 7")
+    assert not list(tmp_path.glob("*_mesh.h5"))
+
+
+def test_json_summary_is_the_only_stdout(tmp_path):
+    cube = np.zeros((24, 24, 24), np.uint8)
+    cube[4:20, 6:18, 8:16] = 1
+    path = _save(tmp_path, "box.nii.gz", cube)
+    result = CliRunner(mix_stderr=False).invoke(main, ["mesh", str(path), "--json",
+                                                       "--vertices", "100"]) \
+        if "mix_stderr" in CliRunner.__init__.__code__.co_varnames else \
+        CliRunner().invoke(main, ["mesh", str(path), "--json", "--vertices", "100"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout.strip().splitlines()[-1] if hasattr(result, "stdout")
+                         else result.output)
+    assert len(result.stdout.strip().splitlines()) == 1
+    assert summary["closed_manifold"] and (tmp_path / "box_mesh.h5").exists()
+
+
+def test_stub_free_everything_registered():
+    result = invoke("--help")
+    assert "not built yet" not in result.output
+
+
+def test_gzip_sanity(tmp_path):
+    # the truncated-file test above relies on gzip failing loudly on a cut stream
+    path = tmp_path / "x.gz"
+    path.write_bytes(gzip.compress(b"x" * 1000)[:20])
+    with pytest.raises(EOFError), gzip.open(path) as fh:
+        fh.read()

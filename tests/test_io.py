@@ -1,0 +1,77 @@
+import h5py
+import nibabel as nib
+import numpy as np
+import pytest
+
+from bladder4d.errors import BadInput
+from bladder4d.io import apply_affine, atomic_path, open_sequence, read_stage, write_stage
+
+
+def test_flipped_anisotropic_oblique_affines_give_world_points(tmp_path):
+    theta = 0.3
+    rot = np.array([[np.cos(theta), -np.sin(theta), 0], [np.sin(theta), np.cos(theta), 0],
+                    [0, 0, 1]])
+    affine = np.eye(4)
+    affine[:3, :3] = rot @ np.diag([-1.0, 0.8, 2.5])  # flipped x, anisotropic, oblique
+    affine[:3, 3] = [10.0, -20.0, 5.0]
+    data = np.zeros((6, 7, 8), np.uint8)
+    data[2, 3, 4] = 1
+    nib.save(nib.Nifti1Image(data, affine), str(tmp_path / "a.nii.gz"))
+    seq = open_sequence(tmp_path / "a.nii.gz")
+    ijk = np.argwhere(seq.frame(0))[0]
+    expected = rot @ (np.array([-2.0, 3 * 0.8, 4 * 2.5])) + [10.0, -20.0, 5.0]
+    assert np.allclose(seq.world(ijk), expected)
+    assert np.allclose(seq.spacing, [1.0, 0.8, 2.5])
+    assert np.allclose(seq.to_voxel(seq.world(ijk)), ijk)
+    assert np.allclose(apply_affine(affine, [[0, 0, 0]]), [[10.0, -20.0, 5.0]])
+
+
+def test_folder_of_frames_in_natural_order_and_frame_interval(tmp_path):
+    for t in (10, 2, 1):
+        data = np.zeros((8, 8, 8), np.uint8)
+        data[1 : 1 + t % 6, 2:5, 2:5] = 1
+        nib.save(nib.Nifti1Image(data, np.eye(4)), str(tmp_path / f"frame{t}.nii.gz"))
+    seq = open_sequence(tmp_path)
+    assert [p.name for p in seq.sources] == ["frame1.nii.gz", "frame2.nii.gz", "frame10.nii.gz"]
+    assert seq.frame(2).sum() == 4 * 9
+    img = nib.Nifti1Image(np.ones((4, 4, 4, 3), np.uint8), np.eye(4))
+    img.header.set_xyzt_units("mm", "msec")
+    img.header["pixdim"][4] = 250
+    nib.save(img, str(tmp_path / "timed.nii"))
+    assert open_sequence(tmp_path / "timed.nii").frame_interval == pytest.approx(0.25)
+
+
+def test_stage_files_round_trip_with_provenance_and_refuse_wrong_stage(tmp_path):
+    src = tmp_path / "input.txt"
+    src.write_text("x")
+    path = write_stage(tmp_path / "m.h5", "mesh", {"vertices": np.ones((3, 3)),
+                                                   "faces": np.zeros((1, 4), np.int64),
+                                                   "covariance/planarity": np.arange(3.0)},
+                       config={"mesh": {"vertices": 3}}, sources=[src])
+    stage = read_stage(path, "mesh")
+    assert np.array_equal(stage["covariance/planarity"], np.arange(3.0))
+    for key in ("bladder4d_version", "stage", "command", "config", "source", "source_sha256",
+                "created", "format_version"):
+        assert key in stage.attrs
+    assert stage.config == {"mesh": {"vertices": 3}}
+    with pytest.raises(BadInput, match="expected a 'track' file"):
+        read_stage(path, "track")
+    with h5py.File(tmp_path / "foreign.h5", "w") as fh:
+        fh["x"] = 1
+    with pytest.raises(BadInput, match="not a bladder4d stage file"):
+        read_stage(tmp_path / "foreign.h5", "mesh")
+    (tmp_path / "junk.h5").write_text("junk")
+    with pytest.raises(BadInput, match="HDF5"):
+        read_stage(tmp_path / "junk.h5", "mesh")
+
+
+def test_interrupted_atomic_write_keeps_the_previous_file(tmp_path):
+    target = tmp_path / "out.h5"
+    write_stage(target, "mesh", {"vertices": np.zeros((2, 3))})
+    before = target.read_bytes()
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_path(target) as tmp:
+            tmp.write_bytes(b"half a file")
+            raise KeyboardInterrupt
+    assert target.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.h5"]
