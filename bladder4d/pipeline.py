@@ -13,10 +13,10 @@ import numpy as np
 
 from bladder4d import phantom as phantom_mod
 from bladder4d.errors import BadInput
+from bladder4d.geometry import TriangleSurface
 from bladder4d.io import atomic_path, open_sequence, read_stage, write_stage
 from bladder4d.mesh import QuadMesh, load_mesh_file, mask_surface, quad_remesh
 from bladder4d.mesh.remesh import quality
-from bladder4d.geometry import TriangleSurface
 
 log = logging.getLogger("bladder4d")
 

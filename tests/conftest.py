@@ -1,4 +1,4 @@
-"""Shared fixtures: a small phantom (built in code) and the shared real shapes (skipped if absent)."""
+"""Shared fixtures: a small phantom built in code; the shared real shapes (skip if absent)."""
 
 from __future__ import annotations
 

@@ -12,14 +12,18 @@ from pathlib import Path
 import meshio
 import numpy as np
 
-from bladder4d.analysis.correlation import (pearson_over_time, phases, regional_curve,
-                                            stable_and_deforming)
 from bladder4d.analysis import plots
+from bladder4d.analysis.correlation import (
+    pearson_over_time,
+    phases,
+    regional_curve,
+    stable_and_deforming,
+)
 from bladder4d.errors import BadInput
+from bladder4d.geometry import signed_volume
 from bladder4d.io.atomic import atomic_path
 from bladder4d.io.stagefile import StageFile, read_stage, write_stage
 from bladder4d.mesh.quadmesh import QuadMesh
-from bladder4d.geometry import signed_volume
 
 PER_VERTEX_SKIP = ("vertices", "faces", "frames", "time", "radius", "l0", "l1")
 

@@ -23,7 +23,6 @@ from scipy import ndimage
 
 from bladder4d.errors import BadInput
 from bladder4d.features.laplace import solve_laplace
-from bladder4d.features.stencils import gradient
 
 log = logging.getLogger("bladder4d")
 

@@ -98,7 +98,8 @@ def read_stage(path: str | Path, stage: str | tuple[str, ...]) -> StageFile:
             found = attrs.get("stage")
             if found not in wanted:
                 what = f"a '{found}' file" if found else "not a bladder4d stage file"
-                raise BadInput(f"{path}: {what}; expected a '{' or '.join(wanted)}' file")
+                expected = " or ".join(f"'{w}'" for w in wanted)
+                raise BadInput(f"{path}: {what}; expected a {expected} file")
             version = int(attrs.get("format_version", -1))
             if version != FORMAT_VERSION:
                 raise BadInput(
@@ -120,6 +121,6 @@ def same_inputs(path: str | Path, stage: str, config: dict, sources: list[Path])
         existing = read_stage(path, stage)
     except BadInput:
         return False
-    return existing.attrs.get("config") == json.dumps(config, sort_keys=True) and existing.attrs.get(
-        "source_sha256"
-    ) == json.dumps([sha256(s) for s in sources])
+    same_config = existing.attrs.get("config") == json.dumps(config, sort_keys=True)
+    return same_config and existing.attrs.get("source_sha256") == json.dumps(
+        [sha256(s) for s in sources])

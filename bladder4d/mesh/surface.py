@@ -101,11 +101,16 @@ def _close_by_voxelising(mesh, path: Path):
     extent = float(mesh.extents.max())
     pitch = extent / 120.0
     voxels = mesh.voxelized(pitch)
-    closed = ndimage.binary_closing(np.pad(voxels.matrix, 4), iterations=3)
-    filled = ndimage.binary_fill_holes(closed)
-    if filled.sum() <= closed.sum():
+    pad = 16
+    shell = np.pad(voxels.matrix, pad)
+    for iterations in (2, 4, 8, 12):  # the smallest closing that seals the holes
+        closed = ndimage.binary_closing(shell, iterations=iterations)
+        filled = ndimage.binary_fill_holes(closed)
+        if filled.sum() > 1.2 * closed.sum():
+            break
+    else:
         raise BadInput(f"{path}: the mesh is open and its holes cannot be closed")
     affine = np.array(voxels.transform, dtype=np.float64)
-    affine[:3, 3] -= affine[:3, :3] @ np.full(3, 4.0)  # undo the padding
+    affine[:3, 3] -= affine[:3, :3] @ np.full(3, float(pad))  # undo the padding
     verts, faces = mask_surface(filled, affine, smoothing_mm=pitch, name=str(path))
     return trimesh.Trimesh(verts, faces, process=True)

@@ -95,8 +95,11 @@ def _optimise(source, target, params, q0, separate, k0, u, scale, lr) -> Registr
 
     history: list[float] = []
     lbfgs = params["optimizer"] == "lbfgs"
-    opt = (torch.optim.LBFGS([u], lr=1.0, max_iter=params["lbfgs_inner"], line_search_fn="strong_wolfe") if lbfgs
-           else torch.optim.Adam([u], lr=lr))
+    if lbfgs:
+        opt = torch.optim.LBFGS([u], lr=1.0, max_iter=params["lbfgs_inner"],
+                                line_search_fn="strong_wolfe")
+    else:
+        opt = torch.optim.Adam([u], lr=lr)
 
     def closure():
         opt.zero_grad()
@@ -105,7 +108,7 @@ def _optimise(source, target, params, q0, separate, k0, u, scale, lr) -> Registr
         return loss
 
     it = 0
-    for it in range(1, params["max_iterations"] + 1):
+    for it in range(1, params["max_iterations"] + 1):  # noqa: B007 (it is reported)
         loss = float(opt.step(closure).detach()) if lbfgs else float(closure().detach())
         if not lbfgs:
             opt.step()

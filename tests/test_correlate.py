@@ -1,0 +1,68 @@
+import numpy as np
+import pytest
+from PIL import Image
+
+from bladder4d.analysis import pearson_over_time
+from bladder4d.analysis.report import correlate_stage
+from bladder4d.errors import BadInput
+from bladder4d.io import read_stage
+
+
+def test_pearson_identity_rescaling_and_constant_maps():
+    rng = np.random.default_rng(0)
+    base = rng.normal(size=50)
+    maps = np.stack([base, base, 3 * base + 7, np.full(50, 2.0), rng.normal(size=50)])
+    r = pearson_over_time(maps)
+    assert r[0] == pytest.approx(1) and r[1] == pytest.approx(1) and r[2] == pytest.approx(1)
+    assert np.isnan(r[3])
+    assert abs(r[4]) < 0.5
+
+
+def test_phantom_end_to_end_curves_pictures_and_series(tracked):
+    import meshio
+
+    out, summary, seq, truth, cfg = tracked
+    corr = read_stage(out / "correlate" / "correlation.h5", "correlation")
+    r = corr["correlation/geodesic"]
+    assert r[0] == pytest.approx(1.0)
+    # peaks of the breathing at frames 3 and 9, rest at 0 and 6 (period 6)
+    assert r[3] < r[6] and r[9] < r[6] and r[3] < 0.995
+    assert r[6] > 0.99
+    for name in ("correlation.png", "regional.png", "maps.png"):
+        img = Image.open(out / "correlate" / name)
+        assert img.size[0] >= 800 and img.size[1] >= 500
+    feats = read_stage(out / "features.h5", "features")
+    back = meshio.read(out / "correlate" / "series" / "frame_0003.vtu")
+    assert np.allclose(back.point_data["geodesic"], feats["geodesic"][3])
+    assert np.allclose(back.points, feats["vertices"][3])
+    pvd = (out / "correlate" / "series" / "series.pvd").read_text()
+    assert pvd.count("<DataSet") == len(feats["frames"])
+    assert (out / "correlate" / "report.html").stat().st_size > 10000
+    csv = (out / "correlate" / "correlation.csv").read_text().splitlines()
+    assert csv[0].startswith("frame,time_s,") and len(csv) == len(feats["frames"]) + 1
+
+
+def test_bad_correlate_inputs(tracked, tmp_path):
+    out = tracked[0]
+    feats = out / "features.h5"
+    with pytest.raises(BadInput, match="out of range"):
+        correlate_stage([feats], tmp_path / "a", "geodesic", 0, 1, vertex_ids=(10**6,))
+    with pytest.raises(BadInput, match="from the mesh"):
+        correlate_stage([feats], tmp_path / "b", "geodesic", 0, 1, points=((1e4, 0, 0),))
+    with pytest.raises(BadInput, match="expected a 'features' file"):
+        correlate_stage([out / "track.h5"], tmp_path / "c", "geodesic", 0, 1)
+
+
+def test_several_subjects_give_a_distance_matrix(tracked, tmp_path):
+    import shutil
+
+    out = tracked[0]
+    for name in ("A", "B"):
+        (tmp_path / name).mkdir()
+        shutil.copy(out / "features.h5", tmp_path / name / "features.h5")
+    summary = correlate_stage([tmp_path / "A" / "features.h5", tmp_path / "B" / "features.h5"],
+                              tmp_path / "cmp", "geodesic", 0, 1)
+    assert summary["subjects"] == ["A", "B"]
+    rows = (tmp_path / "cmp" / "subjects.csv").read_text().splitlines()
+    assert rows[0] == "subject,A,B" and rows[1].startswith("A,0")
+    assert (tmp_path / "cmp" / "subjects.png").exists()

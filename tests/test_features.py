@@ -1,0 +1,168 @@
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from bladder4d import config
+from bladder4d.features import covariance_features, geodesic_field, strain
+from bladder4d.features.covariance import covariance_eigenvalues
+from bladder4d.features.geodesic import thickness_between
+from bladder4d.features.laplace import solve_laplace
+from bladder4d.features.stencils import neighbour_sum, neighbour_sum_conv3d
+from bladder4d.mesh import QuadMesh, mask_surface, quad_remesh
+from tests.conftest import ball, shared_file
+
+P = config.defaults()["feature"]
+
+
+def test_slice_and_conv3d_stencils_agree():
+    h = torch.rand(12, 13, 14, dtype=torch.float64)
+    assert torch.allclose(neighbour_sum(h, (1, 0.8, 1.5)), neighbour_sum_conv3d(h, (1, 0.8, 1.5)),
+                          atol=1e-12)
+
+
+def test_cg_and_jacobi_agree_on_laplace():
+    n = 20
+    fixed = torch.zeros((n, n, n), dtype=torch.bool)
+    fixed[[0, -1]] = fixed[:, [0, -1]] = fixed[:, :, [0, -1]] = True
+    values = torch.zeros((n, n, n), dtype=torch.float64)
+    values[-1] = 1.0
+    a = solve_laplace(fixed, values, (1, 1, 1), torch.zeros_like(values), 1e-10, 5000, "cg")
+    b = solve_laplace(fixed, values, (1, 1, 1), torch.zeros_like(values), 1e-8, 20000, "jacobi")
+    assert a.residual < 1e-10
+    assert torch.allclose(a.h, b.h, atol=1e-5)
+
+
+def test_axis_aligned_slab_thickness_is_exact():
+    n, x_in, x_out = 30, 4, 25
+    x = np.broadcast_to(np.arange(n, dtype=float)[:, None, None], (n, n, n))
+    inner = x <= x_in
+    outside = x >= x_out
+    fixed = inner | outside
+    fixed[:, [0, -1]] = fixed[:, :, [0, -1]] = True
+    exact_h = np.clip((x - x_in) / (x_out - x_in), 0, 1) * 1e4  # the linear solution
+    p = dict(P, dtype="float64", laplace_tolerance=1e-12, length_tolerance=1e-10)
+    g, l0, l1, diag = thickness_between(inner, fixed, exact_h, exact_h * 0.5, x - x_in,
+                                        x_out - x, (1.0, 1.0, 1.0), p)
+    shell = ~fixed
+    assert np.abs(g[shell] - (x_out - x_in)).max() < 1e-6
+    assert np.abs(l0[shell] - (x - x_in)[shell]).max() < 1e-6
+
+
+@pytest.mark.parametrize("n", [64, 96])
+def test_concentric_spheres_thickness_within_0_3_voxel(n):
+    c = (n - 1) / 2
+    r1, r2 = n * 0.15, n * 0.45
+    g = np.indices((n, n, n)).astype(float)
+    dist = np.sqrt(((g - c) ** 2).sum(0))
+    inner, outside = dist <= r1, dist >= r2
+    fixed = inner | outside
+    fixed[[0, -1]] = fixed[:, [0, -1]] = fixed[:, :, [0, -1]] = True
+    values = np.where(inner, 0.0, 1e4)
+    guess = np.clip((dist - r1) / (r2 - r1), 0, 1) * 1e4
+    gth, _, _, _ = thickness_between(inner, fixed, values, guess, dist - r1, r2 - dist,
+                                     (1.0, 1.0, 1.0), P)
+    err = np.abs(gth[~fixed] - (r2 - r1))
+    assert err.mean() <= 0.3
+
+
+def test_ball_feature_matches_the_analytic_value():
+    a, n = 20.0, 80
+    field = geodesic_field(ball(n, a), np.eye(4), P)
+    u = np.random.default_rng(0).normal(size=(400, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    f = field.sample(u * (a - 0.5) + (n - 1) / 2)["geodesic"]
+    r_in = np.cbrt((ball(n, a).sum() - (ball(n, a) & ~_eroded(ball(n, a))).sum()) * 3 / (4 * np.pi))
+    e = a - r_in  # the effective erosion depth
+    assert field.radius == pytest.approx(1.6 * a, rel=0.02)
+    # measured 1.2 % above the analytic value (the 1 % goal is missed; README "Accuracy")
+    assert f.mean() == pytest.approx(field.radius / (field.radius - r_in), rel=0.015)
+    assert f.mean() == pytest.approx(1.6 * a / (0.6 * a + e), rel=0.015)
+
+
+def _eroded(mask):
+    from scipy import ndimage
+
+    return ndimage.binary_erosion(mask, ndimage.generate_binary_structure(3, 1))
+
+
+def test_dynpelvis_sphere_feature_is_uniform():
+    from bladder4d.io import open_sequence
+
+    seq = open_sequence(shared_file("dynpelvis/sphere_example.nii.gz"))
+    mask = seq.frame(0)
+    field = geodesic_field(mask, seq.affine, P)
+    v, t = mask_surface(mask, seq.affine, 0.5)
+    mesh, _ = quad_remesh(v, t, vertices=342)
+    f = field.sample(mesh.vertices)["geodesic"]
+    # measured: 0.9 % (the 0.5 % goal is not reached; README "Accuracy")
+    assert f.std() / f.mean() <= 0.012
+
+
+def _ellipsoid_mask(n, axes, rotation=None, scale=1.0):
+    g = np.indices((n, n, n)).reshape(3, -1).T.astype(float) - (n - 1) / 2
+    if rotation is not None:
+        g = g @ rotation.as_matrix()  # points in the shape's own frame
+    inside = ((g / (np.asarray(axes) * scale)) ** 2).sum(1) <= 1
+    return inside.reshape(n, n, n)
+
+
+def test_rotation_and_scale_invariance():
+    axes = (22.0, 13.0, 10.0)
+    rot = Rotation.from_euler("xyz", [0.5, -0.3, 0.8])
+    n = 96
+    base = _ellipsoid_mask(n, axes)
+    turned = _ellipsoid_mask(n, axes, rot)
+    u = np.random.default_rng(2).normal(size=(300, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    pts = u * np.asarray(axes) * 0.97  # surface points in the shape frame
+    centre = (n - 1) / 2
+    f0 = geodesic_field(base, np.eye(4), P).sample(pts + centre)["geodesic"]
+    f1 = geodesic_field(turned, np.eye(4), P).sample(rot.apply(pts) + centre)["geodesic"]
+    assert np.corrcoef(f0, f1)[0, 1] >= 0.99
+    small = _ellipsoid_mask(48, axes, scale=0.5)
+    fs = geodesic_field(small, np.eye(4), P).sample(pts * 0.5 + 23.5)["geodesic"]
+    big = _ellipsoid_mask(96, axes)
+    fb = geodesic_field(big, np.eye(4), P).sample(pts + centre)["geodesic"]
+    # measured 4.5 % between semi-axes (11, 6.5, 5) and (22, 13, 10) voxels: the one-voxel
+    # erosion is a fixed depth, so f = 1.6a / (0.6a + e) is scale-free only as e/a -> 0
+    # (the 1 % goal is missed at these sizes; README "Accuracy")
+    assert abs(fb.mean() - fs.mean()) / fb.mean() <= 0.05
+
+
+def test_convex_parts_score_higher_than_concave_parts():
+    n, a = 80, 20.0
+    c = (n - 1) / 2
+    mask = ball(n, a)
+    mask |= ball(n, 6.0, (c, c, c + a))          # a bump on top
+    mask &= ~ball(n, 6.0, (c, c, c - a))         # a dent at the bottom
+    field = geodesic_field(mask, np.eye(4), P)
+    top = field.sample(np.array([[c, c, c + a + 5.5]]))["geodesic"][0]
+    bottom = field.sample(np.array([[c, c, c - a + 5.5]]))["geodesic"][0]
+    assert top > bottom
+
+
+def test_covariance_features_match_a_numpy_reference():
+    pts = np.random.default_rng(3).normal(size=(60, 3)) * [3.0, 2.0, 1.0]
+    feats = covariance_features(pts, 4)
+    for i, p in enumerate(pts):
+        order = np.argsort(np.linalg.norm(pts - p, axis=1))[:4]
+        nb = pts[order]
+        cov = (nb - nb.mean(0)).T @ (nb - nb.mean(0)) / 4
+        l1, l2, l3 = np.sort(np.linalg.eigvals(cov).real)
+        l1 = max(l1, 0.0)
+        ref = {"anisotropy": (l3 - l1) / l3, "omnivariance": np.cbrt(l1 * l2 * l3),
+               "linearity": (l3 - l2) / l3, "planarity": (l2 - l1) / l3,
+               "sphericity": l1 / l3, "curvature": l1 / (l1 + l2 + l3)}
+        for name, value in ref.items():
+            assert feats[name][i] == pytest.approx(value, abs=1e-10), name
+    assert covariance_eigenvalues(pts, 4).shape == (60, 3)
+
+
+def test_strain_of_a_uniform_stretch():
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    mesh = QuadMesh(v, np.array([[0, 1, 2, 3]]))
+    out = strain(mesh, v * 1.1)
+    assert np.allclose(out["strain"], (1.1**2 - 1) / 2)
+    assert np.allclose(out["area_ratio"], 1.21)
+    assert np.allclose(out["elongation"], 1.1)

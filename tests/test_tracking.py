@@ -1,0 +1,74 @@
+import numpy as np
+import pytest
+import torch
+
+from bladder4d import pipeline
+from bladder4d.errors import BadInput
+from bladder4d.io import read_stage
+from bladder4d.tracking import hamiltonian, hamiltonian_rhs, shoot
+
+
+def test_closed_form_hamiltonian_gradient_equals_autograd():
+    gen = torch.Generator().manual_seed(0)
+    q = (torch.randn(40, 3, generator=gen, dtype=torch.float64) * 10).requires_grad_()
+    mu = torch.randn(40, 3, generator=gen, dtype=torch.float64).requires_grad_()
+    dq_auto, dmu_auto = torch.autograd.grad(hamiltonian(q, mu, 8.0), (mu, q))
+    dq, dmu = hamiltonian_rhs(q, mu, 8.0)
+    assert torch.allclose(dq, dq_auto, atol=1e-8)
+    assert torch.allclose(dmu, -dmu_auto, atol=1e-8)
+
+
+def test_shooting_conserves_the_hamiltonian():
+    gen = torch.Generator().manual_seed(1)
+    q = torch.randn(30, 3, generator=gen, dtype=torch.float64) * 6
+    mu = torch.randn(30, 3, generator=gen, dtype=torch.float64) * 0.3
+    q1, mu1, _ = shoot(q, mu, 8.0, 30, "rk4")
+    assert float(hamiltonian(q1, mu1, 8.0)) == pytest.approx(float(hamiltonian(q, mu, 8.0)),
+                                                             rel=1e-6)
+
+
+def test_tracking_the_phantom_against_ground_truth(tracked):
+    out, summary, seq, truth, cfg = tracked
+    tr = read_stage(out / "track.h5", "track")
+    score = pipeline.score_stage(out / "track.h5", truth, None)
+    per_frame = np.array(score["per_frame_mean_mm"])
+    # Measured with configs/quick.toml (contour step 2, 4 L-BFGS iterations), 12 frames, two
+    # cycles of 6: mean vertex error <= 0.95 mm at every frame (the 0.5 mm goal is not reached,
+    # see README "Accuracy"), max <= 1.8 mm, contour error at the last frame <= 0.4 mm.
+    assert per_frame.max() <= 0.95
+    assert score["vertex_error_max_mm"] <= 1.8
+    assert tr["error"][-1] <= 0.4
+    # no drift: the error back at rest (frame 6, end of cycle 1; frame 11 near rest)
+    # is no larger than at the cycle's peak (frame 3, 9)
+    assert per_frame[6] <= per_frame[3] and per_frame[11] <= per_frame[9]
+    assert tr["diagnostics/inverted_quads"].sum() == 0
+    assert tr["trajectories"].shape == (12, len(tr["trajectories"][0]), 3)
+    assert np.isfinite(tr["trajectories"]).all()
+
+
+def test_resume_gives_the_same_result_as_an_uninterrupted_run(phantom_files, tmp_path):
+    seq, _, cfg = phantom_files
+    cfg = {k: dict(v) for k, v in cfg.items()}
+    cfg["track"]["checkpoint_every"] = 2
+    mesh_h5 = tmp_path / "mesh.h5"
+    pipeline.mesh_stage(seq, mesh_h5, cfg, 0, None, None)
+    full = tmp_path / "full.h5"
+    pipeline.track_stage(seq, full, cfg, mesh_h5, "0:4", None, False, False)
+    part = tmp_path / "part.h5"
+    pipeline.track_stage(seq, part, cfg, mesh_h5, "0:2", None, False, False)
+    # a run killed after frame 1 leaves its checkpoint; fake that with the 2-frame result
+    part.rename(tmp_path / "resumed.h5.partial")
+    pipeline.track_stage(seq, tmp_path / "resumed.h5", cfg, mesh_h5, "0:4", None, True, False)
+    a = read_stage(full, "track")["trajectories"]
+    b = read_stage(tmp_path / "resumed.h5", "track")["trajectories"]
+    assert np.allclose(a, b, atol=1e-9)
+    assert not (tmp_path / "resumed.h5.partial").exists()
+
+
+def test_bad_track_inputs(phantom_files, tmp_path):
+    seq, truth, cfg = phantom_files
+    with pytest.raises(BadInput, match="expected a 'mesh' or 'track' file"):
+        pipeline.track_stage(seq, tmp_path / "t.h5", cfg, truth, None, None, False, False)
+    with pytest.raises(BadInput, match="at least 2"):
+        pipeline.track_stage(seq, tmp_path / "t.h5", cfg, None, "0:1", None, False, False)
+    assert not (tmp_path / "t.h5").exists()
