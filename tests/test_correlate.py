@@ -66,3 +66,15 @@ def test_several_subjects_give_a_distance_matrix(tracked, tmp_path):
     rows = (tmp_path / "cmp" / "subjects.csv").read_text().splitlines()
     assert rows[0] == "subject,A,B" and rows[1].startswith("A,0")
     assert (tmp_path / "cmp" / "subjects.png").exists()
+
+
+def test_a_single_frame_file_correlates_to_one(tracked, tmp_path):
+    from bladder4d import pipeline
+
+    out, _, seq, _, cfg = tracked
+    single = tmp_path / "single.h5"
+    pipeline.feature_stage(seq, single, cfg, None, out / "mesh.h5", None, None, None,
+                           progress=False)
+    summary = correlate_stage([single], tmp_path / "c", "geodesic", 0, 1)
+    assert summary["frames"] == 1 and summary["min_correlation"] == pytest.approx(1.0)
+    assert "by definition" in summary["note"]
