@@ -72,7 +72,7 @@ def mesh_from(source: Path, config: dict, frame: int = 0, label: int | None = No
     verts, tris, raw, seq = surface_of(source, config, frame, label)
     mesh, record = quad_remesh(verts, tris, vertices=m["vertices"], edge_length=m["edge_length"],
                                relax_iterations=m["relax_iterations"], name=str(source))
-    if raw is not None and raw[0] is not verts:
+    if raw[0] is not verts:  # smoothed: measure against the raw marching-cubes surface
         started = record["seconds"]
         record.update({k: v for k, v in quality(mesh, TriangleSurface(*raw)).items()
                        if k.startswith("surface_distance")})

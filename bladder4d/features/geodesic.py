@@ -23,6 +23,7 @@ from scipy import ndimage
 
 from bladder4d.errors import BadInput
 from bladder4d.features.laplace import solve_laplace
+from bladder4d.io.nifti import voxel_sizes
 
 log = logging.getLogger("bladder4d")
 
@@ -142,7 +143,7 @@ def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
                    name: str = "mask", device: str = "cpu") -> GeodesicField:
     """Compute G, L0, L1 for a boolean mask (X, Y, Z) with a (4, 4) voxel -> world affine."""
     started = time.perf_counter()
-    spacing = np.sqrt((affine[:3, :3] ** 2).sum(0))
+    spacing = voxel_sizes(affine)
     length, centre = principal_axis_length(mask, affine)
     radius = params["radius_factor"] * length
     # working grid: the sphere's bounding box plus a margin, in the image's index space

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import torch
 
-from bladder4d.features.stencils import neighbour_sum, neighbour_sum_conv3d, weights
+from bladder4d.features.stencils import laplacian, neighbour_sum, neighbour_sum_conv3d, weights
 
 
 @dataclass
@@ -21,10 +21,10 @@ class LaplaceResult:
     residual: float          # ||b - A h|| / ||b|| on the free voxels
 
 
-def _operator(x: torch.Tensor, free: torch.Tensor, spacing, diag: float) -> torch.Tensor:
+def _operator(x: torch.Tensor, free: torch.Tensor, spacing) -> torch.Tensor:
     """A x on the free voxels (fixed voxels read as 0): A = -Laplacian, SPD."""
     out = torch.zeros_like(x)
-    out[1:-1, 1:-1, 1:-1] = diag * x[1:-1, 1:-1, 1:-1] - neighbour_sum(x, spacing)
+    out[1:-1, 1:-1, 1:-1] = -laplacian(x, spacing)
     return out * free
 
 
@@ -35,19 +35,18 @@ def cg(fixed: torch.Tensor, values: torch.Tensor, spacing, init: torch.Tensor, t
     The grid's outer faces must be fixed (the caller pads). Stops at ||r|| / ||b|| < tol.
     """
     free = (~fixed).to(init.dtype)
-    diag = 2 * sum(weights(spacing))
     boundary = values * fixed.to(init.dtype)
     b = torch.zeros_like(init)
     b[1:-1, 1:-1, 1:-1] = neighbour_sum(boundary, spacing)
     b *= free
     x = init * free
-    r = b - _operator(x, free, spacing, diag)
+    r = b - _operator(x, free, spacing)
     p = r.clone()
     rr = torch.dot(r.flatten(), r.flatten())
     bnorm = float(torch.linalg.vector_norm(b)) or 1.0
     it = 0
     while it < max_iter and float(rr.sqrt()) / bnorm > tol:
-        ap = _operator(p, free, spacing, diag)
+        ap = _operator(p, free, spacing)
         alpha = rr / torch.dot(p.flatten(), ap.flatten())
         x.add_(alpha * p)
         r.sub_(alpha * ap)
@@ -56,7 +55,7 @@ def cg(fixed: torch.Tensor, values: torch.Tensor, spacing, init: torch.Tensor, t
         rr = rr_new
         it += 1
     # the recursive residual drifts in float32: report the true one
-    true = b - _operator(x, free, spacing, diag)
+    true = b - _operator(x, free, spacing)
     return LaplaceResult(x + boundary, it, float(torch.linalg.vector_norm(true)) / bnorm)
 
 
@@ -76,7 +75,7 @@ def jacobi(fixed: torch.Tensor, values: torch.Tensor, spacing, init: torch.Tenso
         it += 1
         if it % 50 == 0 or it == max_iter:
             lap = torch.zeros_like(h)
-            lap[1:-1, 1:-1, 1:-1] = neighbour_sum(h, spacing) - diag * h[1:-1, 1:-1, 1:-1]
+            lap[1:-1, 1:-1, 1:-1] = laplacian(h, spacing)
             b[1:-1, 1:-1, 1:-1] = neighbour_sum(values * fixed, spacing)
             res = float(torch.linalg.vector_norm(lap * free)) / (
                 float(torch.linalg.vector_norm(b * free)) or 1.0)

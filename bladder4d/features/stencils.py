@@ -36,9 +36,3 @@ def neighbour_sum_conv3d(h: torch.Tensor, spacing) -> torch.Tensor:
     k[0, 0, 1, 0, 1] = k[0, 0, 1, 2, 1] = wy
     k[0, 0, 1, 1, 0] = k[0, 0, 1, 1, 2] = wz
     return F.conv3d(h[None, None], k)[0, 0]
-
-
-def gradient(h: torch.Tensor, spacing) -> torch.Tensor:
-    """(3, X, Y, Z) central-difference gradient (one-sided at the faces), per mm."""
-    return torch.stack([torch.gradient(h, spacing=float(s), dim=d)[0]
-                        for d, s in enumerate(spacing)])

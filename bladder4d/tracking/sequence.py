@@ -14,7 +14,7 @@ from skimage.measure import marching_cubes
 
 from bladder4d.errors import BadInput, RunFailed
 from bladder4d.geometry import TriangleSurface
-from bladder4d.io.nifti import Sequence, apply_affine
+from bladder4d.io.nifti import Sequence, apply_affine, voxel_sizes
 from bladder4d.mesh import QuadMesh, inverted_faces, mask_surface
 from bladder4d.mesh.surface import largest_component
 from bladder4d.tracking.attachments import Target
@@ -25,7 +25,7 @@ log = logging.getLogger("bladder4d")
 
 def contour(mask: np.ndarray, affine: np.ndarray, smoothing_mm: float, step: int):
     """A frame's contour as a marching-cubes surface (world mm), built like the t=0 mesh's."""
-    spacing = np.sqrt((affine[:3, :3] ** 2).sum(0))
+    spacing = voxel_sizes(affine)
     solid = np.pad(largest_component(mask).astype(np.float32), 3)
     if smoothing_mm > 0:
         solid = ndimage.gaussian_filter(solid, smoothing_mm / spacing)
