@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	# The CPU wheel of torch first (it lies on disk on our machines; elsewhere pip fetches it).
 	# Without it, pip would resolve torch to a multi-GB CUDA build; any torch in range will do.
 	$(PY) -m pip install -q torch==2.13.0 || echo "torch 2.13.0 not available; using the range"
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q -e '.[test,batch]'
 	touch $@
 
 install: $(STAMP)

@@ -13,17 +13,6 @@ from bladder4d.cli import common, default_output, main
 existing = click.Path(exists=False, dir_okay=True, path_type=Path)
 
 
-def not_built(name: str, issue: int):
-    @main.command(name, help=f"(not built yet: issue #{issue})",
-                  context_settings={"ignore_unknown_options": True})
-    @click.argument("args", nargs=-1, type=click.UNPROCESSED)
-    def stub(args):
-        click.echo(f"bladder4d {name}: not built yet (issue #{issue})", err=True)
-        raise SystemExit(2)
-
-    return stub
-
-
 @main.command()
 @click.argument("destination", metavar="OUTPUT", type=click.Path(path_type=Path))
 @click.option("--truth", type=click.Path(path_type=Path), default=None,
@@ -167,18 +156,68 @@ def correlate(features, feature, reference, vertex_ids, points, output, config_p
 
 
 @main.command()
-@click.argument("source", type=existing)
+@click.argument("source", type=existing, required=False)
 @click.option("--label", type=int, default=None, help="Organ label of a label map.")
 @click.option("--force", is_flag=True, help="Redo every stage even when its output is current.")
+@click.option("--manifest", type=click.Path(path_type=Path), default=None,
+              help="Batch manifest: run one of its rows into OUTDIR/SUBJECT (job arrays).")
+@click.option("--index", type=click.IntRange(0), default=None, envvar="SLURM_ARRAY_TASK_ID",
+              help="0-based row of --manifest (default: $SLURM_ARRAY_TASK_ID).")
 @common
-def run(source, label, force, output, config_path, progress, **_):
-    """The whole pipeline (mesh, track, feature, correlate) with the defaults -> OUTDIR."""
+def run(source, label, force, manifest, index, output, config_path, progress, **_):
+    """The whole pipeline (mesh, track, feature, correlate) with the defaults -> OUTDIR.
+
+    With --manifest and --index, runs that subject of a batch manifest (its own label and
+    config) into OUTDIR/SUBJECT, the same layout as `bladder4d batch`.
+    """
+    if manifest is not None:
+        from bladder4d.workflow import read_manifest
+
+        if source is not None:
+            raise click.UsageError("give SOURCE or --manifest, not both")
+        if index is None:
+            raise click.UsageError("--manifest needs --index (or $SLURM_ARRAY_TASK_ID)")
+        if output is None:
+            raise click.UsageError("--manifest needs -o OUTDIR")
+        subjects = read_manifest(manifest, config_path)
+        if index >= len(subjects):
+            raise click.BadParameter(f"{index}: the manifest has {len(subjects)} subjects "
+                                     f"(0..{len(subjects) - 1})", param_hint="--index")
+        subject = subjects[index]
+        cfg = config_mod.load(subject.config)
+        return pipeline.run_all(subject.sequence, Path(output) / subject.name, cfg,
+                                subject.label if label is None else label, force, progress)
+    if source is None:
+        raise click.UsageError("missing SOURCE (or --manifest with --index)")
     cfg = config_mod.load(config_path)
     outdir = Path(output) if output else default_output(source, "_bladder4d")
     return pipeline.run_all(Path(source), outdir, cfg, label, force, progress)
 
 
-for _name, _issue in (("track", 4), ("feature", 5), ("correlate", 6), ("run", 2),
-                      ("score", 2)):
-    if _name not in main.commands:
-        not_built(_name, _issue)
+@main.command()
+@click.argument("manifest", type=click.Path(path_type=Path))
+@click.option("--cores", type=click.IntRange(1), default=None,
+              help="Cores of a local run (default: all).")
+@click.option("--jobs", type=click.IntRange(1), default=None,
+              help="Jobs at once (cluster execution).")
+@click.option("--profile", type=click.Path(path_type=Path), default=None,
+              help="Snakemake profile folder (cluster settings).")
+@click.option("--executor", default=None,
+              help="Snakemake executor, e.g. slurm (needs snakemake-executor-plugin-slurm).")
+@click.option("--dry-run", is_flag=True, help="List the jobs that would run; run nothing.")
+@common
+def batch(manifest, cores, jobs, profile, executor, dry_run, output, config_path, progress,
+          **_):
+    """Run many subjects on Snakemake (local, SLURM, profiles) -> OUTDIR/SUBJECT, summary.csv.
+
+    MANIFEST is a TSV/CSV with a header: subject, sequence, optional label and config (paths
+    relative to the manifest). --config is the default config of rows without their own and
+    sets the per-rule threads and memory ([batch]). A rerun redoes only what is missing or
+    out of date; a failing subject does not stop the others (exit 1 at the end).
+    """
+    from bladder4d.workflow.runner import run_batch
+
+    if output is None:
+        raise click.UsageError("batch needs -o OUTDIR")
+    return run_batch(manifest, Path(output), Path(config_path) if config_path else None,
+                     cores, jobs, profile, executor, dry_run, quiet=not progress)

@@ -8,7 +8,7 @@ from click.testing import CliRunner
 
 from bladder4d.cli import main
 
-SUBCOMMANDS = ("phantom", "mesh", "track", "feature", "correlate", "run", "score")
+SUBCOMMANDS = ("phantom", "mesh", "track", "feature", "correlate", "run", "score", "batch")
 
 
 def invoke(*args):
