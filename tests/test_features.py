@@ -66,18 +66,44 @@ def test_concentric_spheres_thickness_within_0_3_voxel(n):
     assert err.mean() <= 0.3
 
 
+def _sphere_points(n: int, radius: float, centre: float, seed: int = 0) -> np.ndarray:
+    u = np.random.default_rng(seed).normal(size=(n, 3))
+    return u / np.linalg.norm(u, axis=1, keepdims=True) * radius + centre
+
+
 def test_ball_feature_matches_the_analytic_value():
     a, n = 20.0, 80
-    field = geodesic_field(ball(n, a), np.eye(4), P)
-    u = np.random.default_rng(0).normal(size=(400, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    f = field.sample(u * (a - 0.5) + (n - 1) / 2)["geodesic"]
-    r_in = np.cbrt((ball(n, a).sum() - (ball(n, a) & ~_eroded(ball(n, a))).sum()) * 3 / (4 * np.pi))
-    e = a - r_in  # the effective erosion depth
+    mask = ball(n, a)
+    field = geodesic_field(mask, np.eye(4), P)  # Euclidean erosion by e = 1 mm
+    f = field.sample(_sphere_points(400, a - 0.5, (n - 1) / 2))["geodesic"]
+    a_digital = np.cbrt(mask.sum() * 3 / (4 * np.pi))  # the digital ball's radius
+    e = P["erosion_depth"]
     assert field.radius == pytest.approx(1.6 * a, rel=0.02)
-    # measured 1.2 % above the analytic value (the 1 % goal is missed; README "Accuracy")
+    # f = R / (R - (a - e)) = 1.6a / (0.6a + e); measured 0.17 % off
+    assert f.mean() == pytest.approx(field.radius / (field.radius - a_digital + e), rel=0.01)
+    assert f.mean() == pytest.approx(1.6 * a_digital / (0.6 * a_digital + e), rel=0.025)
+
+
+def test_ball_feature_with_the_papers_cross_erosion():
+    a, n = 20.0, 80
+    mask = ball(n, a)
+    field = geodesic_field(mask, np.eye(4), dict(P, erosion="cross", erosion_depth=1))
+    f = field.sample(_sphere_points(400, a - 0.5, (n - 1) / 2))["geodesic"]
+    r_in = np.cbrt(_eroded(mask).sum() * 3 / (4 * np.pi))  # the eroded ball's radius
+    # measured 1.2 % above: the staircase of the eroded set, smoothed (README "Accuracy")
     assert f.mean() == pytest.approx(field.radius / (field.radius - r_in), rel=0.015)
-    assert f.mean() == pytest.approx(1.6 * a / (0.6 * a + e), rel=0.015)
+
+
+def test_ordered_solve_equals_relaxation():
+    mask = _ellipsoid_mask(40, (13.0, 9.0, 7.0))
+    ordered = geodesic_field(mask, np.eye(4), dict(P, dtype="float64"))
+    relaxed = geodesic_field(mask, np.eye(4), dict(P, dtype="float64",
+                                                   length_solver="relaxation",
+                                                   length_tolerance=1e-9))
+    defined = np.isfinite(ordered.thickness)
+    assert relaxed.diagnostics["l0_sweeps"] > 10  # relaxation really iterated
+    assert np.abs(ordered.thickness[defined] - relaxed.thickness[defined]).max() < 1e-6
+    assert np.array_equal(defined, np.isfinite(relaxed.thickness))
 
 
 def _eroded(mask):
@@ -95,8 +121,10 @@ def test_dynpelvis_sphere_feature_is_uniform():
     v, t = mask_surface(mask, seq.affine, 0.5)
     mesh, _ = quad_remesh(v, t, vertices=342)
     f = field.sample(mesh.vertices)["geodesic"]
-    # measured: 0.9 % (the 0.5 % goal is not reached; README "Accuracy")
-    assert f.std() / f.mean() <= 0.012
+    assert f.std() / f.mean() <= 0.005  # measured 0.40 %
+    cross = geodesic_field(mask, seq.affine, dict(P, erosion="cross", erosion_depth=1))
+    fc = cross.sample(mesh.vertices)["geodesic"]
+    assert fc.std() / fc.mean() <= 0.008  # the paper's cross: measured 0.64 %
 
 
 def _ellipsoid_mask(n, axes, rotation=None, scale=1.0):
@@ -120,14 +148,20 @@ def test_rotation_and_scale_invariance():
     f0 = geodesic_field(base, np.eye(4), P).sample(pts + centre)["geodesic"]
     f1 = geodesic_field(turned, np.eye(4), P).sample(rot.apply(pts) + centre)["geodesic"]
     assert np.corrcoef(f0, f1)[0, 1] >= 0.99
+    # x2 at the same voxel size: with an erosion proportional to l the feature is scale-free
+    relative = dict(P, erosion_fraction=0.05)
     small = _ellipsoid_mask(48, axes, scale=0.5)
-    fs = geodesic_field(small, np.eye(4), P).sample(pts * 0.5 + 23.5)["geodesic"]
     big = _ellipsoid_mask(96, axes)
-    fb = geodesic_field(big, np.eye(4), P).sample(pts + centre)["geodesic"]
-    # measured 4.5 % between semi-axes (11, 6.5, 5) and (22, 13, 10) voxels: the one-voxel
-    # erosion is a fixed depth, so f = 1.6a / (0.6a + e) is scale-free only as e/a -> 0
-    # (the 1 % goal is missed at these sizes; README "Accuracy")
-    assert abs(fb.mean() - fs.mean()) / fb.mean() <= 0.05
+    fs = geodesic_field(small, np.eye(4), relative).sample(pts * 0.5 + 23.5)["geodesic"]
+    fb = geodesic_field(big, np.eye(4), relative).sample(pts + centre)["geodesic"]
+    # pointwise: measured 0.99 % (the small one has semi-axes of 5 to 11 voxels)
+    assert np.abs(fb - fs).mean() / fb.mean() <= 0.015
+    assert abs(fb.mean() - fs.mean()) / fb.mean() <= 0.005  # measured 0.08 %
+    # x2 through the affine (2 mm voxels, same grid): f is the same shape feature
+    scaled = geodesic_field(small, np.diag([2.0, 2.0, 2.0, 1.0]), dict(P, erosion_depth=2.0))
+    fa = scaled.sample(pts + 47.0)["geodesic"]
+    f_small = geodesic_field(small, np.eye(4), P).sample(pts * 0.5 + 23.5)["geodesic"]
+    assert np.abs(fa - f_small).max() / f_small.mean() <= 1e-6
 
 
 def test_convex_parts_score_higher_than_concave_parts():

@@ -1,14 +1,19 @@
 """The geodesic shape feature f = R / G (Makki et al. 2020) of a binary mask.
 
-Between S_in (the mask eroded with a 6-connected cross, h = 0) and the outside of the sphere of
-radius R = radius_factor * l around the mask's centroid (h = outer_value), with
-l = 2 sqrt(5 lambda_max) the major-axis length of the solid ellipsoid with the mask's second
-moments, solve Laplace for h; T = grad h / |grad h|; solve grad L0 . T = 1 from S_in and
--grad L1 . T = 1 from the sphere by upwind relaxation (Yezzi & Prince 2003); G = L0 + L1.
+Between S_in (the mask eroded by 1 mm, h = 0) and the outside of the sphere of radius
+R = radius_factor * l around the mask's centroid (h = outer_value), with l = 2 sqrt(5 lambda_max)
+the major-axis length of the solid ellipsoid with the mask's second moments, solve Laplace for
+h; T = grad h / |grad h|; solve grad L0 . T = 1 from S_in and -grad L1 . T = 1 from the sphere
+with upwind differences (Yezzi & Prince 2003); G = L0 + L1.
 
-Sub-voxel boundaries: L0 starts at -depth of each S_in voxel below the smoothed inner surface, and
-L1 is exact outside the sphere (R - |x - c| <= 0), so neither boundary adds a staircase bias.
-Anisotropic voxels use the anisotropic stencil (no resampling). Distances are in mm.
+Erosion: by default Euclidean (the voxels deeper than 1 mm below the mask surface, which at
+1 mm voxels is the depth of the paper's one-voxel cross, with sub-voxel start values); the
+paper's cross is ``erosion = "cross"``. L0 starts at minus each S_in voxel's depth below the
+inner surface and L1 is exact outside the sphere (R - |x - c| <= 0), so neither boundary adds
+a staircase bias. In upwind order the L0/L1 equations are triangular: they are solved exactly
+by one sparse triangular solve (the ordered traversal), or by relaxation sweeps
+(``length_solver = "relaxation"``, the same fixed point). Anisotropic voxels use the
+anisotropic stencil (no resampling). Distances are in mm.
 """
 
 from __future__ import annotations
@@ -19,7 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy import ndimage
+from scipy import ndimage, sparse
+from scipy.sparse.linalg import spsolve_triangular
+from scipy.spatial import cKDTree
 
 from bladder4d.errors import BadInput
 from bladder4d.features.laplace import solve_laplace
@@ -32,7 +39,7 @@ log = logging.getLogger("bladder4d")
 class GeodesicField:
     """Fields on the working grid (X, Y, Z) in mm and how to map world points onto it."""
 
-    thickness: np.ndarray    # G = L0 + L1, mm
+    thickness: np.ndarray    # G = L0 + L1, mm; NaN where undefined (off the shell and rim)
     l0: np.ndarray
     l1: np.ndarray
     radius: float            # R, mm
@@ -41,10 +48,23 @@ class GeodesicField:
     diagnostics: dict
 
     def sample(self, points: np.ndarray) -> dict[str, np.ndarray]:
-        """Trilinear samples of f, G, L0, L1 at world points (N, 3)."""
-        idx = (np.asarray(points) @ self.to_grid[:3, :3].T + self.to_grid[:3, 3]).T
+        """Trilinear samples of f, G, L0, L1 at world points (N, 3).
+
+        G is defined on the shell and the rim of S_in only: each point averages the defined
+        corners of its cell (weights renormalised); a point with none takes the nearest
+        defined voxel.
+        """
+        idx = (np.asarray(points, dtype=np.float64) @ self.to_grid[:3, :3].T
+               + self.to_grid[:3, 3]).T
         get = lambda a: ndimage.map_coordinates(a, idx, order=1, mode="nearest")  # noqa: E731
-        g = get(self.thickness)
+        defined = np.isfinite(self.thickness)
+        weight = get(defined.astype(np.float64))
+        g = get(np.where(defined, self.thickness, 0.0)) / np.where(weight > 0, weight, 1.0)
+        lost = weight <= 1e-9
+        if lost.any():
+            cells = np.argwhere(defined)
+            _, nearest = cKDTree(cells).query(idx[:, lost].T)
+            g[lost] = self.thickness[tuple(cells[nearest].T)]
         return {"geodesic": self.radius / g, "thickness": g, "l0": get(self.l0),
                 "l1": get(self.l1)}
 
@@ -58,85 +78,188 @@ def principal_axis_length(mask: np.ndarray, affine: np.ndarray) -> tuple[float, 
     return 2.0 * np.sqrt(5.0 * np.linalg.eigvalsh(cov)[-1]), centroid
 
 
-def _upwind_tables(h: np.ndarray, region: np.ndarray, spacing, lower: bool):
-    """For each voxel of ``region`` (flat indices, ordered by h): its three upwind neighbours
-    (on the lower-h side for L0, the higher-h side for L1) and the weights |T_d| / dx_d."""
-    grad = np.stack(np.gradient(h, *spacing))
-    norm = np.sqrt((grad**2).sum(0)) + 1e-30
-    flat = np.flatnonzero(region)
-    order = np.argsort(h.ravel()[flat], kind="stable")
-    flat = flat[order] if lower else flat[order[::-1]]
-    coords = np.unravel_index(flat, h.shape)
-    strides = np.array(h.strides) // h.itemsize
-    nbrs, wts = [], []
+def _upwind_tables(h: np.ndarray, l0_region: np.ndarray, rim: np.ndarray, spacing,
+                   shell: np.ndarray | None = None):
+    """The upwind systems of L0 (on ``l0_region``) and L1 (on ``shell | rim``; the shell is
+    ``l0_region`` unless given).
+
+    Returns two (flat, nbrs, wts) tables: the voxels' flat indices in upwind-first order of h
+    (increasing for L0, decreasing for L1), their three upwind neighbours (the lower-h side
+    for L0, the higher-h side for L1) and the weights |T_d| / dx_d with T = grad h / |grad h|
+    (central differences). A neighbour that is not strictly upwind gets weight 0 (it cannot
+    inform the voxel), which makes each system causal: triangular in its order.
+    """
+    shell = l0_region if shell is None else shell
+    flat = np.flatnonzero(shell | rim)
     hf = h.ravel()
+    flat = flat[np.argsort(hf[flat])]                    # increasing h
+    here = hf[flat]
+    strides = np.array(h.strides) // h.itemsize
+    grad, low, high, upwind_low, upwind_high = [], [], [], [], []
     for d in range(3):
         plus, minus = flat + strides[d], flat - strides[d]
-        pick_minus = hf[minus] < hf[plus] if lower else hf[minus] > hf[plus]
-        nbrs.append(np.where(pick_minus, minus, plus))
-        wts.append(np.abs(grad[d][coords]) / norm[coords] / spacing[d])
-    return flat, np.stack(nbrs), np.stack(wts)
+        h_plus, h_minus = hf[plus], hf[minus]
+        grad.append(np.abs(h_plus - h_minus) / (2 * spacing[d]))
+        minus_lower = h_minus < h_plus
+        low.append(np.where(minus_lower, minus, plus))
+        high.append(np.where(minus_lower, plus, minus))
+        upwind_low.append(np.minimum(h_minus, h_plus) < here)
+        upwind_high.append(np.maximum(h_minus, h_plus) > here)
+    grad = np.stack(grad)
+    weight = grad / (np.sqrt((grad**2).sum(0)) + 1e-30) / np.asarray(spacing, float)[:, None]
+    in_shell = l0_region.ravel()[flat]                   # L0 lives on (part of) the shell
+    tables = [(flat[in_shell], np.stack(low)[:, in_shell],
+               np.where(np.stack(upwind_low), weight, 0.0)[:, in_shell]),
+              (flat[::-1].copy(), np.stack(high)[:, ::-1].copy(),       # L1: decreasing h
+               np.where(np.stack(upwind_high), weight, 0.0)[:, ::-1].copy())]
+    return tables[0], tables[1]
 
 
-def _march(values: np.ndarray, flat, nbrs, wts, tol: float, max_iter: int, chunks: int):
-    """Solve L = (1 + sum_d w_d L[nbr_d]) / sum_d w_d on ``flat`` voxels.
-
-    One ordered pass over chunks of increasing h (upwind neighbours are mostly final by then),
-    then Jacobi sweeps over all voxels until the max change is below ``tol`` (mm).
+def _ordered_solve(values: np.ndarray, flat, nbrs, wts):
+    """Solve sum_d w_d (L - L[nbr_d]) = 1 on ``flat`` voxels exactly: in upwind order the
+    system is lower triangular, so one sparse triangular solve gives what upwind relaxation
+    sweeps converge to (Yezzi & Prince 2003's ordered traversal). Other voxels keep ``values``.
     """
-    L = torch.from_numpy(values.ravel().copy())
-    flat_t, nb, w = map(torch.from_numpy, (flat, nbrs, wts))
-    wsum = w.sum(0).clamp_min(1e-12)
-    bounds = np.linspace(0, len(flat), chunks + 1).astype(int)
-    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-        for _ in range(2):
-            L[flat_t[a:b]] = (1 + (w[:, a:b] * L[nb[:, a:b]]).sum(0)) / wsum[a:b]
+    n = len(flat)
+    out = values.ravel().copy()
+    if n == 0:
+        return out.reshape(values.shape)
+    position = np.full(values.size, -1, dtype=np.int64)
+    position[flat] = np.arange(n)
+    col = position[nbrs]                     # (3, n): -1 where the neighbour is known
+    known = col < 0
+    wsum = wts.sum(0)
+    stuck = wsum <= 0                        # no upwind neighbour: a local extremum of h
+    scale = 1.0 / np.where(stuck, 1.0, wsum)  # rows normalised to a unit diagonal
+    rhs = np.where(stuck, 0.0, (1.0 + (wts * np.where(known, out[nbrs], 0.0)).sum(0)) * scale)
+    link = ~known & (wts > 0)
+    # canonical CSR built directly: per row the links (earlier columns, sorted by a
+    # three-element sorting network), then the unit diagonal; absent links carry column n
+    cols = [np.where(link[d], col[d], n) for d in range(3)]
+    vals = [-wts[d] * scale for d in range(3)]
+    for i, j in ((0, 1), (1, 2), (0, 1)):
+        swap = cols[i] > cols[j]
+        cols[i], cols[j] = np.where(swap, cols[j], cols[i]), np.where(swap, cols[i], cols[j])
+        vals[i], vals[j] = np.where(swap, vals[j], vals[i]), np.where(swap, vals[i], vals[j])
+    cols = np.stack([*cols, np.arange(n)], axis=1)
+    vals = np.stack([*vals, np.ones(n)], axis=1)
+    keep = cols < n
+    indptr = np.concatenate([[0], np.cumsum(keep.sum(1))])
+    matrix = sparse.csr_matrix((vals[keep], cols[keep], indptr), shape=(n, n))
+    matrix.has_sorted_indices = True
+    out[flat] = spsolve_triangular(matrix, rhs, lower=True, unit_diagonal=True,
+                                   overwrite_A=True, overwrite_b=True)
+    return out.reshape(values.shape)
+
+
+def _relax(values: np.ndarray, flat, nbrs, wts, tol: float, max_iter: int,
+           device: str = "cpu"):
+    """The same equations by upwind relaxation (Jacobi sweeps as torch gathers) until the max
+    change is below ``tol`` mm: the iterative reference of :func:`_ordered_solve`."""
+    L = torch.from_numpy(values.ravel().copy()).to(device)
+    flat_t, nb, w = (torch.from_numpy(a).to(device) for a in (flat, nbrs, wts))
+    wsum = w.sum(0)
+    stuck = wsum <= 0
+    wsum = torch.where(stuck, torch.ones_like(wsum), wsum)
     sweeps, change = 0, float("inf")
     while sweeps < max_iter:
-        new = (1 + (w * L[nb]).sum(0)) / wsum
+        new = torch.where(stuck, torch.zeros_like(wsum), (1 + (w * L[nb]).sum(0)) / wsum)
         change = float((new - L[flat_t]).abs().max()) if len(flat) else 0.0
         L[flat_t] = new
         sweeps += 1
         if change < tol:
             break
-    return L.numpy().reshape(values.shape), sweeps, change
+    return L.cpu().numpy().reshape(values.shape), sweeps, change
 
 
 def thickness_between(inner, fixed, values, guess, l0_start, l1_start, spacing, params,
-                      device="cpu"):
+                      device="cpu", near=None):
     """G = L0 + L1 (mm) on a grid (X, Y, Z) between the inner set and the other fixed voxels.
 
     inner (bool): S_in, h = 0; fixed (bool): S_in, the outer region and the grid's faces, with
     Dirichlet ``values``; ``guess``: initial h. L0 starts from ``l0_start`` on S_in, L1 from
     ``l1_start`` on the fixed voxels outside S_in (exact signed distances there remove the
-    staircase bias). Returns (G, L0, L1, diagnostics); G off the shell is the nearest shell value.
+    staircase bias). ``near`` (bool, optional): the voxels where G will be read; L0 is then
+    solved only up to the highest h among them, which is exact there (L0 at a voxel depends
+    on lower h only) and skips most of the shell. Returns (G, L0, L1, diagnostics); G is NaN
+    where it is not computed (off the shell and its rim inside S_in, beyond ``near``'s level).
     """
     dtype = torch.float64 if params["dtype"] == "float64" else torch.float32
     t = lambda a: torch.as_tensor(a, dtype=dtype, device=device)  # noqa: E731
+    started = time.perf_counter()
     lap = solve_laplace(torch.as_tensor(fixed, device=device), t(values), spacing, t(guess),
                         params["laplace_tolerance"], params["max_iterations"], "cg")
     h = lap.h.double().cpu().numpy()
+    laplace_seconds = time.perf_counter() - started
     cross = ndimage.generate_binary_structure(3, 1)
     shell = ~fixed
     l0 = np.where(inner, l0_start, 0.0)
     l1 = np.where(fixed & ~inner, l1_start, 0.0)
     # L1 is also needed on the inner rim so that vertices next to S_in interpolate cleanly
     rim = inner & ndimage.binary_dilation(shell, cross)
-    tol, cap = params["length_tolerance"], params["max_iterations"]
-    chunks = int(max(16, 2 * max(h.shape)))
-    flat0, nb0, w0 = _upwind_tables(h, shell, spacing, lower=True)
-    l0, sweeps0, change0 = _march(l0, flat0, nb0, w0, tol, cap, chunks)
-    flat1, nb1, w1 = _upwind_tables(h, shell | rim, spacing, lower=False)
-    l1, sweeps1, change1 = _march(l1, flat1, nb1, w1, tol, cap, chunks)
-    thickness = l0 + l1
-    # fill voxels off the shell with the nearest shell value (for interpolation at the surface)
-    _, nearest = ndimage.distance_transform_edt(~(shell | rim), sampling=spacing,
-                                                return_indices=True)
-    thickness = thickness[tuple(nearest)]
+    l0_region = shell
+    if near is not None and (near & shell).any():
+        l0_region = shell & (h <= h[near & shell].max())
+    tables0, tables1 = _upwind_tables(h, l0_region, rim, spacing, shell)
     diagnostics = {"laplace_iterations": lap.iterations, "laplace_residual": lap.residual,
-                   "l0_sweeps": sweeps0, "l1_sweeps": sweeps1,
-                   "length_change": max(change0, change1)}
+                   "laplace_seconds": laplace_seconds}
+    if params.get("length_solver", "ordered") == "relaxation":
+        tol, cap = params["length_tolerance"], params["max_iterations"]
+        l0, sweeps0, change0 = _relax(l0, *tables0, tol, cap, device)
+        l1, sweeps1, change1 = _relax(l1, *tables1, tol, cap, device)
+        diagnostics.update({"l0_sweeps": sweeps0, "l1_sweeps": sweeps1,
+                            "length_change": max(change0, change1)})
+    else:
+        l0 = _ordered_solve(l0, *tables0)
+        l1 = _ordered_solve(l1, *tables1)
+        diagnostics.update({"l0_sweeps": 0, "l1_sweeps": 0, "length_change": 0.0})
+    thickness = np.where(l0_region | rim, l0 + l1, np.nan)
     return thickness, l0, l1, diagnostics
+
+
+def _inner_boundary(work: np.ndarray, spacing: np.ndarray, length: float, params: dict,
+                    name: str) -> tuple[np.ndarray, np.ndarray, float]:
+    """S_in and the L0 start values on it (<= 0 mm: minus the depth below the inner surface).
+
+    ``erosion = "euclidean"``: the voxels deeper than ``erosion_depth`` mm (or
+    ``erosion_fraction`` * l when that is > 0: scale-invariant) below the mask surface, with
+    sub-voxel start values. ``erosion = "cross"``: ``erosion_depth`` iterations of the
+    6-connected cross (the paper), shrunk with a warning if it would leave nothing. Returns
+    (inner, l0_start, depth: mm for euclidean, iterations for cross).
+    """
+    if params["erosion"] not in ("euclidean", "cross"):
+        raise BadInput(f"feature.erosion must be euclidean or cross, got {params['erosion']!r}")
+    if params["erosion"] == "euclidean":
+        depth = (params["erosion_fraction"] * length if params["erosion_fraction"] > 0
+                 else params["erosion_depth"])
+        # depth below the mask surface, which lies half a step outside the last inside voxel
+        # centres: the EDT to the nearest outside voxel centre minus half a step
+        # (on the mask's bounding box plus one voxel: the EDT is the costly step)
+        box = tuple(slice(i[0], i[-1] + 1) for i in (
+            np.flatnonzero(work.any(axis=tuple(a for a in range(3) if a != d)))
+            for d in range(3)))
+        padded = np.pad(work[box], 1)  # background all round, even where the box is the grid
+        below = np.zeros(work.shape)
+        below[box] = ndimage.distance_transform_edt(padded, sampling=spacing)[1:-1, 1:-1, 1:-1]
+        below -= 0.5 * float(np.min(spacing))
+        inner = below > depth
+        if not inner.any():
+            raise BadInput(f"{name}: a {depth:.2f} mm erosion leaves nothing (shape too thin "
+                           "for the feature)")
+        return inner, np.where(inner, depth - below, 0.0), float(depth)
+    cross = ndimage.generate_binary_structure(3, 1)
+    erosion = int(round(params["erosion_depth"]))
+    inner = ndimage.binary_erosion(work, cross, iterations=erosion) if erosion else work.copy()
+    while not inner.any() and erosion > 1:
+        erosion -= 1
+        log.warning("%s: erosion emptied the mask; using %d iteration(s)", name, erosion)
+        inner = ndimage.binary_erosion(work, cross, iterations=erosion)
+    if not inner.any():
+        raise BadInput(f"{name}: the eroded mask is empty (shape too thin for the feature)")
+    # sub-voxel start values: depth of S_in voxels below the smoothed inner surface
+    smooth = ndimage.gaussian_filter(inner.astype(np.float64), 1.0 / spacing)
+    gsm = np.sqrt(sum(g**2 for g in np.gradient(smooth, *spacing))) + 1e-12
+    return inner, -np.clip((smooth - 0.5) / gsm, 0.0, None), float(erosion)
 
 
 def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
@@ -157,20 +280,12 @@ def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
     work[tuple(slice(a, a + (b - c)) for a, b, c in zip(dst_lo, src_hi, src_lo, strict=True))] = \
         mask[tuple(slice(c, b) for c, b in zip(src_lo, src_hi, strict=True))]
 
-    # inner boundary: erosion with the cross, shrunk if it would leave nothing
-    cross = ndimage.generate_binary_structure(3, 1)
-    erosion = int(params["erosion"])
-    inner = ndimage.binary_erosion(work, cross, iterations=erosion) if erosion else work.copy()
-    while not inner.any() and erosion > 1:
-        erosion -= 1
-        log.warning("%s: erosion emptied the mask; using %d iteration(s)", name, erosion)
-        inner = ndimage.binary_erosion(work, cross, iterations=erosion)
-    if not inner.any():
-        raise BadInput(f"{name}: the eroded mask is empty (shape too thin for the feature)")
+    inner, l0_start, erosion = _inner_boundary(work, spacing, length, params, name)
 
-    grid_pts = (np.indices(shape).reshape(3, -1).T + lo) * spacing
-    rel = grid_pts - centre_idx * spacing
-    dist = np.sqrt((rel**2).sum(1)).reshape(shape)  # mm from the centre (orthogonal axes)
+    # mm from the sphere's centre on the working grid (orthogonal axes), by broadcasting
+    axes = [(np.arange(n) + lo[d] - centre_idx[d]) * spacing[d] for d, n in enumerate(shape)]
+    dist = np.sqrt(axes[0][:, None, None] ** 2 + axes[1][None, :, None] ** 2
+                   + axes[2][None, None, :] ** 2)
     outside = dist >= radius
     if (inner & outside).any():
         raise BadInput(f"{name}: the inner boundary reaches the sphere (R = {radius:.1f} mm)")
@@ -179,15 +294,18 @@ def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
 
     outer = float(params["outer_value"])
     values = np.where(inner, 0.0, outer)
-    r_in = max(0.0, float(np.cbrt(inner.sum() * np.prod(spacing) * 3 / (4 * np.pi))))
-    guess = outer * np.clip((dist - r_in) / max(radius - r_in, 1e-6), 0, 1)  # radial shell
-    # sub-voxel start values: depth of S_in voxels below the smoothed inner surface
-    smooth = ndimage.gaussian_filter(inner.astype(np.float64), 1.0 / spacing)
-    gsm = np.sqrt(sum(g**2 for g in np.gradient(smooth, *spacing))) + 1e-12
-    l0_start = -np.clip((smooth - 0.5) / gsm, 0.0, None)
+    # initial h: the harmonic profile between concentric spheres of the same volumes
+    r_in = max(0.5, float(np.cbrt(inner.sum() * np.prod(spacing) * 3 / (4 * np.pi))))
+    r_in = min(r_in, 0.99 * radius)
+    with np.errstate(divide="ignore"):
+        guess = outer * (1 / r_in - 1 / np.maximum(dist, r_in)) / (1 / r_in - 1 / radius)
+    guess = np.clip(guess, 0.0, outer)
     l1_start = radius - dist
+    # G is read at the organ surface: the mask's boundary band, one voxel either side
+    cross = ndimage.generate_binary_structure(3, 1)
+    near = ndimage.binary_dilation(work, cross) & ~ndimage.binary_erosion(work, cross)
     thickness, l0, l1, diagnostics = thickness_between(
-        inner, fixed, values, guess, l0_start, l1_start, spacing, params, device)
+        inner, fixed, values, guess, l0_start, l1_start, spacing, params, device, near)
     diagnostics.update({"grid": list(map(int, shape)), "erosion": erosion,
                         "seconds": time.perf_counter() - started})
     to_grid = np.linalg.inv(affine)

@@ -21,11 +21,30 @@ class LaplaceResult:
     residual: float          # ||b - A h|| / ||b|| on the free voxels
 
 
-def _operator(x: torch.Tensor, free: torch.Tensor, spacing) -> torch.Tensor:
-    """A x on the free voxels (fixed voxels read as 0): A = -Laplacian, SPD."""
-    out = torch.zeros_like(x)
-    out[1:-1, 1:-1, 1:-1] = -laplacian(x, spacing)
-    return out * free
+class _Operator:
+    """A x = -Laplacian(x) on the free voxels (fixed voxels read as 0): SPD.
+
+    Written into preallocated buffers (in-place slice adds): the CG hot loop then allocates
+    nothing, which on a CPU is most of the time of the naive slice expression.
+    """
+
+    def __init__(self, free: torch.Tensor, spacing):
+        self.free = free
+        self.w = weights(spacing)
+        self.diag = 2 * sum(self.w)
+        self.out = torch.zeros_like(free)
+        self.tmp = torch.empty_like(free[1:-1, 1:-1, 1:-1])
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        inner = self.out[1:-1, 1:-1, 1:-1]
+        torch.mul(x[1:-1, 1:-1, 1:-1], self.diag, out=inner)
+        for d, w in enumerate(self.w):
+            ahead = [slice(1, -1)] * 3
+            behind = [slice(1, -1)] * 3
+            ahead[d], behind[d] = slice(2, None), slice(None, -2)
+            torch.add(x[tuple(ahead)], x[tuple(behind)], out=self.tmp)
+            inner.sub_(self.tmp, alpha=w)
+        return self.out.mul_(self.free)
 
 
 def cg(fixed: torch.Tensor, values: torch.Tensor, spacing, init: torch.Tensor, tol: float,
@@ -35,27 +54,28 @@ def cg(fixed: torch.Tensor, values: torch.Tensor, spacing, init: torch.Tensor, t
     The grid's outer faces must be fixed (the caller pads). Stops at ||r|| / ||b|| < tol.
     """
     free = (~fixed).to(init.dtype)
+    operator = _Operator(free, spacing)
     boundary = values * fixed.to(init.dtype)
     b = torch.zeros_like(init)
     b[1:-1, 1:-1, 1:-1] = neighbour_sum(boundary, spacing)
     b *= free
     x = init * free
-    r = b - _operator(x, free, spacing)
+    r = b - operator(x)
     p = r.clone()
     rr = torch.dot(r.flatten(), r.flatten())
     bnorm = float(torch.linalg.vector_norm(b)) or 1.0
     it = 0
     while it < max_iter and float(rr.sqrt()) / bnorm > tol:
-        ap = _operator(p, free, spacing)
+        ap = operator(p)
         alpha = rr / torch.dot(p.flatten(), ap.flatten())
-        x.add_(alpha * p)
-        r.sub_(alpha * ap)
+        x.add_(p * alpha)
+        r.sub_(ap * alpha)
         rr_new = torch.dot(r.flatten(), r.flatten())
         p.mul_(rr_new / rr).add_(r)
         rr = rr_new
         it += 1
     # the recursive residual drifts in float32: report the true one
-    true = b - _operator(x, free, spacing)
+    true = b - operator(x)
     return LaplaceResult(x + boundary, it, float(torch.linalg.vector_norm(true)) / bnorm)
 
 
