@@ -250,11 +250,13 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
     reference = QuadMesh(traj[0], faces) if faces is not None else None
     out: dict[str, list] = {}
     bar = _progress(len(frame_ids), "feature", progress)
+    field = None
     try:
         for i, t in enumerate(frame_ids):
             mask = seq.frame(int(t))
+            # warm start: the previous frame's Laplace solution is the initial guess
             field = geodesic_field(mask, seq.affine, config["feature"], f"{source} frame {t}",
-                                   device)
+                                   device, previous=field)
             values = field.sample(traj[i])
             surface = TriangleSurface(*mask_surface(mask, seq.affine, 0.0))
             far = surface.distance(traj[i]).mean()

@@ -1,12 +1,21 @@
-"""Feature stage timing: the geodesic feature of a ball at a stated grid, converged, beside a
-plain conv3d Jacobi baseline (the authors' fixed-sweep style) at the same tolerance.
+"""Feature stage timing and memory: the geodesic feature of a ball and of an ellipsoid at a
+stated working grid, converged, beside a plain conv3d Jacobi baseline (the authors'
+fixed-sweep style) at the same tolerance, and the peak memory of one frame at a larger grid.
 
-    python scripts/bench_feature.py [--grid 128] [--threads 2] [--baseline-seconds 120]
-Prints per-frame seconds and iterations for ours, and the baseline's sweeps and time (the
-baseline is stopped after --baseline-seconds and its residual reported).
+    python scripts/bench_feature.py [--grid 128] [--threads 2] [--baseline-seconds 60]
+                                    [--memory-grid 256]
+Prints seconds per frame (first call and the median of three warm calls: a sequence is the
+warm case), CG iterations and residual; the baseline's sweeps, time and residual (stopped
+after --baseline-seconds); and the peak resident memory of a child process computing one
+frame at --memory-grid (torch and numpy imports included).
 """
 
 import argparse
+import json
+import resource
+import statistics
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -17,47 +26,90 @@ from bladder4d.features.geodesic import geodesic_field
 from bladder4d.features.laplace import solve_laplace
 
 
+def organ(grid: int, params: dict, kind: str) -> np.ndarray:
+    """A ball (or an ellipsoid of the same major axis) whose R = 1.6 a sphere box (+margins)
+    is the requested working grid."""
+    a = (grid / 2 - params["margin"] - 2) / 1.6
+    n = int(2 * a + 8)
+    g = np.indices((n, n, n)).astype(float) - (n - 1) / 2
+    axes = np.array([a, a, a]) if kind == "ball" else np.array([a, 0.7 * a, 0.5 * a])
+    return ((g / axes.reshape(3, 1, 1, 1)) ** 2).sum(0) <= 1
+
+
+def timed(mask: np.ndarray, params: dict) -> tuple[float, float, dict]:
+    start = time.perf_counter()
+    field = geodesic_field(mask, np.eye(4), params)
+    first = time.perf_counter() - start
+    warm = []
+    for _ in range(3):
+        start = time.perf_counter()
+        field = geodesic_field(mask, np.eye(4), params)
+        warm.append(time.perf_counter() - start)
+    return first, statistics.median(warm), field.diagnostics
+
+
+def peak_memory(grid: int, threads: int) -> float:
+    """Peak RSS (MB) of a fresh process computing one frame at ``grid``."""
+    code = ("import resource, numpy as np, torch, sys; sys.path.insert(0, 'scripts');"
+            f"torch.set_num_threads({threads});"
+            "from bench_feature import organ; from bladder4d import config;"
+            "from bladder4d.features.geodesic import geodesic_field;"
+            "p = config.defaults()['feature'];"
+            f"f = geodesic_field(organ({grid}, p, 'ball'), np.eye(4), p);"
+            "print(f.diagnostics['grid'][0], resource.getrusage(resource.RUSAGE_SELF)"
+            ".ru_maxrss / 1024)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split()
+    return int(out[0]), float(out[1])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--grid", type=int, default=128, help="working grid size (voxels a side)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--baseline-seconds", type=float, default=60.0)
+    ap.add_argument("--memory-grid", type=int, default=256)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     p = config.defaults()["feature"]
-    # a ball whose R = 1.6 a sphere box (+margins) is the requested grid
-    a = (args.grid / 2 - p["margin"] - 2) / 1.6
-    n = int(2 * a + 8)
-    g = np.indices((n, n, n)).astype(float) - (n - 1) / 2
-    mask = (g**2).sum(0) <= a**2
-    start = time.perf_counter()
-    field = geodesic_field(mask, np.eye(4), p)
-    ours = time.perf_counter() - start
-    d = field.diagnostics
-    print(f"ours      grid={d['grid']}  seconds/frame={ours:.2f}  cg_iterations="
-          f"{d['laplace_iterations']}  residual={d['laplace_residual']:.1e}  "
-          f"l0_sweeps={d['l0_sweeps']}  l1_sweeps={d['l1_sweeps']}")
-    # baseline: plain Jacobi with conv3d from h = 0 in the shell, same boundaries
+    results = {}
+    for kind in ("ball", "ellipsoid"):
+        first, warm, d = timed(organ(args.grid, p, kind), p)
+        results[kind] = warm
+        print(f"ours      {kind:9s} grid={d['grid']}  seconds/frame={warm:.2f} (first call "
+              f"{first:.2f})  laplace={d['laplace_seconds']:.2f}s  cg_iterations="
+              f"{d['laplace_iterations']}  residual={d['laplace_residual']:.1e}")
+    # baseline: plain Jacobi with conv3d from h = 0 in the shell, same boundaries (ball)
     shape = tuple(d["grid"])
+    a = (args.grid / 2 - p["margin"] - 2) / 1.6
     c = (np.array(shape) - 1) / 2
     gg = np.indices(shape).astype(float)
     dist = np.sqrt(((gg - c.reshape(3, 1, 1, 1)) ** 2).sum(0))
     inner = dist <= a - 1
-    fixed = inner | (dist >= field.radius)
+    fixed = inner | (dist >= 1.6 * a)
     fixed[[0, -1]] = fixed[:, [0, -1]] = fixed[:, :, [0, -1]] = True
     values = torch.as_tensor(np.where(inner, 0.0, p["outer_value"]), dtype=torch.float32)
     fixed_t = torch.as_tensor(fixed)
     start, sweeps, res = time.perf_counter(), 0, float("inf")
     h = torch.zeros_like(values)
     while time.perf_counter() - start < args.baseline_seconds:
-        out = solve_laplace(fixed_t, values, (1, 1, 1), h, p["laplace_tolerance"], 200, "jacobi")
+        out = solve_laplace(fixed_t, values, (1, 1, 1), h, p["laplace_tolerance"], 50, "jacobi")
         h, sweeps, res = out.h, sweeps + out.iterations, out.residual
         if res < p["laplace_tolerance"]:
             break
     base = time.perf_counter() - start
     print(f"baseline  conv3d Jacobi  sweeps={sweeps}  seconds={base:.1f}  residual={res:.1e}"
           f"  ({'converged' if res < p['laplace_tolerance'] else 'NOT converged, stopped'})")
-    print(f"ratio     baseline/ours >= {base / ours:.1f}x (Laplace only for the baseline)")
+    print(f"ratio     baseline/ours >= {base / results['ball']:.1f}x (Laplace only for the "
+          "baseline, and it had not converged)" if res >= p["laplace_tolerance"] else
+          f"ratio     baseline/ours = {base / results['ball']:.1f}x")
+    if args.memory_grid:
+        grid, mb = peak_memory(args.memory_grid, args.threads)
+        print(f"memory    grid={grid}^3  peak RSS={mb:.0f} MB (one frame, fresh process)")
+    print(json.dumps({"grid": args.grid, "seconds_per_frame": results,
+                      "baseline_seconds": base, "baseline_residual": res,
+                      "ru_maxrss_self_MB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+                      / 1024}))
 
 
 if __name__ == "__main__":

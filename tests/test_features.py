@@ -200,3 +200,17 @@ def test_strain_of_a_uniform_stretch():
     assert np.allclose(out["strain"], (1.1**2 - 1) / 2)
     assert np.allclose(out["area_ratio"], 1.21)
     assert np.allclose(out["elongation"], 1.1)
+
+
+def test_previous_frame_warm_start_saves_iterations_not_accuracy():
+    first = _ellipsoid_mask(56, (18.0, 12.0, 9.0))
+    moved = np.roll(_ellipsoid_mask(56, (18.3, 12.1, 9.0)), 1, axis=0)
+    previous = geodesic_field(first, np.eye(4), P)
+    warm = geodesic_field(moved, np.eye(4), P, previous=previous)
+    cold = geodesic_field(moved, np.eye(4), P)
+    assert warm.diagnostics["laplace_iterations"] < cold.diagnostics["laplace_iterations"]
+    assert warm.diagnostics["laplace_residual"] < P["laplace_tolerance"]
+    defined = np.isfinite(cold.thickness) & np.isfinite(warm.thickness)
+    assert defined.sum() >= 0.99 * np.isfinite(cold.thickness).sum()
+    # both converged to the tolerance: G agrees to a small fraction of a voxel
+    assert np.abs(warm.thickness[defined] - cold.thickness[defined]).max() < 0.05

@@ -46,6 +46,8 @@ class GeodesicField:
     centre: np.ndarray       # (3,) world mm
     to_grid: np.ndarray      # (4, 4) world mm -> working-grid voxel index
     diagnostics: dict
+    h: np.ndarray            # the Laplace solution (float32): the next frame's initial guess
+    origin: np.ndarray       # (3,) int: image voxel index of the working grid's [0, 0, 0]
 
     def sample(self, points: np.ndarray) -> dict[str, np.ndarray]:
         """Trilinear samples of f, G, L0, L1 at world points (N, 3).
@@ -183,6 +185,7 @@ def thickness_between(inner, fixed, values, guess, l0_start, l1_start, spacing, 
     solved only up to the highest h among them, which is exact there (L0 at a voxel depends
     on lower h only) and skips most of the shell. Returns (G, L0, L1, diagnostics); G is NaN
     where it is not computed (off the shell and its rim inside S_in, beyond ``near``'s level).
+    ``diagnostics["h"]`` is the Laplace solution (popped by :func:`geodesic_field`).
     """
     dtype = torch.float64 if params["dtype"] == "float64" else torch.float32
     t = lambda a: torch.as_tensor(a, dtype=dtype, device=device)  # noqa: E731
@@ -202,7 +205,7 @@ def thickness_between(inner, fixed, values, guess, l0_start, l1_start, spacing, 
         l0_region = shell & (h <= h[near & shell].max())
     tables0, tables1 = _upwind_tables(h, l0_region, rim, spacing, shell)
     diagnostics = {"laplace_iterations": lap.iterations, "laplace_residual": lap.residual,
-                   "laplace_seconds": laplace_seconds}
+                   "laplace_seconds": laplace_seconds, "h": lap.h.float().cpu().numpy()}
     if params.get("length_solver", "ordered") == "relaxation":
         tol, cap = params["length_tolerance"], params["max_iterations"]
         l0, sweeps0, change0 = _relax(l0, *tables0, tol, cap, device)
@@ -263,8 +266,14 @@ def _inner_boundary(work: np.ndarray, spacing: np.ndarray, length: float, params
 
 
 def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
-                   name: str = "mask", device: str = "cpu") -> GeodesicField:
-    """Compute G, L0, L1 for a boolean mask (X, Y, Z) with a (4, 4) voxel -> world affine."""
+                   name: str = "mask", device: str = "cpu",
+                   previous: GeodesicField | None = None) -> GeodesicField:
+    """Compute G, L0, L1 for a boolean mask (X, Y, Z) with a (4, 4) voxel -> world affine.
+
+    ``previous``: the field of the previous frame of the same image grid; its Laplace solution
+    is the initial guess where the working grids overlap (consecutive frames differ little,
+    so CG needs fewer iterations; the converged result does not depend on it).
+    """
     started = time.perf_counter()
     spacing = voxel_sizes(affine)
     length, centre = principal_axis_length(mask, affine)
@@ -299,6 +308,13 @@ def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
     r_in = min(r_in, 0.99 * radius)
     with np.errstate(divide="ignore"):
         guess = outer * (1 / r_in - 1 / np.maximum(dist, r_in)) / (1 / r_in - 1 / radius)
+    if previous is not None:
+        a_lo = np.maximum(lo, previous.origin)
+        a_hi = np.minimum(lo + shape, previous.origin + np.array(previous.h.shape))
+        if np.all(a_hi > a_lo):
+            guess[tuple(slice(a - o, b - o) for a, b, o in zip(a_lo, a_hi, lo, strict=True))] = \
+                previous.h[tuple(slice(a - o, b - o) for a, b, o in
+                                 zip(a_lo, a_hi, previous.origin, strict=True))]
     guess = np.clip(guess, 0.0, outer)
     l1_start = radius - dist
     # G is read at the organ surface: the mask's boundary band, one voxel either side
@@ -310,4 +326,5 @@ def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
                         "seconds": time.perf_counter() - started})
     to_grid = np.linalg.inv(affine)
     to_grid[:3, 3] -= lo
-    return GeodesicField(thickness, l0, l1, radius, centre, to_grid, diagnostics)
+    h = diagnostics.pop("h")
+    return GeodesicField(thickness, l0, l1, radius, centre, to_grid, diagnostics, h, lo)
