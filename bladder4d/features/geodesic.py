@@ -80,41 +80,37 @@ def principal_axis_length(mask: np.ndarray, affine: np.ndarray) -> tuple[float, 
     return 2.0 * np.sqrt(5.0 * np.linalg.eigvalsh(cov)[-1]), centroid
 
 
-def _upwind_tables(h: np.ndarray, l0_region: np.ndarray, rim: np.ndarray, spacing,
-                   shell: np.ndarray | None = None):
-    """The upwind systems of L0 (on ``l0_region``) and L1 (on ``shell | rim``; the shell is
-    ``l0_region`` unless given).
+def _upwind_table(h: np.ndarray, region: np.ndarray, spacing, lower: bool, real=np.float64):
+    """The upwind system of L0 (``lower``) or L1 on the voxels of ``region``.
 
-    Returns two (flat, nbrs, wts) tables: the voxels' flat indices in upwind-first order of h
-    (increasing for L0, decreasing for L1), their three upwind neighbours (the lower-h side
-    for L0, the higher-h side for L1) and the weights |T_d| / dx_d with T = grad h / |grad h|
-    (central differences). A neighbour that is not strictly upwind gets weight 0 (it cannot
-    inform the voxel), which makes each system causal: triangular in its order.
+    Returns (flat, nbrs, wts): the voxels' flat indices in upwind-first order of h
+    (increasing for L0, decreasing for L1), their three upwind neighbours (3, n) (the lower-h
+    side for L0, the higher-h side for L1) and the weights |T_d| / dx_d (3, n) with
+    T = grad h / |grad h| (central differences). A neighbour that is not strictly upwind gets
+    weight 0 (it cannot inform the voxel), which makes the system causal: triangular in this
+    order. Indices are int32 where the grid allows (memory).
     """
-    shell = l0_region if shell is None else shell
-    flat = np.flatnonzero(shell | rim)
     hf = h.ravel()
-    flat = flat[np.argsort(hf[flat])]                    # increasing h
+    flat = np.flatnonzero(region)
+    order = np.argsort(hf[flat])
+    flat = flat[order if lower else order[::-1]]
+    del order
     here = hf[flat]
     strides = np.array(h.strides) // h.itemsize
-    grad, low, high, upwind_low, upwind_high = [], [], [], [], []
+    nbrs = np.empty((3, len(flat)), dtype=np.int32 if h.size < 2**31 else np.int64)
+    wts = np.empty((3, len(flat)), dtype=real)
+    upwind = np.empty((3, len(flat)), dtype=bool)
     for d in range(3):
-        plus, minus = flat + strides[d], flat - strides[d]
-        h_plus, h_minus = hf[plus], hf[minus]
-        grad.append(np.abs(h_plus - h_minus) / (2 * spacing[d]))
-        minus_lower = h_minus < h_plus
-        low.append(np.where(minus_lower, minus, plus))
-        high.append(np.where(minus_lower, plus, minus))
-        upwind_low.append(np.minimum(h_minus, h_plus) < here)
-        upwind_high.append(np.maximum(h_minus, h_plus) > here)
-    grad = np.stack(grad)
-    weight = grad / (np.sqrt((grad**2).sum(0)) + 1e-30) / np.asarray(spacing, float)[:, None]
-    in_shell = l0_region.ravel()[flat]                   # L0 lives on (part of) the shell
-    tables = [(flat[in_shell], np.stack(low)[:, in_shell],
-               np.where(np.stack(upwind_low), weight, 0.0)[:, in_shell]),
-              (flat[::-1].copy(), np.stack(high)[:, ::-1].copy(),       # L1: decreasing h
-               np.where(np.stack(upwind_high), weight, 0.0)[:, ::-1].copy())]
-    return tables[0], tables[1]
+        h_plus, h_minus = hf[flat + strides[d]], hf[flat - strides[d]]
+        wts[d] = np.abs(h_plus - h_minus) / (2 * spacing[d])
+        pick_minus = h_minus < h_plus if lower else h_minus > h_plus
+        nbrs[d] = flat + np.where(pick_minus, -strides[d], strides[d])
+        upwind[d] = (np.minimum(h_minus, h_plus) < here if lower
+                     else np.maximum(h_minus, h_plus) > here)
+    norm = np.sqrt((wts**2).sum(0)) + 1e-30
+    for d in range(3):
+        wts[d] = np.where(upwind[d], wts[d] / norm / spacing[d], 0.0)
+    return flat, nbrs, wts
 
 
 def _ordered_solve(values: np.ndarray, flat, nbrs, wts):
@@ -126,28 +122,37 @@ def _ordered_solve(values: np.ndarray, flat, nbrs, wts):
     out = values.ravel().copy()
     if n == 0:
         return out.reshape(values.shape)
-    position = np.full(values.size, -1, dtype=np.int64)
-    position[flat] = np.arange(n)
+    position = np.full(values.size, -1, dtype=nbrs.dtype)
+    position[flat] = np.arange(n, dtype=nbrs.dtype)
     col = position[nbrs]                     # (3, n): -1 where the neighbour is known
-    known = col < 0
+    del position
     wsum = wts.sum(0)
     stuck = wsum <= 0                        # no upwind neighbour: a local extremum of h
-    scale = 1.0 / np.where(stuck, 1.0, wsum)  # rows normalised to a unit diagonal
-    rhs = np.where(stuck, 0.0, (1.0 + (wts * np.where(known, out[nbrs], 0.0)).sum(0)) * scale)
-    link = ~known & (wts > 0)
+    scale = 1 / np.where(stuck, 1, wsum).astype(wts.dtype)  # rows scaled to a unit diagonal
+    known = np.where(col < 0, out[nbrs], 0).astype(wts.dtype)
+    rhs = np.where(stuck, 0, (1 + (wts * known).sum(0)) * scale).astype(wts.dtype)
+    del known, wsum
     # canonical CSR built directly: per row the links (earlier columns, sorted by a
     # three-element sorting network), then the unit diagonal; absent links carry column n
-    cols = [np.where(link[d], col[d], n) for d in range(3)]
+    cols = [np.where((col[d] >= 0) & (wts[d] > 0), col[d], n) for d in range(3)]
     vals = [-wts[d] * scale for d in range(3)]
+    del col
     for i, j in ((0, 1), (1, 2), (0, 1)):
         swap = cols[i] > cols[j]
         cols[i], cols[j] = np.where(swap, cols[j], cols[i]), np.where(swap, cols[i], cols[j])
         vals[i], vals[j] = np.where(swap, vals[j], vals[i]), np.where(swap, vals[i], vals[j])
-    cols = np.stack([*cols, np.arange(n)], axis=1)
-    vals = np.stack([*vals, np.ones(n)], axis=1)
-    keep = cols < n
-    indptr = np.concatenate([[0], np.cumsum(keep.sum(1))])
-    matrix = sparse.csr_matrix((vals[keep], cols[keep], indptr), shape=(n, n))
+    cols.append(np.arange(n, dtype=cols[0].dtype))
+    vals.append(np.ones(n, dtype=wts.dtype))
+    keep = np.stack([c < n for c in cols], axis=1)          # (n, 4), row-major = CSR order
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(keep.sum(1), out=indptr[1:])
+    flat_keep = keep.ravel()
+    del keep
+    indices = np.stack(cols, axis=1).ravel()[flat_keep]
+    del cols
+    data = np.stack(vals, axis=1).ravel()[flat_keep]
+    del vals, flat_keep
+    matrix = sparse.csr_matrix((data, indices, indptr), shape=(n, n), copy=False)
     matrix.has_sorted_indices = True
     out[flat] = spsolve_triangular(matrix, rhs, lower=True, unit_diagonal=True,
                                    overwrite_A=True, overwrite_b=True)
@@ -192,30 +197,39 @@ def thickness_between(inner, fixed, values, guess, l0_start, l1_start, spacing, 
     started = time.perf_counter()
     lap = solve_laplace(torch.as_tensor(fixed, device=device), t(values), spacing, t(guess),
                         params["laplace_tolerance"], params["max_iterations"], "cg")
-    h = lap.h.double().cpu().numpy()
+    real = np.float64 if params["dtype"] == "float64" else np.float32
+    h = lap.h.cpu().numpy()
     laplace_seconds = time.perf_counter() - started
     cross = ndimage.generate_binary_structure(3, 1)
     shell = ~fixed
-    l0 = np.where(inner, l0_start, 0.0)
-    l1 = np.where(fixed & ~inner, l1_start, 0.0)
+    l0 = np.where(inner, l0_start, 0).astype(real)
+    l1 = np.where(fixed & ~inner, l1_start, 0).astype(real)
     # L1 is also needed on the inner rim so that vertices next to S_in interpolate cleanly
     rim = inner & ndimage.binary_dilation(shell, cross)
     l0_region = shell
     if near is not None and (near & shell).any():
         l0_region = shell & (h <= h[near & shell].max())
-    tables0, tables1 = _upwind_tables(h, l0_region, rim, spacing, shell)
     diagnostics = {"laplace_iterations": lap.iterations, "laplace_residual": lap.residual,
-                   "laplace_seconds": laplace_seconds, "h": lap.h.float().cpu().numpy()}
-    if params.get("length_solver", "ordered") == "relaxation":
-        tol, cap = params["length_tolerance"], params["max_iterations"]
-        l0, sweeps0, change0 = _relax(l0, *tables0, tol, cap, device)
-        l1, sweeps1, change1 = _relax(l1, *tables1, tol, cap, device)
-        diagnostics.update({"l0_sweeps": sweeps0, "l1_sweeps": sweeps1,
-                            "length_change": max(change0, change1)})
-    else:
-        l0 = _ordered_solve(l0, *tables0)
-        l1 = _ordered_solve(l1, *tables1)
-        diagnostics.update({"l0_sweeps": 0, "l1_sweeps": 0, "length_change": 0.0})
+                   "laplace_seconds": laplace_seconds, "h": h.astype(np.float32, copy=False)}
+    del lap
+    relax = params.get("length_solver", "ordered") == "relaxation"
+    tol, cap = params["length_tolerance"], params["max_iterations"]
+    lengths, sweeps, change = [], [], 0.0
+    # one table at a time: L0 on the shell up to the surface level, L1 on the shell and rim
+    for start, region, lower in ((l0, l0_region, True), (l1, shell | rim, False)):
+        table = _upwind_table(h, region, spacing, lower, real)
+        if relax:
+            result, n_sweeps, last = _relax(start, *table, tol, cap, device)
+            sweeps.append(n_sweeps)
+            change = max(change, last)
+        else:
+            result = _ordered_solve(start, *table)
+            sweeps.append(0)
+        del table
+        lengths.append(result)
+    l0, l1 = lengths
+    diagnostics.update({"l0_sweeps": sweeps[0], "l1_sweeps": sweeps[1],
+                        "length_change": change})
     thickness = np.where(l0_region | rim, l0 + l1, np.nan)
     return thickness, l0, l1, diagnostics
 
@@ -292,7 +306,9 @@ def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
     inner, l0_start, erosion = _inner_boundary(work, spacing, length, params, name)
 
     # mm from the sphere's centre on the working grid (orthogonal axes), by broadcasting
-    axes = [(np.arange(n) + lo[d] - centre_idx[d]) * spacing[d] for d, n in enumerate(shape)]
+    real = np.float64 if params["dtype"] == "float64" else np.float32
+    axes = [((np.arange(n) + lo[d] - centre_idx[d]) * spacing[d]).astype(real)
+            for d, n in enumerate(shape)]
     dist = np.sqrt(axes[0][:, None, None] ** 2 + axes[1][None, :, None] ** 2
                    + axes[2][None, None, :] ** 2)
     outside = dist >= radius
@@ -302,7 +318,7 @@ def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
     fixed[[0, -1], :, :] = fixed[:, [0, -1], :] = fixed[:, :, [0, -1]] = True
 
     outer = float(params["outer_value"])
-    values = np.where(inner, 0.0, outer)
+    values = np.where(inner, 0, outer).astype(real)
     # initial h: the harmonic profile between concentric spheres of the same volumes
     r_in = max(0.5, float(np.cbrt(inner.sum() * np.prod(spacing) * 3 / (4 * np.pi))))
     r_in = min(r_in, 0.99 * radius)
@@ -315,8 +331,9 @@ def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
             guess[tuple(slice(a - o, b - o) for a, b, o in zip(a_lo, a_hi, lo, strict=True))] = \
                 previous.h[tuple(slice(a - o, b - o) for a, b, o in
                                  zip(a_lo, a_hi, previous.origin, strict=True))]
-    guess = np.clip(guess, 0.0, outer)
-    l1_start = radius - dist
+    guess = np.clip(guess, 0.0, outer).astype(real, copy=False)
+    l1_start = real(radius) - dist
+    del dist
     # G is read at the organ surface: the mask's boundary band, one voxel either side
     cross = ndimage.generate_binary_structure(3, 1)
     near = ndimage.binary_dilation(work, cross) & ~ndimage.binary_erosion(work, cross)
