@@ -1,33 +1,90 @@
-"""Tracking timing and ground-truth error on the phantom, at the paper's mesh size (~342 vertices).
+"""Tracking timing and ground-truth error on the phantom, at the paper's mesh size (~342
+vertices), optionally side by side with Deformetrica 4.3 on the same frames.
 
-    python scripts/bench_track.py [--frames 10] [--threads 2] [--config configs/paper.toml]
+    python scripts/bench_track.py [--frames 11] [--threads 2] [--config FILE]
+                                  [--deformetrica /tmp/dfca/bin/python] [--subsample 0]
 Prints per-frame seconds, the extrapolated time of a 400-frame subject, and the mean/max
-vertex error against the phantom's truth.
+vertex error against the phantom's truth (frames 0..10 reach the peak of the breathing cycle).
 
-Side by side with Deformetrica 4.3 (not a dependency; see ../shared/peers/deformetrica.md):
-    python3 -m venv /tmp/dfca && . /tmp/dfca/bin/activate
-    pip install torch==2.13.0 && pip install --no-deps deformetrica==4.3.0
-    pip install numpy scipy scikit-learn nibabel matplotlib pillow psutil vtk pykeops PyQt5 \
-        'setuptools<81'
-The Deformetrica comparison is not run by this script yet (see the issue note).
+Deformetrica (not a dependency; the authors' settings: Registration, PointCloud attachment,
+kernel width 8, 15 time points, GradientAscent, frame to frame on the boundary voxel centres;
+see ../shared/peers/deformetrica.md). Set it up in its own virtual environment:
+    python3 -m venv /tmp/dfca
+    /tmp/dfca/bin/pip install torch==2.13.0
+    /tmp/dfca/bin/pip install --no-deps deformetrica==4.3.0
+    /tmp/dfca/bin/pip install numpy scipy scikit-learn nibabel matplotlib pillow psutil vtk \
+        pykeops PyQt5 'setuptools<81'
+then pass --deformetrica /tmp/dfca/bin/python; it runs scripts/deformetrica_pairs.py there.
 """
 
 import argparse
+import os
+import subprocess
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from scipy import ndimage
 
-from bladder4d import config, pipeline
+from bladder4d import config, phantom, pipeline
+from bladder4d.geometry import TriangleSurface
+from bladder4d.io import open_sequence
+from bladder4d.io.nifti import apply_affine
+from bladder4d.io.stagefile import read_stage
+from bladder4d.mesh import mask_surface
+
+
+def truth_error(tracked: np.ndarray, truth_path: Path) -> np.ndarray:
+    """(T, N) distances (mm) of tracked vertices (T, N, 3) from the phantom's true motion."""
+    motion = phantom.Motion.from_arrays(read_stage(truth_path, "phantom_truth").data)
+    true = np.stack([motion.forward(tracked[0], t) for t in range(len(tracked))])
+    return np.linalg.norm(tracked - true, axis=-1)
+
+
+def contour_error(tracked: np.ndarray, seq_path: Path) -> np.ndarray:
+    """(T,) mean distance (mm) of tracked vertices to each frame's marching-cubes surface
+    (the error track.h5 reports, the paper's metric)."""
+    seq = open_sequence(seq_path)
+    return np.array([TriangleSurface(*mask_surface(seq.frame(t), seq.affine, 0.0))
+                     .distance(points).mean() for t, points in enumerate(tracked)])
+
+
+def boundary_points(mask: np.ndarray, affine: np.ndarray) -> np.ndarray:
+    """World coordinates of the boundary voxel centres (the paper's contour points)."""
+    edge = mask & ~ndimage.binary_erosion(mask, ndimage.generate_binary_structure(3, 1))
+    return apply_affine(affine, np.argwhere(edge).astype(float))
+
+
+def run_deformetrica(python: str, seq_path: Path, source: np.ndarray, cfg: dict, tmp: Path,
+                     subsample: int, threads: int) -> tuple[np.ndarray, np.ndarray]:
+    seq = open_sequence(seq_path)
+    rng = np.random.default_rng(0)
+    arrays = {"source": source, "kernel_width": cfg["track"]["kernel_width"],
+              "time_points": cfg["track"]["time_points"], "max_iterations": 100}
+    for t in range(1, seq.n_frames):
+        pts = boundary_points(seq.frame(t), seq.affine)
+        if subsample and len(pts) > subsample:
+            pts = pts[rng.choice(len(pts), subsample, replace=False)]
+        arrays[f"target_{t}"] = pts
+    np.savez(tmp / "dfca_in.npz", **arrays)
+    script = Path(__file__).with_name("deformetrica_pairs.py")
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+    subprocess.run([python, str(script), str(tmp / "dfca_in.npz"), str(tmp / "dfca_out.npz")],
+                   check=True, env=env)
+    out = np.load(tmp / "dfca_out.npz")
+    return out["tracked"], out["seconds"]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--frames", type=int, default=10)
+    ap.add_argument("--frames", type=int, default=11)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--config", default=None)
+    ap.add_argument("--deformetrica", default=None, help="python of Deformetrica's venv")
+    ap.add_argument("--subsample", type=int, default=0,
+                    help="Deformetrica target points per frame (0 = all; the paper: 210)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     cfg = config.load(args.config)
@@ -39,16 +96,30 @@ def main() -> None:
         summary = pipeline.track_stage(tmp / "seq.nii.gz", tmp / "track.h5", cfg, None, None,
                                        None, False, False)
         total = time.perf_counter() - start
-        score = pipeline.score_stage(tmp / "track.h5", tmp / "truth.h5", None)
-    per_frame = summary["seconds_per_frame"]
-    print(f"track  vertices={summary['vertices']}  frames={summary['frames']}  "
-          f"seconds/frame={per_frame:.2f}  400-frame subject ~ {400 * per_frame / 60:.1f} min  "
-          f"total={total:.1f}s")
-    print(f"truth  vertex error mean={score['vertex_error_mean_mm']:.3f} mm  worst-frame mean="
-          f"{score['vertex_error_worst_frame_mean_mm']:.3f} mm  max="
-          f"{score['vertex_error_max_mm']:.3f} mm  contour error last="
-          f"{summary['error_last_mm']:.3f} mm")
-    print("per-frame mean error (mm):", np.round(score["per_frame_mean_mm"], 3).tolist())
+        ours = read_stage(tmp / "track.h5", "track")
+        err = truth_error(ours["trajectories"], tmp / "truth.h5")
+        per_frame = float(np.mean(ours["diagnostics/seconds"][1:]))
+        print(f"ours          vertices={summary['vertices']}  frames={summary['frames']}  "
+              f"seconds/frame={per_frame:.2f}  400-frame subject ~ {400 * per_frame / 60:.1f} "
+              f"min  total={total:.1f}s")
+        print(f"ours          truth error mean={err.mean():.3f} mm  worst-frame mean="
+              f"{err.mean(1).max():.3f} mm  max={err.max():.3f} mm  contour error last="
+              f"{summary['error_last_mm']:.3f} mm")
+        print("ours          per-frame mean error (mm):", np.round(err.mean(1), 3).tolist())
+        if args.deformetrica:
+            tracked, seconds = run_deformetrica(args.deformetrica, tmp / "seq.nii.gz",
+                                                ours["trajectories"][0], cfg, tmp,
+                                                args.subsample, args.threads)
+            derr = truth_error(tracked, tmp / "truth.h5")
+            dper = float(np.mean(seconds[1:]))
+            dcontour = contour_error(tracked, tmp / "seq.nii.gz")
+            print(f"deformetrica  seconds/frame={dper:.2f}  truth error mean={derr.mean():.3f}"
+                  f" mm  worst-frame mean={derr.mean(1).max():.3f} mm  max={derr.max():.3f} mm"
+                  f"  contour error last={dcontour[-1]:.3f} mm")
+            print("deformetrica  per-frame mean error (mm):",
+                  np.round(derr.mean(1), 3).tolist())
+            print(f"ratio         deformetrica/ours time = {dper / per_frame:.1f}x; worst-frame "
+                  f"error ours {err.mean(1).max():.3f} vs {derr.mean(1).max():.3f} mm")
 
 
 if __name__ == "__main__":

@@ -18,6 +18,26 @@ def test_closed_form_hamiltonian_gradient_equals_autograd():
     assert torch.allclose(dmu, -dmu_auto, atol=1e-8)
 
 
+def test_closed_form_backward_of_the_geodesic_equals_autograd():
+    from bladder4d.tracking.kernels import gaussian
+    from bladder4d.tracking.shooting import GeodesicRHS
+
+    gen = torch.Generator().manual_seed(2)
+    q = (torch.randn(30, 3, generator=gen, dtype=torch.float64) * 5).requires_grad_()
+    mu = torch.randn(30, 3, generator=gen, dtype=torch.float64).requires_grad_()
+    x = (torch.randn(20, 3, generator=gen, dtype=torch.float64) * 5).requires_grad_()
+    ours = GeodesicRHS.apply(q, mu, x, 6.0)
+    plain = (*hamiltonian_rhs(q, mu, 6.0), gaussian(x, q, 6.0) @ mu)
+    cotangents = [torch.randn(o.shape, generator=gen, dtype=torch.float64) for o in ours]
+    grads = [torch.autograd.grad(sum((o * c).sum() for o, c in zip(outs, cotangents,
+                                                                    strict=True)), (q, mu, x))
+             for outs in (ours, plain)]
+    for mine, reference in zip(*grads, strict=True):
+        assert torch.allclose(mine, reference, atol=1e-8)
+    for mine, reference in zip(ours, plain, strict=True):
+        assert torch.allclose(mine, reference, atol=1e-12)
+
+
 def test_shooting_conserves_the_hamiltonian():
     gen = torch.Generator().manual_seed(1)
     q = torch.randn(30, 3, generator=gen, dtype=torch.float64) * 6
@@ -32,11 +52,10 @@ def test_tracking_the_phantom_against_ground_truth(tracked):
     tr = read_stage(out / "track.h5", "track")
     score = pipeline.score_stage(out / "track.h5", truth, None)
     per_frame = np.array(score["per_frame_mean_mm"])
-    # Measured with configs/quick.toml (contour step 2, 4 L-BFGS iterations), 12 frames, two
-    # cycles of 6: mean vertex error <= 0.95 mm at every frame (the 0.5 mm goal is not reached,
-    # see README "Accuracy"), max <= 1.8 mm, contour error at the last frame <= 0.4 mm.
-    assert per_frame.max() <= 0.95
-    assert score["vertex_error_max_mm"] <= 1.8
+    # The goals, with the packaged defaults on the quick phantom (12 frames, two cycles
+    # of 6): measured worst-frame mean 0.36 mm, max 1.25 mm, last contour error 0.19 mm.
+    assert per_frame.max() <= 0.5
+    assert score["vertex_error_max_mm"] <= 1.5
     assert tr["error"][-1] <= 0.4
     # no drift: the error back at rest (frame 6, end of cycle 1; frame 11 near rest)
     # is no larger than at the cycle's peak (frame 3, 9)

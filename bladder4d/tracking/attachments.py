@@ -22,29 +22,47 @@ from bladder4d.tracking.kernels import gaussian, sq_distances
 
 @dataclass
 class Target:
-    """A frame's contour as a triangle surface: vertices (P, 3) mm, triangles (K, 3), and the
-    triangles' centres (K, 3) and area vectors (K, 3) (mm^2)."""
+    """A frame's contour as a triangle surface: vertices (P, 3) mm, triangles (K, 3), the
+    triangles' centres (K, 3) and area vectors (K, 3) (mm^2), and its varifold summarised on
+    cells of ``cell`` mm: centres (C, 3) and summed tensors n n^T / |n| (C, 6)."""
 
     points: torch.Tensor
     tris: torch.Tensor
     centres: torch.Tensor
     normals: torch.Tensor
     width: float
+    cell_centres: torch.Tensor | None = None
+    cell_tensors: torch.Tensor | None = None
     self_points: float = 0.0
     self_varifold: float = 0.0
 
     @classmethod
     def from_surface(cls, verts: np.ndarray, tris: np.ndarray, width: float,
-                     dtype=torch.float32, device="cpu") -> Target:
+                     dtype=torch.float32, device="cpu", cell: float = 0.0) -> Target:
+        """``cell`` > 0 (mm) sums the varifold's triangles per cubic cell (at their
+        area-weighted centre): exact in the tensors, an O((cell / width)^2) shift in the
+        kernel, and many fewer kernel entries against a fine contour."""
         as_t = lambda a, dt=dtype: torch.as_tensor(np.ascontiguousarray(a), dtype=dt,  # noqa: E731
                                                    device=device)
         points, faces = as_t(verts), as_t(tris, torch.int64)
         centres, normals = triangle_elements(points, faces)
-        target = cls(points, faces, centres, normals, width)
+        tensors = normal_tensors(normals)
+        if cell > 0:
+            cells = torch.floor(centres / cell).to(torch.int64)
+            _, index = torch.unique(cells, dim=0, return_inverse=True)
+            n_cells = int(index.max()) + 1
+            area = normals.norm(dim=1, keepdim=True)
+            summed = torch.zeros((n_cells, 4), dtype=dtype, device=device)
+            summed.index_add_(0, index, torch.cat([centres * area, area], 1))
+            cell_centres = summed[:, :3] / summed[:, 3:].clamp_min(1e-12)
+            cell_tensors = torch.zeros((n_cells, 6), dtype=dtype, device=device)
+            cell_tensors.index_add_(0, index, tensors)
+        else:
+            cell_centres, cell_tensors = centres, tensors
+        target = cls(points, faces, centres, normals, width, cell_centres, cell_tensors)
         with torch.no_grad():
-            target.self_points = float(gaussian(points, points, width).mean())
-            target.self_varifold = float(_varifold_product(centres, normals, centres, normals,
-                                                           width))
+            target.self_varifold = float(_varifold_product(cell_centres, cell_tensors,
+                                                           cell_centres, cell_tensors, width))
         return target
 
 
@@ -57,16 +75,26 @@ def triangle_elements(points: torch.Tensor, tris: torch.Tensor):
     return centres, normals
 
 
-def _varifold_product(c1, n1, c2, n2, width):
-    """<S1, S2> of unoriented varifolds: sum K(c_i, c_j) (n_i . n_j)^2 / (|n_i| |n_j|)."""
-    dots = n1 @ n2.T
-    norms = n1.norm(dim=1)[:, None] * n2.norm(dim=1)[None, :]
-    return (gaussian(c1, c2, width) * dots.pow(2) / norms.clamp_min(1e-12)).sum()
+def normal_tensors(normals: torch.Tensor) -> torch.Tensor:
+    """(K, 6) components (xx, yy, zz, xy, xz, yz) of n n^T / |n| for area vectors n (K, 3)."""
+    x, y, z = normals.unbind(1)
+    norm = normals.norm(dim=1).clamp_min(1e-12)
+    return torch.stack([x * x, y * y, z * z, x * y, x * z, y * z], 1) / norm[:, None]
+
+
+def _varifold_product(c1, t1, c2, t2, width):
+    """<S1, S2> of unoriented varifolds, sum K(c_i, c_j) (n_i . n_j)^2 / (|n_i| |n_j|),
+    written as the Frobenius product of the tensors n n^T / |n| (one matmul)."""
+    double = torch.tensor([1.0, 1.0, 1.0, 2.0, 2.0, 2.0], dtype=t1.dtype, device=t1.device)
+    return (gaussian(c1, c2, width) * ((t1 * double) @ t2.T)).sum()
 
 
 def pointcloud(points: torch.Tensor, tris: torch.Tensor, target: Target) -> torch.Tensor:
     """Kernel distance between uniform point measures (Deformetrica's PointCloud)."""
     w = target.width
+    if not target.self_points:  # computed on first use (a fine contour makes it costly)
+        with torch.no_grad():
+            target.self_points = float(gaussian(target.points, target.points, w).mean())
     ss = gaussian(points, points, w).mean()
     st = gaussian(points, target.points, w).mean()
     return w**2 * (ss - 2 * st + target.self_points) / target.self_points
@@ -75,9 +103,10 @@ def pointcloud(points: torch.Tensor, tris: torch.Tensor, target: Target) -> torc
 def varifold(points: torch.Tensor, tris: torch.Tensor, target: Target) -> torch.Tensor:
     """Unoriented varifold distance between the source's triangles and the target's."""
     centres, normals = triangle_elements(points, tris)
+    tensors = normal_tensors(normals)
     w = target.width
-    ss = _varifold_product(centres, normals, centres, normals, w)
-    st = _varifold_product(centres, normals, target.centres, target.normals, w)
+    ss = _varifold_product(centres, tensors, centres, tensors, w)
+    st = _varifold_product(centres, tensors, target.cell_centres, target.cell_tensors, w)
     return w**2 * (ss - 2 * st + target.self_varifold) / target.self_varifold
 
 

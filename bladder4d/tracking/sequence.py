@@ -90,7 +90,8 @@ def track(
                 on_frame(state)
             continue
         verts, tris = contour(mask, seq.affine, smoothing, p["contour_step"])
-        target = Target.from_surface(verts - centre, tris, p["attachment_width"], dtype)
+        target = Target.from_surface(verts - centre, tris, p["attachment_width"], dtype,
+                                     cell=p["attachment_cell"])
         start = mesh.vertices if p["mode"] == "anchored" else state.trajectories[-1]
         source = Target.from_surface(start - centre, faces_tri, p["attachment_width"], dtype)
         controls = None
