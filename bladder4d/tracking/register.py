@@ -52,7 +52,7 @@ def register(
     Adam on
     u = mu * (mean row sum of K), which reads in mm per unit time, or L-BFGS. Stops when the
     loss fell by less than ``tolerance`` (relative) over 10 Adam steps or one L-BFGS iteration,
-    or at ``max_iterations``.
+    or after ``max_iterations`` Adam steps / ``lbfgs_iterations`` L-BFGS iterations.
     A NaN or exploding loss is retried with a 4x smaller step, twice; then RunFailed.
     """
     vertices = source.points
@@ -108,7 +108,8 @@ def _optimise(source, target, params, q0, separate, k0, u, scale, lr) -> Registr
         return loss
 
     it = 0
-    for it in range(1, params["max_iterations"] + 1):  # noqa: B007 (it is reported)
+    steps = params["lbfgs_iterations"] if lbfgs else params["max_iterations"]
+    for it in range(1, steps + 1):  # noqa: B007 (it is reported)
         loss = float(opt.step(closure).detach()) if lbfgs else float(closure().detach())
         if not lbfgs:
             opt.step()
