@@ -33,6 +33,21 @@ def test_cg_and_jacobi_agree_on_laplace():
     assert torch.allclose(a.h, b.h, atol=1e-5)
 
 
+def test_multigrid_preconditioned_cg_agrees_with_cg_in_few_iterations():
+    n = 41  # odd: three grid levels
+    g = np.indices((n, n, n)).astype(float) - (n - 1) / 2
+    r = np.sqrt(((g / np.array([1.0, 0.7, 0.5]).reshape(3, 1, 1, 1)) ** 2).sum(0))
+    fixed = torch.as_tensor((r <= 8) | (r >= 19))
+    fixed[[0, -1]] = fixed[:, [0, -1]] = fixed[:, :, [0, -1]] = True
+    values = torch.as_tensor(np.where(r <= 8, 0.0, 1.0))
+    start = torch.zeros_like(values)
+    plain = solve_laplace(fixed, values, (1, 1, 1.5), start, 1e-10, 5000, "cg")
+    multi = solve_laplace(fixed, values, (1, 1, 1.5), start, 1e-10, 5000, "multigrid")
+    assert multi.residual < 1e-10 and plain.residual < 1e-10
+    assert torch.allclose(multi.h, plain.h, atol=1e-8)
+    assert multi.iterations * 4 < plain.iterations
+
+
 def test_axis_aligned_slab_thickness_is_exact():
     n, x_in, x_out = 30, 4, 25
     x = np.broadcast_to(np.arange(n, dtype=float)[:, None, None], (n, n, n))

@@ -132,15 +132,11 @@ def _ordered_solve(values: np.ndarray, flat, nbrs, wts):
     known = np.where(col < 0, out[nbrs], 0).astype(wts.dtype)
     rhs = np.where(stuck, 0, (1 + (wts * known).sum(0)) * scale).astype(wts.dtype)
     del known, wsum
-    # canonical CSR built directly: per row the links (earlier columns, sorted by a
-    # three-element sorting network), then the unit diagonal; absent links carry column n
+    # CSR built directly: per row the links (earlier columns; absent ones carry column n and
+    # are dropped), then the unit diagonal; scipy sorts the few columns of each row
     cols = [np.where((col[d] >= 0) & (wts[d] > 0), col[d], n) for d in range(3)]
     vals = [-wts[d] * scale for d in range(3)]
     del col
-    for i, j in ((0, 1), (1, 2), (0, 1)):
-        swap = cols[i] > cols[j]
-        cols[i], cols[j] = np.where(swap, cols[j], cols[i]), np.where(swap, cols[i], cols[j])
-        vals[i], vals[j] = np.where(swap, vals[j], vals[i]), np.where(swap, vals[i], vals[j])
     cols.append(np.arange(n, dtype=cols[0].dtype))
     vals.append(np.ones(n, dtype=wts.dtype))
     keep = np.stack([c < n for c in cols], axis=1)          # (n, 4), row-major = CSR order
@@ -153,7 +149,6 @@ def _ordered_solve(values: np.ndarray, flat, nbrs, wts):
     data = np.stack(vals, axis=1).ravel()[flat_keep]
     del vals, flat_keep
     matrix = sparse.csr_matrix((data, indices, indptr), shape=(n, n), copy=False)
-    matrix.has_sorted_indices = True
     out[flat] = spsolve_triangular(matrix, rhs, lower=True, unit_diagonal=True,
                                    overwrite_A=True, overwrite_b=True)
     return out.reshape(values.shape)
@@ -196,7 +191,8 @@ def thickness_between(inner, fixed, values, guess, l0_start, l1_start, spacing, 
     t = lambda a: torch.as_tensor(a, dtype=dtype, device=device)  # noqa: E731
     started = time.perf_counter()
     lap = solve_laplace(torch.as_tensor(fixed, device=device), t(values), spacing, t(guess),
-                        params["laplace_tolerance"], params["max_iterations"], "cg")
+                        params["laplace_tolerance"], params["max_iterations"],
+                        params["laplace_solver"])
     real = np.float64 if params["dtype"] == "float64" else np.float32
     h = lap.h.cpu().numpy()
     laplace_seconds = time.perf_counter() - started
@@ -234,6 +230,15 @@ def thickness_between(inner, fixed, values, guess, l0_start, l1_start, spacing, 
     return thickness, l0, l1, diagnostics
 
 
+def _bounding_box(mask: np.ndarray, pad: int = 0) -> tuple[slice, slice, slice]:
+    """Slices of the mask's bounding box grown by ``pad`` voxels (clipped to the grid)."""
+    box = []
+    for d in range(3):
+        hit = np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != d)))
+        box.append(slice(max(hit[0] - pad, 0), min(hit[-1] + 1 + pad, mask.shape[d])))
+    return tuple(box)
+
+
 def _inner_boundary(work: np.ndarray, spacing: np.ndarray, length: float, params: dict,
                     name: str) -> tuple[np.ndarray, np.ndarray, float]:
     """S_in and the L0 start values on it (<= 0 mm: minus the depth below the inner surface).
@@ -252,9 +257,7 @@ def _inner_boundary(work: np.ndarray, spacing: np.ndarray, length: float, params
         # depth below the mask surface, which lies half a step outside the last inside voxel
         # centres: the EDT to the nearest outside voxel centre minus half a step
         # (on the mask's bounding box plus one voxel: the EDT is the costly step)
-        box = tuple(slice(i[0], i[-1] + 1) for i in (
-            np.flatnonzero(work.any(axis=tuple(a for a in range(3) if a != d)))
-            for d in range(3)))
+        box = _bounding_box(work)
         padded = np.pad(work[box], 1)  # background all round, even where the box is the grid
         below = np.zeros(work.shape)
         below[box] = ndimage.distance_transform_edt(padded, sampling=spacing)[1:-1, 1:-1, 1:-1]
@@ -336,7 +339,10 @@ def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
     del dist
     # G is read at the organ surface: the mask's boundary band, one voxel either side
     cross = ndimage.generate_binary_structure(3, 1)
-    near = ndimage.binary_dilation(work, cross) & ~ndimage.binary_erosion(work, cross)
+    box = _bounding_box(work, pad=2)
+    near = np.zeros_like(work)
+    near[box] = ndimage.binary_dilation(work[box], cross) & ~ndimage.binary_erosion(work[box],
+                                                                                  cross)
     thickness, l0, l1, diagnostics = thickness_between(
         inner, fixed, values, guess, l0_start, l1_start, spacing, params, device, near)
     diagnostics.update({"grid": list(map(int, shape)), "erosion": erosion,

@@ -1,8 +1,10 @@
 """Laplace's equation between two Dirichlet boundaries, solved to a residual tolerance.
 
-Solvers are small functions in :data:`SOLVERS`: ``cg`` (conjugate gradients on the free voxels,
-the default: the operator is symmetric positive definite) and ``jacobi`` (the plain fixed-sweep
-baseline of the authors' code, written with conv3d, kept for the benchmark).
+Solvers are small functions in :data:`SOLVERS`: ``multigrid`` (the default: conjugate
+gradients preconditioned by a geometric multigrid V-cycle; a few iterations whatever the shell's
+width), ``cg`` (plain conjugate gradients on the free voxels: the operator is symmetric positive
+definite) and ``jacobi`` (the plain fixed-sweep baseline of the authors' code, written with
+conv3d, kept for the benchmark).
 """
 
 from __future__ import annotations
@@ -47,36 +49,117 @@ class _Operator:
         return self.out.mul_(self.free)
 
 
-def cg(fixed: torch.Tensor, values: torch.Tensor, spacing, init: torch.Tensor, tol: float,
-       max_iter: int) -> LaplaceResult:
-    """Conjugate gradients for the free voxels; ``fixed`` (bool) voxels keep ``values``.
+class Multigrid:
+    """A symmetric V-cycle for A = -Laplacian on the free voxels (homogeneous Dirichlet on the
+    fixed ones), used as a CG preconditioner.
 
-    The grid's outer faces must be fixed (the caller pads). Stops at ||r|| / ||b|| < tol.
+    Vertex-centred coarsening of odd grids (fine 2i -> coarse i; coarse voxels are free where
+    their fine twin is, the faces fixed), full-weighting restriction R = P^T / 8 and trilinear
+    prolongation P written as shifted slices, the coarse operator rediscretised at twice the
+    spacing, ``sweeps`` damped-Jacobi sweeps before and after (symmetric, so M is SPD for CG),
+    and 20 sweeps on the coarsest grid. A grid with an even size is not coarsened further.
     """
+
+    def __init__(self, free: torch.Tensor, spacing, sweeps: int = 1, omega: float = 0.8,
+                 smallest: int = 9):
+        self.sweeps, self.omega = sweeps, omega
+        self.levels = []
+        spacing = tuple(float(d) for d in spacing)
+        while True:
+            diag = 2 * sum(weights(spacing))
+            self.levels.append((free, _Operator(free, spacing), omega / diag))
+            if min(free.shape) < 2 * smallest - 1 or any(n % 2 == 0 for n in free.shape):
+                break
+            free = free[::2, ::2, ::2].clone()
+            free[[0, -1]] = free[:, [0, -1]] = free[:, :, [0, -1]] = 0
+            spacing = tuple(2 * d for d in spacing)
+
+    def __call__(self, r: torch.Tensor) -> torch.Tensor:
+        return self._cycle(r, 0)
+
+    def _smooth(self, x, r, level, sweeps):
+        free, operator, step = self.levels[level]
+        for _ in range(sweeps):
+            x = x + step * (r - operator(x)) * free
+        return x
+
+    def _cycle(self, r: torch.Tensor, level: int) -> torch.Tensor:
+        free, operator, step = self.levels[level]
+        x = step * r * free                       # the first sweep from x = 0
+        if level == len(self.levels) - 1:
+            return self._smooth(x, r, level, 19)
+        x = self._smooth(x, r, level, self.sweeps - 1)
+        coarse = _restrict((r - operator(x)) * free) * self.levels[level + 1][0]
+        x = x + _prolong(self._cycle(coarse, level + 1), r.shape) * free
+        return self._smooth(x, r, level, self.sweeps)
+
+
+def _restrict(fine: torch.Tensor) -> torch.Tensor:
+    """Full weighting (1/4, 1/2, 1/4 along each axis) from an odd grid n to (n + 1) / 2."""
+    for axis in range(3):
+        f = fine.movedim(axis, 0)
+        coarse = 0.5 * f[0::2]
+        odd = 0.25 * f[1::2]
+        coarse[:-1] += odd
+        coarse[1:] += odd
+        fine = coarse.movedim(0, axis)
+    return fine
+
+
+def _prolong(coarse: torch.Tensor, shape) -> torch.Tensor:
+    """Trilinear interpolation from (n + 1) / 2 back to the odd grid n (the transpose of
+    :func:`_restrict`, times 8)."""
+    for axis in range(3):
+        c = coarse.movedim(axis, 0)
+        fine = torch.empty((shape[axis], *c.shape[1:]), dtype=c.dtype, device=c.device)
+        fine[0::2] = c
+        torch.add(c[:-1], c[1:], out=fine[1::2]).mul_(0.5)
+        coarse = fine.movedim(0, axis)
+    return coarse
+
+
+def _pcg(fixed, values, spacing, init, tol, max_iter, preconditioner) -> LaplaceResult:
+    """Preconditioned conjugate gradients for the free voxels; ``fixed`` (bool) voxels keep
+    ``values``. The grid's outer faces must be fixed (the caller pads). Stops at
+    ||r|| / ||b|| < tol (the true residual is reported)."""
     free = (~fixed).to(init.dtype)
     operator = _Operator(free, spacing)
     boundary = values * fixed.to(init.dtype)
     b = torch.zeros_like(init)
     b[1:-1, 1:-1, 1:-1] = neighbour_sum(boundary, spacing)
     b *= free
+    precondition = preconditioner(free) if preconditioner else None
     x = init * free
     r = b - operator(x)
-    p = r.clone()
-    rr = torch.dot(r.flatten(), r.flatten())
+    z = precondition(r) if precondition else r
+    p = z.clone()
+    rz = torch.dot(r.flatten(), z.flatten())
     bnorm = float(torch.linalg.vector_norm(b)) or 1.0
     it = 0
-    while it < max_iter and float(rr.sqrt()) / bnorm > tol:
+    while it < max_iter and float(torch.linalg.vector_norm(r)) / bnorm > tol:
         ap = operator(p)
-        alpha = rr / torch.dot(p.flatten(), ap.flatten())
+        alpha = rz / torch.dot(p.flatten(), ap.flatten())
         x.add_(p * alpha)
         r.sub_(ap * alpha)
-        rr_new = torch.dot(r.flatten(), r.flatten())
-        p.mul_(rr_new / rr).add_(r)
-        rr = rr_new
+        z = precondition(r) if precondition else r
+        rz_new = torch.dot(r.flatten(), z.flatten())
+        p.mul_(rz_new / rz).add_(z)
+        rz = rz_new
         it += 1
     # the recursive residual drifts in float32: report the true one
     true = b - operator(x)
     return LaplaceResult(x + boundary, it, float(torch.linalg.vector_norm(true)) / bnorm)
+
+
+def cg(fixed, values, spacing, init, tol, max_iter) -> LaplaceResult:
+    """Plain conjugate gradients (see :func:`_pcg`)."""
+    return _pcg(fixed, values, spacing, init, tol, max_iter, None)
+
+
+def multigrid(fixed, values, spacing, init, tol, max_iter) -> LaplaceResult:
+    """Conjugate gradients preconditioned by a :class:`Multigrid` V-cycle (see :func:`_pcg`)."""
+    return _pcg(fixed, values, spacing, init, tol, max_iter,
+                lambda free: Multigrid(free, spacing))
 
 
 def jacobi(fixed: torch.Tensor, values: torch.Tensor, spacing, init: torch.Tensor, tol: float,
@@ -104,9 +187,9 @@ def jacobi(fixed: torch.Tensor, values: torch.Tensor, spacing, init: torch.Tenso
     return LaplaceResult(h, it, res)
 
 
-SOLVERS = {"cg": cg, "jacobi": jacobi}
+SOLVERS = {"multigrid": multigrid, "cg": cg, "jacobi": jacobi}
 
 
-def solve_laplace(fixed, values, spacing, init, tol=1e-4, max_iter=20000, method="cg"):
+def solve_laplace(fixed, values, spacing, init, tol=1e-4, max_iter=20000, method="multigrid"):
     """Solve Delta h = 0 on the free voxels with h = values on ``fixed`` (see :data:`SOLVERS`)."""
     return SOLVERS[method](fixed, values, spacing, init, tol, max_iter)
