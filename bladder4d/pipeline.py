@@ -258,11 +258,12 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
             field = geodesic_field(mask, seq.affine, config["feature"], f"{source} frame {t}",
                                    device, previous=field)
             values = field.sample(traj[i])
-            surface = TriangleSurface(*mask_surface(mask, seq.affine, 0.0))
-            far = surface.distance(traj[i]).mean()
-            if far > 2 * seq.spacing.max():
-                raise BadInput(f"frame {t}: the points are {far:.1f} mm from the surface on "
-                               "average: made from another sequence?")
+            if i == 0:  # points of another sequence show at the first frame
+                surface = TriangleSurface(*mask_surface(mask, seq.affine, 0.0))
+                far = surface.distance(traj[i]).mean()
+                if far > 2 * seq.spacing.max():
+                    raise BadInput(f"frame {t}: the points are {far:.1f} mm from the surface "
+                                   "on average: made from another sequence?")
             values.update({f"covariance/{k}": v for k, v in
                            covariance_features(traj[i], config["feature"]["knn"]).items()})
             if reference is not None:

@@ -229,3 +229,15 @@ def test_previous_frame_warm_start_saves_iterations_not_accuracy():
     assert defined.sum() >= 0.99 * np.isfinite(cold.thickness).sum()
     # both converged to the tolerance: G agrees to a small fraction of a voxel
     assert np.abs(warm.thickness[defined] - cold.thickness[defined]).max() < 0.05
+
+
+def test_a_second_component_is_dropped_with_a_warning(caplog):
+    n, a = 64, 14.0
+    single = ball(n, a, (30, 31.5, 31.5))
+    pair = single | ball(n, 4.0, (55, 31.5, 31.5))
+    pts = _sphere_points(100, a - 0.5, np.array([30, 31.5, 31.5]))
+    with caplog.at_level("WARNING", logger="bladder4d"):
+        f_pair = geodesic_field(pair, np.eye(4), P, "pair").sample(pts)["geodesic"]
+    assert "largest of 2 components" in caplog.text
+    f_single = geodesic_field(single, np.eye(4), P).sample(pts)["geodesic"]
+    assert np.allclose(f_pair, f_single)

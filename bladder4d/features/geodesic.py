@@ -31,6 +31,7 @@ from scipy.spatial import cKDTree
 from bladder4d.errors import BadInput
 from bladder4d.features.laplace import solve_laplace
 from bladder4d.io.nifti import voxel_sizes
+from bladder4d.mesh.surface import largest_component
 
 log = logging.getLogger("bladder4d")
 
@@ -293,6 +294,7 @@ def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
     """
     started = time.perf_counter()
     spacing = voxel_sizes(affine)
+    mask = largest_component(mask, name)  # warns when it drops other components
     length, centre = principal_axis_length(mask, affine)
     radius = params["radius_factor"] * length
     # working grid: the sphere's bounding box plus a margin, in the image's index space
