@@ -26,14 +26,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy import ndimage
 
 from bladder4d import config, phantom, pipeline
 from bladder4d.geometry import TriangleSurface
 from bladder4d.io import open_sequence
-from bladder4d.io.nifti import apply_affine
 from bladder4d.io.stagefile import read_stage
 from bladder4d.mesh import mask_surface
+from bladder4d.mesh.surface import boundary_voxel_centres
 
 
 def truth_error(tracked: np.ndarray, truth_path: Path) -> np.ndarray:
@@ -51,12 +50,6 @@ def contour_error(tracked: np.ndarray, seq_path: Path) -> np.ndarray:
                      .distance(points).mean() for t, points in enumerate(tracked)])
 
 
-def boundary_points(mask: np.ndarray, affine: np.ndarray) -> np.ndarray:
-    """World coordinates of the boundary voxel centres (the paper's contour points)."""
-    edge = mask & ~ndimage.binary_erosion(mask, ndimage.generate_binary_structure(3, 1))
-    return apply_affine(affine, np.argwhere(edge).astype(float))
-
-
 def run_deformetrica(python: str, seq_path: Path, source: np.ndarray, cfg: dict, tmp: Path,
                      subsample: int, threads: int) -> tuple[np.ndarray, np.ndarray]:
     seq = open_sequence(seq_path)
@@ -64,7 +57,7 @@ def run_deformetrica(python: str, seq_path: Path, source: np.ndarray, cfg: dict,
     arrays = {"source": source, "kernel_width": cfg["track"]["kernel_width"],
               "time_points": cfg["track"]["time_points"], "max_iterations": 100}
     for t in range(1, seq.n_frames):
-        pts = boundary_points(seq.frame(t), seq.affine)
+        pts = boundary_voxel_centres(seq.frame(t), seq.affine)
         if subsample and len(pts) > subsample:
             pts = pts[rng.choice(len(pts), subsample, replace=False)]
         arrays[f"target_{t}"] = pts

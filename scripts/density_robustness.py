@@ -14,11 +14,11 @@ import argparse
 
 import numpy as np
 import torch
-from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from bladder4d import config
 from bladder4d.features import covariance_features, geodesic_field
+from bladder4d.mesh.surface import boundary_voxel_centres
 
 AXES = np.array([40.0, 28.0, 20.0])
 
@@ -36,13 +36,6 @@ def shape_mask(size: float) -> tuple[np.ndarray, np.ndarray]:
     return r <= 1 + bump, affine
 
 
-def contour_points(mask: np.ndarray, affine: np.ndarray) -> np.ndarray:
-    """World coordinates (mm) of the boundary voxel centres (inside, 6-connected to outside)."""
-    edge = mask & ~ndimage.binary_erosion(mask, ndimage.generate_binary_structure(3, 1))
-    ijk = np.argwhere(edge).astype(float)
-    return ijk @ affine[:3, :3].T + affine[:3, 3]
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=float, nargs="+", default=[1.0, 3.0, 7.0])
@@ -54,7 +47,7 @@ def main() -> None:
     results = {}
     for size in args.sizes:
         mask, affine = shape_mask(size)
-        points = contour_points(mask, affine)
+        points = boundary_voxel_centres(mask, affine)
         geodesic = geodesic_field(mask, affine, params).sample(points)["geodesic"]
         curvature = covariance_features(points, args.k)["curvature"]
         results[size] = (points, {"geodesic": geodesic, "curvature": curvature})

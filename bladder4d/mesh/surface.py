@@ -33,6 +33,13 @@ def largest_component(mask: np.ndarray, name: str = "mask") -> np.ndarray:
     return ndimage.binary_fill_holes(labels == keep)
 
 
+def boundary_voxel_centres(mask: np.ndarray, affine: np.ndarray) -> np.ndarray:
+    """(P, 3) world mm of the boundary voxel centres (inside voxels with a 6-neighbour
+    outside): the paper's contour points."""
+    edge = mask & ~ndimage.binary_erosion(mask, ndimage.generate_binary_structure(3, 1))
+    return apply_affine(affine, np.argwhere(edge).astype(float))
+
+
 def mask_surface(
     mask: np.ndarray, affine: np.ndarray, smoothing_mm: float = 0.0, name: str = "mask"
 ) -> tuple[np.ndarray, np.ndarray]:
