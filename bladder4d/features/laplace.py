@@ -78,19 +78,20 @@ class Multigrid:
         return self._cycle(r, 0)
 
     def _smooth(self, x, r, level, sweeps):
-        free, operator, step = self.levels[level]
-        for _ in range(sweeps):
-            x = x + step * (r - operator(x)) * free
+        _, operator, step = self.levels[level]
+        for _ in range(sweeps):  # in place; r and A x vanish on fixed voxels, so x stays masked
+            x.add_(r - operator(x), alpha=step)
         return x
 
     def _cycle(self, r: torch.Tensor, level: int) -> torch.Tensor:
+        """One V-cycle from x = 0 for a residual ``r`` that vanishes on the fixed voxels."""
         free, operator, step = self.levels[level]
-        x = step * r * free                       # the first sweep from x = 0
+        x = r * step                              # the first sweep from x = 0
         if level == len(self.levels) - 1:
             return self._smooth(x, r, level, 19)
         x = self._smooth(x, r, level, self.sweeps - 1)
-        coarse = _restrict((r - operator(x)) * free) * self.levels[level + 1][0]
-        x = x + _prolong(self._cycle(coarse, level + 1), r.shape) * free
+        coarse = _restrict(r - operator(x)).mul_(self.levels[level + 1][0])
+        x.add_(_prolong(self._cycle(coarse, level + 1), r.shape).mul_(free))
         return self._smooth(x, r, level, self.sweeps)
 
 
