@@ -41,20 +41,32 @@ def boundary_voxel_centres(mask: np.ndarray, affine: np.ndarray) -> np.ndarray:
 
 
 def mask_surface(
-    mask: np.ndarray, affine: np.ndarray, smoothing_mm: float = 0.0, name: str = "mask"
+    mask: np.ndarray, affine: np.ndarray, smoothing_mm: float = 0.0, name: str = "mask",
+    step: int = 1,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Marching-cubes surface of a binary mask: vertices (V, 3) world mm, triangles (F, 3).
 
-    The mask is reduced to its largest component, cavities are filled, it is padded so that an
-    organ touching the border still closes, optionally smoothed (Gaussian, sigma in mm), and
-    contoured at 0.5. Triangles are oriented outward also when det(affine) < 0.
+    The mask is reduced to its largest component with its cavities filled, then contoured by
+    :func:`solid_surface`.
     """
-    solid = largest_component(mask, name).astype(np.float32)
-    pad = 2 + int(np.ceil(3 * smoothing_mm / voxel_sizes(affine).min())) if smoothing_mm else 2
-    solid = np.pad(solid, pad)
+    return solid_surface(largest_component(mask, name), affine, smoothing_mm, step)
+
+
+def solid_surface(
+    solid: np.ndarray, affine: np.ndarray, smoothing_mm: float = 0.0, step: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
+    """Marching-cubes surface (world mm) of one solid component (bool, X, Y, Z).
+
+    Padded so that an organ touching the border still closes, optionally smoothed (Gaussian,
+    sigma in mm), contoured at 0.5 with marching-cubes ``step`` (voxels; > 1 is coarser).
+    Triangles are oriented outward also when det(affine) < 0.
+    """
+    spacing = voxel_sizes(affine)
+    pad = 2 + int(np.ceil(3 * smoothing_mm / spacing.min())) if smoothing_mm else 2
+    solid = np.pad(solid.astype(np.float32), pad)
     if smoothing_mm > 0:
-        solid = ndimage.gaussian_filter(solid, smoothing_mm / voxel_sizes(affine))
-    verts, faces, _, _ = marching_cubes(solid, 0.5, allow_degenerate=False)
+        solid = ndimage.gaussian_filter(solid, smoothing_mm / spacing)
+    verts, faces, _, _ = marching_cubes(solid, 0.5, step_size=step, allow_degenerate=False)
     world = apply_affine(affine, verts - pad)
     faces = faces.astype(np.int64)
     if signed_volume(world, faces) < 0:

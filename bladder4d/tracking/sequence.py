@@ -9,28 +9,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from scipy import ndimage
-from skimage.measure import marching_cubes
 
 from bladder4d.errors import BadInput, RunFailed
 from bladder4d.geometry import TriangleSurface
-from bladder4d.io.nifti import Sequence, apply_affine, voxel_sizes
-from bladder4d.mesh import QuadMesh, inverted_faces, mask_surface
-from bladder4d.mesh.surface import largest_component
+from bladder4d.io.nifti import Sequence
+from bladder4d.mesh import QuadMesh, inverted_faces
+from bladder4d.mesh.surface import largest_component, solid_surface
 from bladder4d.tracking.attachments import Target
 from bladder4d.tracking.register import grid_control_points, register
 
 log = logging.getLogger("bladder4d")
-
-
-def contour(mask: np.ndarray, affine: np.ndarray, smoothing_mm: float, step: int):
-    """A frame's contour as a marching-cubes surface (world mm), built like the t=0 mesh's."""
-    spacing = voxel_sizes(affine)
-    solid = np.pad(largest_component(mask).astype(np.float32), 3)
-    if smoothing_mm > 0:
-        solid = ndimage.gaussian_filter(solid, smoothing_mm / spacing)
-    verts, tris, _, _ = marching_cubes(solid, 0.5, step_size=step, allow_degenerate=False)
-    return apply_affine(affine, verts - 3), tris.astype(np.int64)
 
 
 @dataclass
@@ -75,8 +63,10 @@ def track(
         if t in done:
             continue
         started = time.perf_counter()
-        mask = seq.frame(t)
-        raw = TriangleSurface(*mask_surface(mask, seq.affine, 0.0, name=f"{seq.name} frame {t}"))
+        # one cleaning of the frame serves both surfaces: the raw one (the contour error) and
+        # the smoothed target, contoured like the t = 0 mesh
+        solid = largest_component(seq.frame(t), f"{seq.name} frame {t}")
+        raw = TriangleSurface(*solid_surface(solid, seq.affine))
         if not state.frames:
             dist = raw.distance(mesh.vertices)
             if dist.mean() > 2 * seq.spacing.max():
@@ -89,7 +79,7 @@ def track(
             if on_frame:
                 on_frame(state)
             continue
-        verts, tris = contour(mask, seq.affine, smoothing, p["contour_step"])
+        verts, tris = solid_surface(solid, seq.affine, smoothing, p["contour_step"])
         target = Target.from_surface(verts - centre, tris, p["attachment_width"], dtype,
                                      cell=p["attachment_cell"])
         start = mesh.vertices if p["mode"] == "anchored" else state.trajectories[-1]
