@@ -91,3 +91,27 @@ def test_bad_track_inputs(phantom_files, tmp_path):
     with pytest.raises(BadInput, match="at least 2"):
         pipeline.track_stage(seq, tmp_path / "t.h5", cfg, None, "0:1", None, False, False)
     assert not (tmp_path / "t.h5").exists()
+
+
+def test_varifold_tensor_form_and_cell_summary_against_a_direct_sum():
+    from bladder4d.mesh import mask_surface
+    from bladder4d.tracking.attachments import Target, varifold
+    from tests.conftest import ball
+
+    verts, tris = mask_surface(ball(28, 8.0), np.eye(4), 0.5)
+    exact = Target.from_surface(verts, tris, 4.0, torch.float64)
+    summed = Target.from_surface(verts, tris, 4.0, torch.float64, cell=2.0)
+    assert len(summed.cell_centres) < len(exact.cell_centres) / 3
+    # the unoriented varifold self-product by its definition, in numpy
+    c, n = exact.centres.numpy(), exact.normals.numpy()
+    k = np.exp(-((c[:, None] - c[None]) ** 2).sum(-1) / 4.0**2)
+    norms = np.linalg.norm(n, axis=1)
+    direct = (k * (n @ n.T) ** 2 / np.outer(norms, norms)).sum()
+    assert exact.self_varifold == pytest.approx(direct, rel=1e-10)
+    assert summed.self_varifold == pytest.approx(direct, rel=0.01)
+    # a moved source: the summary changes the distance by little
+    moved = torch.as_tensor(verts * 1.05 + 0.3)
+    faces = torch.as_tensor(tris)
+    d_exact, d_summed = float(varifold(moved, faces, exact)), float(varifold(moved, faces, summed))
+    assert d_summed == pytest.approx(d_exact, rel=0.03)
+    assert float(varifold(exact.points, faces, exact)) == pytest.approx(0.0, abs=1e-9)
