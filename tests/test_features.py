@@ -241,3 +241,15 @@ def test_a_second_component_is_dropped_with_a_warning(caplog):
     assert "largest of 2 components" in caplog.text
     f_single = geodesic_field(single, np.eye(4), P).sample(pts)["geodesic"]
     assert np.allclose(f_pair, f_single)
+
+
+def test_principal_axis_length_from_projections_equals_a_pca_of_the_points():
+    from bladder4d.features.geodesic import principal_axis_length
+
+    mask = np.random.default_rng(0).random((30, 40, 25)) > 0.7
+    affine = np.array([[0.9, 0.1, 0, 3], [0, 1.2, 0.2, -5], [0.1, 0, 1.5, 2], [0, 0, 0, 1.0]])
+    length, centroid = principal_axis_length(mask, affine)
+    world = np.argwhere(mask) @ affine[:3, :3].T + affine[:3, 3]
+    cov = np.cov((world - world.mean(0)).T, bias=True)
+    assert length == pytest.approx(2 * np.sqrt(5 * np.linalg.eigvalsh(cov)[-1]), rel=1e-12)
+    assert np.allclose(centroid, world.mean(0), atol=1e-10)

@@ -73,12 +73,30 @@ class GeodesicField:
 
 
 def principal_axis_length(mask: np.ndarray, affine: np.ndarray) -> tuple[float, np.ndarray]:
-    """(l, centroid): l = 2 sqrt(5 lambda_max) mm from a PCA of the voxel centres in world mm."""
-    ijk = np.argwhere(mask).astype(np.float64)
-    world = ijk @ affine[:3, :3].T + affine[:3, 3]
-    centroid = world.mean(0)
-    cov = np.cov((world - centroid).T, bias=True)
-    return 2.0 * np.sqrt(5.0 * np.linalg.eigvalsh(cov)[-1]), centroid
+    """(l, centroid): l = 2 sqrt(5 lambda_max) mm from a PCA of the voxel centres in world mm.
+
+    The index-space moments come from the mask's projections (sums over one or two axes), so
+    no coordinate list is built; world = A index + b maps them exactly.
+    """
+    m = mask.astype(np.float64)
+    total = m.sum()
+    axes = [np.arange(n, dtype=np.float64) for n in mask.shape]
+    mean = np.array([(m.sum(axis=tuple(a for a in range(3) if a != d)) * axes[d]).sum()
+                     for d in range(3)]) / total
+    cov = np.empty((3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            if i == j:
+                proj = m.sum(axis=tuple(a for a in range(3) if a != i))
+                second = (proj * axes[i] ** 2).sum()
+            else:
+                proj = m.sum(axis=3 - i - j)                  # over the third axis: (i, j)
+                second = axes[i] @ proj @ axes[j]
+            cov[i, j] = cov[j, i] = second / total - mean[i] * mean[j]
+    linear = affine[:3, :3]
+    world_cov = linear @ cov @ linear.T
+    centroid = linear @ mean + affine[:3, 3]
+    return 2.0 * np.sqrt(5.0 * np.linalg.eigvalsh(world_cov)[-1]), centroid
 
 
 def _upwind_table(h: np.ndarray, region: np.ndarray, spacing, lower: bool, real=np.float64):
@@ -130,9 +148,12 @@ def _ordered_solve(values: np.ndarray, flat, nbrs, wts):
     wsum = wts.sum(0)
     stuck = wsum <= 0                        # no upwind neighbour: a local extremum of h
     scale = 1 / np.where(stuck, 1, wsum).astype(wts.dtype)  # rows scaled to a unit diagonal
-    known = np.where(col < 0, out[nbrs], 0).astype(wts.dtype)
-    rhs = np.where(stuck, 0, (1 + (wts * known).sum(0)) * scale).astype(wts.dtype)
-    del known, wsum
+    # known neighbours (outside ``flat``: the boundary values) move to the right-hand side
+    outer = np.nonzero(col < 0)
+    known = np.zeros(n, dtype=wts.dtype)
+    np.add.at(known, outer[1], wts[outer] * out[nbrs[outer]])
+    rhs = np.where(stuck, 0, (1 + known) * scale).astype(wts.dtype)
+    del known, wsum, outer
     # CSR built directly: per row the links (earlier columns; absent ones carry column n and
     # are dropped), then the unit diagonal; scipy sorts the few columns of each row
     cols = [np.where((col[d] >= 0) & (wts[d] > 0), col[d], n) for d in range(3)]
@@ -202,7 +223,9 @@ def thickness_between(inner, fixed, values, guess, l0_start, l1_start, spacing, 
     l0 = np.where(inner, l0_start, 0).astype(real)
     l1 = np.where(fixed & ~inner, l1_start, 0).astype(real)
     # L1 is also needed on the inner rim so that vertices next to S_in interpolate cleanly
-    rim = inner & ndimage.binary_dilation(shell, cross)
+    box = tuple(slice(max(b.start - 1, 0), b.stop + 1) for b in _bounding_box(inner))
+    rim = np.zeros_like(inner)
+    rim[box] = inner[box] & ndimage.binary_dilation(shell[box], cross)
     l0_region = shell
     if near is not None and (near & shell).any():
         l0_region = shell & (h <= h[near & shell].max())
