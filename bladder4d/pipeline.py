@@ -17,6 +17,7 @@ from bladder4d.geometry import TriangleSurface
 from bladder4d.io import atomic_path, open_sequence, read_stage, write_stage
 from bladder4d.mesh import QuadMesh, load_mesh_file, mask_surface, quad_remesh
 from bladder4d.mesh.remesh import quality
+from bladder4d.mesh.surface import largest_component, solid_surface
 
 log = logging.getLogger("bladder4d")
 
@@ -253,13 +254,14 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
     field = None
     try:
         for i, t in enumerate(frame_ids):
-            mask = seq.frame(int(t))
+            name = f"{source} frame {t}"
+            solid = largest_component(seq.frame(int(t)), name)  # warns once per frame
             # warm start: the previous frame's Laplace solution is the initial guess
-            field = geodesic_field(mask, seq.affine, config["feature"], f"{source} frame {t}",
-                                   device, previous=field)
+            field = geodesic_field(solid, seq.affine, config["feature"], name, device,
+                                   previous=field)
             values = field.sample(traj[i])
             if i == 0:  # points of another sequence show at the first frame
-                surface = TriangleSurface(*mask_surface(mask, seq.affine, 0.0))
+                surface = TriangleSurface(*solid_surface(solid, seq.affine))
                 far = surface.distance(traj[i]).mean()
                 if far > 2 * seq.spacing.max():
                     raise BadInput(f"frame {t}: the points are {far:.1f} mm from the surface "

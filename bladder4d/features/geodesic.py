@@ -317,8 +317,15 @@ def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
     """
     started = time.perf_counter()
     spacing = voxel_sizes(affine)
-    mask = largest_component(mask, name)  # warns when it drops other components
-    length, centre = principal_axis_length(mask, affine)
+    if not mask.any():
+        raise BadInput(f"{name}: empty mask")
+    # the organ's bounding box: a large image (a label map) costs no more than the organ
+    box = _bounding_box(mask, pad=1)
+    offset = np.array([b.start for b in box])
+    solid = largest_component(mask[box], name)  # warns when it drops other components
+    to_image = np.eye(4)
+    to_image[:3, 3] = offset
+    length, centre = principal_axis_length(solid, affine @ to_image)
     radius = params["radius_factor"] * length
     # working grid: the sphere's bounding box plus a margin, in the image's index space
     centre_idx = np.linalg.solve(affine[:3, :3], centre - affine[:3, 3])
@@ -326,10 +333,9 @@ def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
     lo = np.floor(centre_idx).astype(int) - half
     shape = 2 * half + 1
     work = np.zeros(shape, dtype=bool)
-    src_lo, src_hi = np.maximum(lo, 0), np.minimum(lo + shape, mask.shape)
-    dst_lo = src_lo - lo
-    work[tuple(slice(a, a + (b - c)) for a, b, c in zip(dst_lo, src_hi, src_lo, strict=True))] = \
-        mask[tuple(slice(c, b) for c, b in zip(src_lo, src_hi, strict=True))]
+    src_lo, src_hi = np.maximum(lo, offset), np.minimum(lo + shape, offset + solid.shape)
+    work[tuple(slice(a - o, b - o) for a, b, o in zip(src_lo, src_hi, lo, strict=True))] = \
+        solid[tuple(slice(a - o, b - o) for a, b, o in zip(src_lo, src_hi, offset, strict=True))]
 
     inner, l0_start, erosion = _inner_boundary(work, spacing, length, params, name)
 

@@ -19,10 +19,19 @@ MIN_VOXELS = 27  # fewer voxels than a 3x3x3 cube cannot make a meaningful organ
 
 
 def largest_component(mask: np.ndarray, name: str = "mask") -> np.ndarray:
-    """The largest 6-connected component with its internal cavities filled."""
-    labels, n = ndimage.label(mask)
-    if n == 0:
+    """The largest 6-connected component with its internal cavities filled (same shape).
+
+    Labelling and filling run on the mask's bounding box (plus one voxel), which on a large
+    label map is most of the cost saved.
+    """
+    mask = np.asarray(mask, dtype=bool)
+    hits = [np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != d)))
+            for d in range(3)]
+    if not len(hits[0]):
         raise BadInput(f"{name}: empty mask")
+    box = tuple(slice(max(h[0] - 1, 0), min(h[-1] + 2, n)) for h, n in zip(hits, mask.shape,
+                                                                              strict=True))
+    labels, n = ndimage.label(mask[box])
     sizes = np.bincount(labels.ravel())[1:]
     keep = int(sizes.argmax()) + 1
     if n > 1:
@@ -30,7 +39,10 @@ def largest_component(mask: np.ndarray, name: str = "mask") -> np.ndarray:
                     name, n, sizes.max(), sizes.sum() - sizes.max())
     if sizes.max() < MIN_VOXELS:
         raise BadInput(f"{name}: only tiny specks ({sizes.max()} voxels at most); no organ found")
-    return ndimage.binary_fill_holes(labels == keep)
+    solid = np.zeros(mask.shape, dtype=bool)
+    # a zero rim all round: what touches the image border is outside, as on the full image
+    solid[box] = ndimage.binary_fill_holes(np.pad(labels == keep, 1))[1:-1, 1:-1, 1:-1]
+    return solid
 
 
 def boundary_voxel_centres(mask: np.ndarray, affine: np.ndarray) -> np.ndarray:
