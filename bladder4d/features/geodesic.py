@@ -223,7 +223,7 @@ def thickness_between(inner, fixed, values, guess, l0_start, l1_start, spacing, 
     l0 = np.where(inner, l0_start, 0).astype(real)
     l1 = np.where(fixed & ~inner, l1_start, 0).astype(real)
     # L1 is also needed on the inner rim so that vertices next to S_in interpolate cleanly
-    box = tuple(slice(max(b.start - 1, 0), b.stop + 1) for b in _bounding_box(inner))
+    box = _bounding_box(inner, pad=1)
     rim = np.zeros_like(inner)
     rim[box] = inner[box] & ndimage.binary_dilation(shell[box], cross)
     l0_region = shell
