@@ -83,7 +83,7 @@ def track(source, mesh_path, frames_text, label, resume, mode, attachment, devic
     cfg = config_mod.load(config_path, {"track": {"mode": mode, "attachment": attachment}})
     output = Path(output) if output else default_output(source, "_track.h5")
     return pipeline.track_stage(Path(source), output, cfg, mesh_path, frames_text, label,
-                                resume, progress)
+                                resume, progress, device)
 
 
 @main.command()

@@ -121,7 +121,7 @@ def _progress(total: int, desc: str, enabled: bool):
 
 def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None,
                 frames_text: str | None, label: int | None, resume: bool,
-                progress: bool = True) -> dict:
+                progress: bool = True, device: str = "cpu") -> dict:
     from bladder4d.cli import parse_frames
     from bladder4d.tracking.sequence import TrackState, track
 
@@ -160,7 +160,7 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
             _write_track(checkpoint, st, mesh, seq, config, sources, mesh_record)
 
     try:
-        state = track(seq, mesh, frames, config, state, on_frame)
+        state = track(seq, mesh, frames, config, state, on_frame, device)
     finally:
         bar.close()
     _write_track(output, state, mesh, seq, config, sources, mesh_record)

@@ -44,13 +44,15 @@ def track(
     config: dict,
     state: TrackState | None = None,
     on_frame: Callable[[TrackState], None] | None = None,
+    device: str = "cpu",
 ) -> TrackState:
     """Track ``mesh`` (on frame ``frames[0]``) through ``frames`` of ``seq``.
 
     Mode ``anchored``: the first mesh is registered to every frame's contour, warm-started from
     the previous frame's momenta (no accumulation of errors). Mode ``sequential`` (the paper):
     frame t's tracked mesh is registered to frame t+1's contour. ``on_frame`` is called after each
-    frame (checkpointing, progress). Returns the state with (T, N, 3) world-mm trajectories.
+    frame (checkpointing, progress). The registrations run on the torch ``device``. Returns the
+    state with (T, N, 3) world-mm trajectories.
     """
     p = config["track"]
     smoothing = config["mesh"]["smoothing"]
@@ -81,28 +83,30 @@ def track(
             continue
         verts, tris = solid_surface(solid, seq.affine, smoothing, p["contour_step"])
         target = Target.from_surface(verts - centre, tris, p["attachment_width"], dtype,
-                                     cell=p["attachment_cell"])
+                                     device, cell=p["attachment_cell"])
         start = mesh.vertices if p["mode"] == "anchored" else state.trajectories[-1]
-        source = Target.from_surface(start - centre, faces_tri, p["attachment_width"], dtype)
+        source = Target.from_surface(start - centre, faces_tri, p["attachment_width"], dtype,
+                                     device)
         controls = None
         if p["controls"] == "grid":
             grid = grid_control_points(start - centre, p["control_spacing"], p["kernel_width"] / 2)
-            controls = torch.as_tensor(grid, dtype=dtype)
-        momenta = None if state.momenta is None else torch.as_tensor(state.momenta, dtype=dtype)
+            controls = torch.as_tensor(grid, dtype=dtype, device=device)
+        momenta = (None if state.momenta is None
+                   else torch.as_tensor(state.momenta, dtype=dtype, device=device))
         if momenta is not None and controls is not None and len(momenta) != len(controls):
             momenta = None
         try:
             result = register(source, target, p, controls, momenta)
         except RunFailed as exc:
             raise RunFailed(f"{seq.name}: frame {t}: {exc}") from None
-        vertices = result.vertices.double().numpy() + centre
+        vertices = result.vertices.double().cpu().numpy() + centre
         if not np.isfinite(vertices).all():
             raise RunFailed(f"{seq.name}: frame {t}: non-finite vertices")
         dist = raw.distance(vertices)
         inverted = inverted_faces(mesh, vertices)
         if len(inverted):
             log.warning("frame %d: %d inverted quads", t, len(inverted))
-        state.momenta = result.momenta.double().numpy()
+        state.momenta = result.momenta.double().cpu().numpy()
         state.add(t, vertices, error=dist.mean(), error_max=dist.max(),
                   error_p95=np.percentile(dist, 95), loss=result.loss,
                   attachment=result.attachment, iterations=result.iterations,
