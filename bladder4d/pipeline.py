@@ -255,17 +255,18 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
     try:
         for i, t in enumerate(frame_ids):
             name = f"{source} frame {t}"
-            solid = largest_component(seq.frame(int(t)), name)  # warns once per frame
-            # warm start: the previous frame's Laplace solution is the initial guess
-            field = geodesic_field(solid, seq.affine, config["feature"], name, device,
-                                   previous=field)
-            values = field.sample(traj[i])
+            mask = seq.frame(int(t))
             if i == 0:  # points of another sequence show at the first frame
-                surface = TriangleSurface(*solid_surface(solid, seq.affine))
+                mask = largest_component(mask, name)  # cleaned (and warned) once, for both
+                surface = TriangleSurface(*solid_surface(mask, seq.affine))
                 far = surface.distance(traj[i]).mean()
                 if far > 2 * seq.spacing.max():
                     raise BadInput(f"frame {t}: the points are {far:.1f} mm from the surface "
                                    "on average: made from another sequence?")
+            # warm start: the previous frame's Laplace solution is the initial guess
+            field = geodesic_field(mask, seq.affine, config["feature"], name, device,
+                                   previous=field)
+            values = field.sample(traj[i])
             values.update({f"covariance/{k}": v for k, v in
                            covariance_features(traj[i], config["feature"]["knn"]).items()})
             if reference is not None:

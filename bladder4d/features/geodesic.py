@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 from bladder4d.errors import BadInput
 from bladder4d.features.laplace import solve_laplace
 from bladder4d.io.nifti import voxel_sizes
-from bladder4d.mesh.surface import largest_component
+from bladder4d.mesh.surface import bounding_box, largest_component
 
 log = logging.getLogger("bladder4d")
 
@@ -223,7 +223,7 @@ def thickness_between(inner, fixed, values, guess, l0_start, l1_start, spacing, 
     l0 = np.where(inner, l0_start, 0).astype(real)
     l1 = np.where(fixed & ~inner, l1_start, 0).astype(real)
     # L1 is also needed on the inner rim so that vertices next to S_in interpolate cleanly
-    box = _bounding_box(inner, pad=1)
+    box = bounding_box(inner, pad=1)
     rim = np.zeros_like(inner)
     rim[box] = inner[box] & ndimage.binary_dilation(shell[box], cross)
     l0_region = shell
@@ -232,7 +232,7 @@ def thickness_between(inner, fixed, values, guess, l0_start, l1_start, spacing, 
     diagnostics = {"laplace_iterations": lap.iterations, "laplace_residual": lap.residual,
                    "laplace_seconds": laplace_seconds, "h": h.astype(np.float32, copy=False)}
     del lap
-    relax = params.get("length_solver", "ordered") == "relaxation"
+    relax = params["length_solver"] == "relaxation"
     tol, cap = params["length_tolerance"], params["max_iterations"]
     lengths, sweeps, change = [], [], 0.0
     # one table at a time: L0 on the shell up to the surface level, L1 on the shell and rim
@@ -254,15 +254,6 @@ def thickness_between(inner, fixed, values, guess, l0_start, l1_start, spacing, 
     return thickness, l0, l1, diagnostics
 
 
-def _bounding_box(mask: np.ndarray, pad: int = 0) -> tuple[slice, slice, slice]:
-    """Slices of the mask's bounding box grown by ``pad`` voxels (clipped to the grid)."""
-    box = []
-    for d in range(3):
-        hit = np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != d)))
-        box.append(slice(max(hit[0] - pad, 0), min(hit[-1] + 1 + pad, mask.shape[d])))
-    return tuple(box)
-
-
 def _inner_boundary(work: np.ndarray, spacing: np.ndarray, length: float, params: dict,
                     name: str) -> tuple[np.ndarray, np.ndarray, float]:
     """S_in and the L0 start values on it (<= 0 mm: minus the depth below the inner surface).
@@ -281,7 +272,7 @@ def _inner_boundary(work: np.ndarray, spacing: np.ndarray, length: float, params
         # depth below the mask surface, which lies half a step outside the last inside voxel
         # centres: the EDT to the nearest outside voxel centre minus half a step
         # (on the mask's bounding box plus one voxel: the EDT is the costly step)
-        box = _bounding_box(work)
+        box = bounding_box(work)
         padded = np.pad(work[box], 1)  # background all round, even where the box is the grid
         below = np.zeros(work.shape)
         below[box] = ndimage.distance_transform_edt(padded, sampling=spacing)[1:-1, 1:-1, 1:-1]
@@ -320,7 +311,7 @@ def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
     if not mask.any():
         raise BadInput(f"{name}: empty mask")
     # the organ's bounding box: a large image (a label map) costs no more than the organ
-    box = _bounding_box(mask, pad=1)
+    box = bounding_box(mask, pad=1)
     offset = np.array([b.start for b in box])
     solid = largest_component(mask[box], name)  # warns when it drops other components
     to_image = np.eye(4)
@@ -370,7 +361,7 @@ def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
     del dist
     # G is read at the organ surface: the mask's boundary band, one voxel either side
     cross = ndimage.generate_binary_structure(3, 1)
-    box = _bounding_box(work, pad=2)
+    box = bounding_box(work, pad=2)
     near = np.zeros_like(work)
     near[box] = ndimage.binary_dilation(work[box], cross) & ~ndimage.binary_erosion(work[box],
                                                                                   cross)

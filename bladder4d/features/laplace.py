@@ -170,6 +170,8 @@ def jacobi(fixed: torch.Tensor, values: torch.Tensor, spacing, init: torch.Tenso
     diag = 2 * sum(weights(spacing))
     h = torch.where(fixed, values, init)
     b = torch.zeros_like(h)
+    b[1:-1, 1:-1, 1:-1] = neighbour_sum(values * fixed, spacing)
+    bnorm = float(torch.linalg.vector_norm(b * free)) or 1.0
     res = float("inf")
     it = 0
     while it < max_iter:
@@ -180,9 +182,7 @@ def jacobi(fixed: torch.Tensor, values: torch.Tensor, spacing, init: torch.Tenso
         if it % 50 == 0 or it == max_iter:
             lap = torch.zeros_like(h)
             lap[1:-1, 1:-1, 1:-1] = laplacian(h, spacing)
-            b[1:-1, 1:-1, 1:-1] = neighbour_sum(values * fixed, spacing)
-            res = float(torch.linalg.vector_norm(lap * free)) / (
-                float(torch.linalg.vector_norm(b * free)) or 1.0)
+            res = float(torch.linalg.vector_norm(lap * free)) / bnorm
             if res < tol:
                 break
     return LaplaceResult(h, it, res)

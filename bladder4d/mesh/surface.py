@@ -18,6 +18,15 @@ log = logging.getLogger("bladder4d")
 MIN_VOXELS = 27  # fewer voxels than a 3x3x3 cube cannot make a meaningful organ surface
 
 
+def bounding_box(mask: np.ndarray, pad: int = 0) -> tuple[slice, slice, slice]:
+    """Slices of a non-empty mask's bounding box grown by ``pad`` voxels (clipped)."""
+    box = []
+    for d in range(3):
+        hit = np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != d)))
+        box.append(slice(max(hit[0] - pad, 0), min(hit[-1] + 1 + pad, mask.shape[d])))
+    return tuple(box)
+
+
 def largest_component(mask: np.ndarray, name: str = "mask") -> np.ndarray:
     """The largest 6-connected component with its internal cavities filled (same shape).
 
@@ -25,12 +34,9 @@ def largest_component(mask: np.ndarray, name: str = "mask") -> np.ndarray:
     label map is most of the cost saved.
     """
     mask = np.asarray(mask, dtype=bool)
-    hits = [np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != d)))
-            for d in range(3)]
-    if not len(hits[0]):
+    if not mask.any():
         raise BadInput(f"{name}: empty mask")
-    box = tuple(slice(max(h[0] - 1, 0), min(h[-1] + 2, n)) for h, n in zip(hits, mask.shape,
-                                                                              strict=True))
+    box = bounding_box(mask, pad=1)
     labels, n = ndimage.label(mask[box])
     sizes = np.bincount(labels.ravel())[1:]
     keep = int(sizes.argmax()) + 1

@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from torchdiffeq import odeint
 
-from bladder4d.tracking.kernels import gaussian, sq_distances
+from bladder4d.tracking.kernels import gaussian
 
 METHODS = ("euler", "midpoint", "rk4")
 
@@ -29,10 +29,16 @@ def hamiltonian(q: torch.Tensor, mu: torch.Tensor, sigma: float) -> torch.Tensor
 
 def hamiltonian_rhs(q: torch.Tensor, mu: torch.Tensor, sigma: float):
     """(dq/dt, dmu/dt), each (N, 3), in closed form for the Gaussian kernel."""
+    _, _, dq, dmu = _rhs_terms(q, mu, sigma)
+    return dq, dmu
+
+
+def _rhs_terms(q: torch.Tensor, mu: torch.Tensor, sigma: float):
+    """K(q, q), W = K * (mu mu^T), dq/dt = K mu and dmu/dt = (2 / sigma^2)(diag(W 1) q - W q)."""
     k = gaussian(q, q, sigma)
     w = k * (mu @ mu.T)
     dmu = (2.0 / sigma**2) * (w.sum(1, keepdim=True) * q - w @ q)
-    return k @ mu, dmu
+    return k, w, k @ mu, dmu
 
 
 class GeodesicRHS(torch.autograd.Function):
@@ -49,14 +55,11 @@ class GeodesicRHS(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, q, mu, x, sigma):
-        s = 1.0 / sigma**2
-        k = torch.exp(-s * sq_distances(q, q))
-        w = k * (mu @ mu.T)
-        g = torch.exp(-s * sq_distances(x, q))
+        k, w, dq, dmu = _rhs_terms(q, mu, sigma)
+        g = gaussian(x, q, sigma)
         ctx.save_for_backward(q, mu, x, k, w, g)
-        ctx.s = s
-        dmu = (2 * s) * (w.sum(1, keepdim=True) * q - w @ q)
-        return k @ mu, dmu, g @ mu
+        ctx.s = 1.0 / sigma**2
+        return dq, dmu, g @ mu
 
     @staticmethod
     def backward(ctx, a, b, c):
