@@ -7,7 +7,7 @@ from bladder4d import config
 from bladder4d.features import covariance_features, geodesic_field, strain
 from bladder4d.features.covariance import covariance_eigenvalues
 from bladder4d.features.geodesic import thickness_between
-from bladder4d.features.laplace import solve_laplace
+from bladder4d.features.laplace import Multigrid, multigrid_size, solve_laplace
 from bladder4d.features.stencils import neighbour_sum, neighbour_sum_conv3d
 from bladder4d.mesh import QuadMesh, mask_surface, quad_remesh
 from tests.conftest import ball, shared_file
@@ -46,6 +46,23 @@ def test_multigrid_preconditioned_cg_agrees_with_cg_in_few_iterations():
     assert multi.residual < 1e-10 and plain.residual < 1e-10
     assert torch.allclose(multi.h, plain.h, atol=1e-8)
     assert multi.iterations * 4 < plain.iterations
+
+
+def test_working_grids_are_padded_to_sizes_that_coarsen_fully():
+    for n in range(9, 400):
+        m = multigrid_size(n)
+        assert n <= m <= max(n + 2, 1.13 * n)
+        while m > 17:  # halving keeps it odd down to the coarsest grid
+            assert m % 2 == 1
+            m = (m + 1) // 2
+        assert m % 2 == 1
+    free = torch.ones((multigrid_size(127),) * 3)
+    free[[0, -1]] = free[:, [0, -1]] = free[:, :, [0, -1]] = 0
+    assert [level[0].shape[0] for level in Multigrid(free, (1, 1, 1)).levels] == [129, 65, 33,
+                                                                                 17, 9]
+    # (unpadded, a 127 grid stops coarsening at 64^3.) The feature's grids are padded:
+    field = geodesic_field(ball(60, 15.0), np.eye(4), P)
+    assert all(multigrid_size(n) == n for n in field.diagnostics["grid"])
 
 
 def test_axis_aligned_slab_thickness_is_exact():

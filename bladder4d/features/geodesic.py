@@ -29,7 +29,7 @@ from scipy.sparse.linalg import spsolve_triangular
 from scipy.spatial import cKDTree
 
 from bladder4d.errors import BadInput
-from bladder4d.features.laplace import solve_laplace
+from bladder4d.features.laplace import multigrid_size, solve_laplace
 from bladder4d.io.nifti import voxel_sizes
 from bladder4d.mesh.surface import bounding_box, largest_component
 
@@ -100,79 +100,87 @@ def principal_axis_length(mask: np.ndarray, affine: np.ndarray) -> tuple[float, 
 
 
 def _upwind_table(h: np.ndarray, region: np.ndarray, spacing, lower: bool, real=np.float64):
-    """The upwind system of L0 (``lower``) or L1 on the voxels of ``region``.
+    """The upwind system of L0 (``lower``) or L1 on the voxels of ``region``, in raster order.
 
-    Returns (flat, nbrs, wts): the voxels' flat indices in upwind-first order of h
-    (increasing for L0, decreasing for L1), their three upwind neighbours (3, n) (the lower-h
-    side for L0, the higher-h side for L1) and the weights |T_d| / dx_d (3, n) with
-    T = grad h / |grad h| (central differences). A neighbour that is not strictly upwind gets
-    weight 0 (it cannot inform the voxel), which makes the system causal: triangular in this
-    order. Indices are int32 where the grid allows (memory).
+    Returns (flat, nbrs, wts): the voxels' flat indices, their three upwind neighbours (3, n)
+    (the lower-h side for L0, the higher-h side for L1) and the weights |T_d| / dx_d (3, n)
+    with T = grad h / |grad h| (central differences). A neighbour that is not strictly upwind
+    gets weight 0 (it cannot inform the voxel), which makes the system causal: triangular in
+    increasing (L0) or decreasing (L1) order of h. Raster order keeps the neighbour reads
+    close in memory (they are the costly part); indices are int32 where the grid allows.
     """
     hf = h.ravel()
-    flat = np.flatnonzero(region)
-    order = np.argsort(hf[flat])
-    flat = flat[order if lower else order[::-1]]
-    del order
+    index = np.int32 if h.size < 2**31 else np.int64
+    flat = np.flatnonzero(region).astype(index, copy=False)
     here = hf[flat]
     strides = np.array(h.strides) // h.itemsize
-    nbrs = np.empty((3, len(flat)), dtype=np.int32 if h.size < 2**31 else np.int64)
+    nbrs = np.empty((3, len(flat)), dtype=index)
     wts = np.empty((3, len(flat)), dtype=real)
-    upwind = np.empty((3, len(flat)), dtype=bool)
+    norm = np.zeros(len(flat), dtype=real)
     for d in range(3):
         h_plus, h_minus = hf[flat + strides[d]], hf[flat - strides[d]]
-        wts[d] = np.abs(h_plus - h_minus) / (2 * spacing[d])
+        np.subtract(h_plus, h_minus, out=wts[d])
+        np.abs(wts[d], out=wts[d])
+        wts[d] *= 1 / (2 * spacing[d])
+        norm += wts[d] ** 2
         pick_minus = h_minus < h_plus if lower else h_minus > h_plus
-        nbrs[d] = flat + np.where(pick_minus, -strides[d], strides[d])
-        upwind[d] = (np.minimum(h_minus, h_plus) < here if lower
-                     else np.maximum(h_minus, h_plus) > here)
-    norm = np.sqrt((wts**2).sum(0)) + 1e-30
+        nbrs[d] = flat + np.where(pick_minus, -strides[d], strides[d]).astype(index)
+        upwind = (np.minimum(h_minus, h_plus) < here if lower
+                  else np.maximum(h_minus, h_plus) > here)
+        wts[d] *= upwind                    # not strictly upwind: no information
+    norm = 1 / (np.sqrt(norm) + 1e-30)
     for d in range(3):
-        wts[d] = np.where(upwind[d], wts[d] / norm / spacing[d], 0.0)
+        wts[d] *= norm / spacing[d]
     return flat, nbrs, wts
 
 
-def _ordered_solve(values: np.ndarray, flat, nbrs, wts):
-    """Solve sum_d w_d (L - L[nbr_d]) = 1 on ``flat`` voxels exactly: in upwind order the
-    system is lower triangular, so one sparse triangular solve gives what upwind relaxation
-    sweeps converge to (Yezzi & Prince 2003's ordered traversal). Other voxels keep ``values``.
+def _ordered_solve(values: np.ndarray, h: np.ndarray, flat, nbrs, wts, lower: bool):
+    """Solve sum_d w_d (L - L[nbr_d]) = 1 on ``flat`` voxels exactly: in increasing (``lower``)
+    or decreasing order of h the system is lower triangular, so one sparse triangular solve
+    gives what upwind relaxation sweeps converge to (Yezzi & Prince 2003's ordered traversal).
+    Other voxels keep ``values``.
     """
     n = len(flat)
     out = values.ravel().copy()
     if n == 0:
         return out.reshape(values.shape)
-    position = np.full(values.size, -1, dtype=nbrs.dtype)
-    position[flat] = np.arange(n, dtype=nbrs.dtype)
-    col = position[nbrs]                     # (3, n): -1 where the neighbour is known
-    del position
+    index = nbrs.dtype
+    order = np.argsort(h.ravel()[flat])
+    if not lower:
+        order = order[::-1]
+    rank = np.empty(n, dtype=index)            # raster row -> its row in upwind order
+    rank[order] = np.arange(n, dtype=index)
+    position = np.full(values.size, -1, dtype=index)
+    position[flat] = rank
     wsum = wts.sum(0)
-    stuck = wsum <= 0                        # no upwind neighbour: a local extremum of h
-    scale = 1 / np.where(stuck, 1, wsum).astype(wts.dtype)  # rows scaled to a unit diagonal
-    # known neighbours (outside ``flat``: the boundary values) move to the right-hand side
-    outer = np.nonzero(col < 0)
+    stuck = wsum <= 0                          # no upwind neighbour: a local extremum of h
+    scale = (1 / np.where(stuck, 1, wsum)).astype(wts.dtype)   # rows scaled to a unit diagonal
+    # per row, in raster order: the three links (a known neighbour, outside ``flat``, moves to
+    # the right-hand side; a missing link points at the row itself with weight 0 and is
+    # merged into the unit diagonal by sum_duplicates), then the diagonal
+    cols = np.empty((n, 4), dtype=index)
+    vals = np.empty((n, 4), dtype=wts.dtype)
     known = np.zeros(n, dtype=wts.dtype)
-    np.add.at(known, outer[1], wts[outer] * out[nbrs[outer]])
+    for d in range(3):
+        col = position[nbrs[d]]
+        link = (col >= 0) & (wts[d] > 0)
+        known += np.where(col < 0, wts[d] * out[nbrs[d]], 0)
+        cols[:, d] = np.where(link, col, rank)
+        vals[:, d] = np.where(link, -wts[d] * scale, 0)
+    del position
+    cols[:, 3] = rank
+    vals[:, 3] = 1
     rhs = np.where(stuck, 0, (1 + known) * scale).astype(wts.dtype)
-    del known, wsum, outer
-    # CSR built directly: per row the links (earlier columns; absent ones carry column n and
-    # are dropped), then the unit diagonal; scipy sorts the few columns of each row
-    cols = [np.where((col[d] >= 0) & (wts[d] > 0), col[d], n) for d in range(3)]
-    vals = [-wts[d] * scale for d in range(3)]
-    del col
-    cols.append(np.arange(n, dtype=cols[0].dtype))
-    vals.append(np.ones(n, dtype=wts.dtype))
-    keep = np.stack([c < n for c in cols], axis=1)          # (n, 4), row-major = CSR order
-    indptr = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(keep.sum(1), out=indptr[1:])
-    flat_keep = keep.ravel()
-    del keep
-    indices = np.stack(cols, axis=1).ravel()[flat_keep]
-    del cols
-    data = np.stack(vals, axis=1).ravel()[flat_keep]
-    del vals, flat_keep
-    matrix = sparse.csr_matrix((data, indices, indptr), shape=(n, n), copy=False)
-    out[flat] = spsolve_triangular(matrix, rhs, lower=True, unit_diagonal=True,
-                                   overwrite_A=True, overwrite_b=True)
+    del known
+    # rows into upwind order (np.take on axis 0 copies whole rows: ~8x faster than cols[order])
+    cols, vals, rhs = (np.take(a, order, axis=0) for a in (cols, vals, rhs))
+    matrix = sparse.csr_matrix((vals.ravel(), cols.ravel(),
+                                np.arange(0, 4 * n + 1, 4, dtype=np.int64)), shape=(n, n))
+    del cols, vals
+    matrix.sum_duplicates()
+    solution = spsolve_triangular(matrix, rhs, lower=True, unit_diagonal=True,
+                                  overwrite_A=True, overwrite_b=True)
+    out[flat[order]] = solution
     return out.reshape(values.shape)
 
 
@@ -243,7 +251,7 @@ def thickness_between(inner, fixed, values, guess, l0_start, l1_start, spacing, 
             sweeps.append(n_sweeps)
             change = max(change, last)
         else:
-            result = _ordered_solve(start, *table)
+            result = _ordered_solve(start, h, *table, lower)
             sweeps.append(0)
         del table
         lengths.append(result)
@@ -323,6 +331,8 @@ def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
     half = np.ceil(radius / spacing).astype(int) + params["margin"] + 1
     lo = np.floor(centre_idx).astype(int) - half
     shape = 2 * half + 1
+    if params["laplace_solver"] == "multigrid":  # padded at the far side (outside the sphere)
+        shape = np.array([multigrid_size(int(n)) for n in shape])
     work = np.zeros(shape, dtype=bool)
     src_lo, src_hi = np.maximum(lo, offset), np.minimum(lo + shape, offset + solid.shape)
     work[tuple(slice(a - o, b - o) for a, b, o in zip(src_lo, src_hi, lo, strict=True))] = \

@@ -95,6 +95,17 @@ class Multigrid:
         return self._smooth(x, r, level, self.sweeps)
 
 
+def multigrid_size(n: int, coarsest: int = 17) -> int:
+    """The smallest grid size >= n that coarsens by halving down to <= ``coarsest`` voxels:
+    n' = m 2^K + 1 with m + 1 <= coarsest (at most ~12 % larger). Working grids are padded to
+    it; an arbitrary size would stop the V-cycle at the first even size (a 127 grid at 64^3,
+    where 20 smoothing sweeps leave most of the error) and double the CG iterations."""
+    k = 0
+    while (n - 1) / 2**k > coarsest - 1:
+        k += 1
+    return -(-(n - 1) // 2**k) * 2**k + 1
+
+
 def _restrict(fine: torch.Tensor) -> torch.Tensor:
     """Full weighting (1/4, 1/2, 1/4 along each axis) from an odd grid n to (n + 1) / 2."""
     for axis in range(3):
