@@ -55,7 +55,6 @@ def test_working_grids_are_padded_to_sizes_that_coarsen_fully():
         while m > 17:  # halving keeps it odd down to the coarsest grid
             assert m % 2 == 1
             m = (m + 1) // 2
-        assert m % 2 == 1
     free = torch.ones((multigrid_size(127),) * 3)
     free[[0, -1]] = free[:, [0, -1]] = free[:, :, [0, -1]] = 0
     assert [level[0].shape[0] for level in Multigrid(free, (1, 1, 1)).levels] == [129, 65, 33,
