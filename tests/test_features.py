@@ -57,7 +57,7 @@ def test_working_grids_are_padded_to_sizes_that_coarsen_fully():
             m = (m + 1) // 2
     free = torch.ones((multigrid_size(127),) * 3)
     free[[0, -1]] = free[:, [0, -1]] = free[:, :, [0, -1]] = 0
-    assert [level[0].shape[0] for level in Multigrid(free, (1, 1, 1)).levels] == [129, 65, 33,
+    assert [level.free.shape[0] for level in Multigrid(free, (1, 1, 1)).levels] == [129, 65, 33,
                                                                                  17, 9]
     # (unpadded, a 127 grid stops coarsening at 64^3.) The feature's grids are padded:
     field = geodesic_field(ball(60, 15.0), np.eye(4), P)

@@ -11,7 +11,7 @@ Erosion: by default Euclidean (the voxels deeper than 1 mm below the mask surfac
 paper's cross is ``erosion = "cross"``. L0 starts at minus each S_in voxel's depth below the
 inner surface and L1 is exact outside the sphere (R - |x - c| <= 0), so neither boundary adds
 a staircase bias. In upwind order the L0/L1 equations are triangular: they are solved exactly
-by one sparse triangular solve (the ordered traversal), or by relaxation sweeps
+by one pass in that order (the ordered traversal, features/lengths.py), or by relaxation sweeps
 (``length_solver = "relaxation"``, the same fixed point). Anisotropic voxels use the
 anisotropic stencil (no resampling). Distances are in mm.
 """
@@ -24,12 +24,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy import ndimage, sparse
-from scipy.sparse.linalg import spsolve_triangular
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from bladder4d.errors import BadInput
 from bladder4d.features.laplace import multigrid_size, solve_laplace
+from bladder4d.features.lengths import ordered_solve, relax, upwind_table
 from bladder4d.io.nifti import voxel_sizes
 from bladder4d.mesh.surface import bounding_box, largest_component
 
@@ -99,111 +99,6 @@ def principal_axis_length(mask: np.ndarray, affine: np.ndarray) -> tuple[float, 
     return 2.0 * np.sqrt(5.0 * np.linalg.eigvalsh(world_cov)[-1]), centroid
 
 
-def _upwind_table(h: np.ndarray, region: np.ndarray, spacing, lower: bool, real=np.float64):
-    """The upwind system of L0 (``lower``) or L1 on the voxels of ``region``, in raster order.
-
-    Returns (flat, nbrs, wts): the voxels' flat indices, their three upwind neighbours (3, n)
-    (the lower-h side for L0, the higher-h side for L1) and the weights |T_d| / dx_d (3, n)
-    with T = grad h / |grad h| (central differences). A neighbour that is not strictly upwind
-    gets weight 0 (it cannot inform the voxel), which makes the system causal: triangular in
-    increasing (L0) or decreasing (L1) order of h. Raster order keeps the neighbour reads
-    close in memory (they are the costly part); indices are int32 where the grid allows.
-    """
-    hf = h.ravel()
-    index = np.int32 if h.size < 2**31 else np.int64
-    flat = np.flatnonzero(region).astype(index, copy=False)
-    here = hf[flat]
-    strides = np.array(h.strides) // h.itemsize
-    nbrs = np.empty((3, len(flat)), dtype=index)
-    wts = np.empty((3, len(flat)), dtype=real)
-    norm = np.zeros(len(flat), dtype=real)
-    for d in range(3):
-        h_plus, h_minus = hf[flat + strides[d]], hf[flat - strides[d]]
-        np.subtract(h_plus, h_minus, out=wts[d])
-        np.abs(wts[d], out=wts[d])
-        wts[d] *= 1 / (2 * spacing[d])
-        norm += wts[d] ** 2
-        pick_minus = h_minus < h_plus if lower else h_minus > h_plus
-        nbrs[d] = flat + np.where(pick_minus, -strides[d], strides[d]).astype(index)
-        upwind = (np.minimum(h_minus, h_plus) < here if lower
-                  else np.maximum(h_minus, h_plus) > here)
-        wts[d] *= upwind                    # not strictly upwind: no information
-    norm = 1 / (np.sqrt(norm) + 1e-30)
-    for d in range(3):
-        wts[d] *= norm / spacing[d]
-    return flat, nbrs, wts
-
-
-def _ordered_solve(values: np.ndarray, h: np.ndarray, flat, nbrs, wts, lower: bool):
-    """Solve sum_d w_d (L - L[nbr_d]) = 1 on ``flat`` voxels exactly: in increasing (``lower``)
-    or decreasing order of h the system is lower triangular, so one sparse triangular solve
-    gives what upwind relaxation sweeps converge to (Yezzi & Prince 2003's ordered traversal).
-    Other voxels keep ``values``.
-    """
-    n = len(flat)
-    out = values.ravel().copy()
-    if n == 0:
-        return out.reshape(values.shape)
-    index = nbrs.dtype
-    order = np.argsort(h.ravel()[flat])
-    if not lower:
-        order = order[::-1]
-    rank = np.empty(n, dtype=index)            # raster row -> its row in upwind order
-    rank[order] = np.arange(n, dtype=index)
-    position = np.full(values.size, -1, dtype=index)
-    position[flat] = rank
-    wsum = wts.sum(0)
-    stuck = wsum <= 0                          # no upwind neighbour: a local extremum of h
-    scale = (1 / np.where(stuck, 1, wsum)).astype(wts.dtype)   # rows scaled to a unit diagonal
-    # per row, in raster order: the three links (a known neighbour, outside ``flat``, moves to
-    # the right-hand side; a missing link points at the row itself with weight 0 and is
-    # merged into the unit diagonal by sum_duplicates), then the diagonal
-    cols = np.empty((n, 4), dtype=index)
-    vals = np.empty((n, 4), dtype=wts.dtype)
-    known = np.zeros(n, dtype=wts.dtype)
-    for d in range(3):
-        col = position[nbrs[d]]
-        link = (col >= 0) & (wts[d] > 0)
-        known += np.where(col < 0, wts[d] * out[nbrs[d]], 0)
-        cols[:, d] = np.where(link, col, rank)
-        vals[:, d] = np.where(link, -wts[d] * scale, 0)
-    del position
-    cols[:, 3] = rank
-    vals[:, 3] = 1
-    rhs = np.where(stuck, 0, (1 + known) * scale).astype(wts.dtype)
-    del known
-    # rows into upwind order (np.take on axis 0 copies whole rows: ~8x faster than cols[order])
-    cols, vals, rhs = (np.take(a, order, axis=0) for a in (cols, vals, rhs))
-    matrix = sparse.csr_matrix((vals.ravel(), cols.ravel(),
-                                np.arange(0, 4 * n + 1, 4, dtype=np.int64)), shape=(n, n))
-    del cols, vals
-    matrix.sum_duplicates()
-    solution = spsolve_triangular(matrix, rhs, lower=True, unit_diagonal=True,
-                                  overwrite_A=True, overwrite_b=True)
-    out[flat[order]] = solution
-    return out.reshape(values.shape)
-
-
-def _relax(values: np.ndarray, flat, nbrs, wts, tol: float, max_iter: int,
-           device: str = "cpu"):
-    """The same equations by upwind relaxation (Jacobi sweeps as torch gathers) until the max
-    change is below ``tol`` mm: the iterative reference of :func:`_ordered_solve`."""
-    L = torch.from_numpy(values.ravel().copy()).to(device)
-    flat_t, nb, w = (torch.from_numpy(a).to(device) for a in (flat, nbrs, wts))
-    wsum = w.sum(0)
-    stuck = wsum <= 0
-    wsum = torch.where(stuck, torch.ones_like(wsum), wsum)
-    sweeps, change = 0, float("inf")
-    while sweeps < max_iter:
-        new = torch.where(stuck, torch.zeros_like(wsum), (1 + (w * L[nb]).sum(0)) / wsum)
-        change = float((new - L[flat_t]).abs().max()) if len(flat) else 0.0
-        L[flat_t] = new
-        sweeps += 1
-        if change < tol:
-            break
-    return L.cpu().numpy().reshape(values.shape), sweeps, change
-
-
 def thickness_between(inner, fixed, values, guess, l0_start, l1_start, spacing, params,
                       device="cpu", near=None):
     """G = L0 + L1 (mm) on a grid (X, Y, Z) between the inner set and the other fixed voxels.
@@ -240,18 +135,18 @@ def thickness_between(inner, fixed, values, guess, l0_start, l1_start, spacing, 
     diagnostics = {"laplace_iterations": lap.iterations, "laplace_residual": lap.residual,
                    "laplace_seconds": laplace_seconds, "h": h.astype(np.float32, copy=False)}
     del lap
-    relax = params["length_solver"] == "relaxation"
+    iterate = params["length_solver"] == "relaxation"
     tol, cap = params["length_tolerance"], params["max_iterations"]
     lengths, sweeps, change = [], [], 0.0
     # one table at a time: L0 on the shell up to the surface level, L1 on the shell and rim
     for start, region, lower in ((l0, l0_region, True), (l1, shell | rim, False)):
-        table = _upwind_table(h, region, spacing, lower, real)
-        if relax:
-            result, n_sweeps, last = _relax(start, *table, tol, cap, device)
+        table = upwind_table(h, region, spacing, lower, real)
+        if iterate:
+            result, n_sweeps, last = relax(start, *table, tol, cap, device)
             sweeps.append(n_sweeps)
             change = max(change, last)
         else:
-            result = _ordered_solve(start, h, *table, lower)
+            result = ordered_solve(start, h, *table, lower)
             sweeps.append(0)
         del table
         lengths.append(result)

@@ -49,6 +49,18 @@ class _Operator:
         return self.out.mul_(self.free)
 
 
+class _Level:
+    """One grid of the V-cycle: its free mask, operator, Jacobi step and work buffers."""
+
+    def __init__(self, free: torch.Tensor, spacing, omega: float):
+        self.free = free
+        self.operator = _Operator(free, spacing)
+        self.step = omega / (2 * sum(weights(spacing)))
+        self.x = torch.empty_like(free)       # this level's correction
+        self.tmp = torch.empty_like(free)     # residuals and the prolonged coarse correction
+        self.rhs = torch.empty_like(free)     # the residual restricted onto this level
+
+
 class Multigrid:
     """A symmetric V-cycle for A = -Laplacian on the free voxels (homogeneous Dirichlet on the
     fixed ones), used as a CG preconditioner.
@@ -57,42 +69,57 @@ class Multigrid:
     their fine twin is, the faces fixed), full-weighting restriction R = P^T / 8 and trilinear
     prolongation P written as shifted slices, the coarse operator rediscretised at twice the
     spacing, ``sweeps`` damped-Jacobi sweeps before and after (symmetric, so M is SPD for CG),
-    and 20 sweeps on the coarsest grid. A grid with an even size is not coarsened further.
+    and 20 sweeps on the coarsest grid. A grid with an even size is not coarsened further
+    (:func:`multigrid_size` gives sizes that halve all the way). Every level works in
+    preallocated buffers: a fresh 8 MB tensor per operation costs about as much as the
+    operation itself on a CPU.
     """
 
     def __init__(self, free: torch.Tensor, spacing, sweeps: int = 1, omega: float = 0.8,
                  smallest: int = 9):
-        self.sweeps, self.omega = sweeps, omega
-        self.levels = []
+        self.sweeps = sweeps
         spacing = tuple(float(d) for d in spacing)
-        while True:
-            diag = 2 * sum(weights(spacing))
-            self.levels.append((free, _Operator(free, spacing), omega / diag))
-            if min(free.shape) < 2 * smallest - 1 or any(n % 2 == 0 for n in free.shape):
-                break
+        self.levels = [_Level(free, spacing, omega)]
+        while min(free.shape) >= 2 * smallest - 1 and all(n % 2 for n in free.shape):
             free = free[::2, ::2, ::2].clone()
             free[[0, -1]] = free[:, [0, -1]] = free[:, :, [0, -1]] = 0
             spacing = tuple(2 * d for d in spacing)
+            self.levels.append(_Level(free, spacing, omega))
+        # the intermediate shapes of the axis-by-axis transfers between level i and i + 1
+        self.transfers = []
+        for fine, coarse in zip(self.levels[:-1], self.levels[1:], strict=True):
+            f, c = fine.free.shape, coarse.free.shape
+            self.transfers.append((
+                [torch.empty(s, dtype=free.dtype, device=free.device)
+                 for s in ((c[0], f[1], f[2]), (c[0], c[1], f[2]))],
+                [torch.empty(s, dtype=free.dtype, device=free.device)
+                 for s in ((f[0], c[1], c[2]), (f[0], f[1], c[2]))]))
 
     def __call__(self, r: torch.Tensor) -> torch.Tensor:
+        """M^-1 r (a level-0 buffer: valid until the next call)."""
         return self._cycle(r, 0)
 
-    def _smooth(self, x, r, level, sweeps):
-        _, operator, step = self.levels[level]
+    def _smooth(self, level: _Level, r: torch.Tensor, sweeps: int) -> None:
         for _ in range(sweeps):  # in place; r and A x vanish on fixed voxels, so x stays masked
-            x.add_(r - operator(x), alpha=step)
-        return x
+            torch.sub(r, level.operator(level.x), out=level.tmp)
+            level.x.add_(level.tmp, alpha=level.step)
 
-    def _cycle(self, r: torch.Tensor, level: int) -> torch.Tensor:
+    def _cycle(self, r: torch.Tensor, index: int) -> torch.Tensor:
         """One V-cycle from x = 0 for a residual ``r`` that vanishes on the fixed voxels."""
-        free, operator, step = self.levels[level]
-        x = r * step                              # the first sweep from x = 0
-        if level == len(self.levels) - 1:
-            return self._smooth(x, r, level, 19)
-        x = self._smooth(x, r, level, self.sweeps - 1)
-        coarse = _restrict(r - operator(x)).mul_(self.levels[level + 1][0])
-        x.add_(_prolong(self._cycle(coarse, level + 1), r.shape).mul_(free))
-        return self._smooth(x, r, level, self.sweeps)
+        level = self.levels[index]
+        torch.mul(r, level.step, out=level.x)    # the first sweep from x = 0
+        if index == len(self.levels) - 1:
+            self._smooth(level, r, 19)
+            return level.x
+        self._smooth(level, r, self.sweeps - 1)
+        coarse = self.levels[index + 1]
+        restrict_tmp, prolong_tmp = self.transfers[index]
+        torch.sub(r, level.operator(level.x), out=level.tmp)
+        _restrict(level.tmp, [*restrict_tmp, coarse.rhs]).mul_(coarse.free)
+        _prolong(self._cycle(coarse.rhs, index + 1), [*prolong_tmp, level.tmp])
+        level.x.addcmul_(level.tmp, level.free)
+        self._smooth(level, r, self.sweeps)
+        return level.x
 
 
 def multigrid_size(n: int, coarsest: int = 17) -> int:
@@ -106,27 +133,28 @@ def multigrid_size(n: int, coarsest: int = 17) -> int:
     return -(-(n - 1) // 2**k) * 2**k + 1
 
 
-def _restrict(fine: torch.Tensor) -> torch.Tensor:
-    """Full weighting (1/4, 1/2, 1/4 along each axis) from an odd grid n to (n + 1) / 2."""
-    for axis in range(3):
-        f = fine.movedim(axis, 0)
-        coarse = 0.5 * f[0::2]
-        odd = 0.25 * f[1::2]
-        coarse[:-1] += odd
-        coarse[1:] += odd
-        fine = coarse.movedim(0, axis)
+def _restrict(fine: torch.Tensor, out: list[torch.Tensor]) -> torch.Tensor:
+    """Full weighting (1/4, 1/2, 1/4 along each axis) from an odd grid n to (n + 1) / 2, one
+    axis at a time into the three ``out`` buffers (the last is the coarse grid)."""
+    for axis, coarse in enumerate(out):
+        f, c = fine.movedim(axis, 0), coarse.movedim(axis, 0)
+        torch.mul(f[0::2], 0.5, out=c)
+        odd = f[1::2]
+        c[:-1].add_(odd, alpha=0.25)
+        c[1:].add_(odd, alpha=0.25)
+        fine = coarse
     return fine
 
 
-def _prolong(coarse: torch.Tensor, shape) -> torch.Tensor:
+def _prolong(coarse: torch.Tensor, out: list[torch.Tensor]) -> torch.Tensor:
     """Trilinear interpolation from (n + 1) / 2 back to the odd grid n (the transpose of
-    :func:`_restrict`, times 8)."""
-    for axis in range(3):
-        c = coarse.movedim(axis, 0)
-        fine = torch.empty((shape[axis], *c.shape[1:]), dtype=c.dtype, device=c.device)
-        fine[0::2] = c
-        torch.add(c[:-1], c[1:], out=fine[1::2]).mul_(0.5)
-        coarse = fine.movedim(0, axis)
+    :func:`_restrict`, times 8), one axis at a time into the ``out`` buffers (the last is the
+    fine grid)."""
+    for axis, fine in enumerate(out):
+        c, f = coarse.movedim(axis, 0), fine.movedim(axis, 0)
+        f[0::2] = c
+        torch.add(c[:-1], c[1:], out=f[1::2]).mul_(0.5)
+        coarse = fine
     return coarse
 
 
@@ -151,8 +179,8 @@ def _pcg(fixed, values, spacing, init, tol, max_iter, preconditioner) -> Laplace
     while it < max_iter and float(torch.linalg.vector_norm(r)) / bnorm > tol:
         ap = operator(p)
         alpha = rz / torch.dot(p.flatten(), ap.flatten())
-        x.add_(p * alpha)
-        r.sub_(ap * alpha)
+        x.addcmul_(p, alpha)                      # in place (no temporaries, no sync)
+        r.addcmul_(ap, alpha, value=-1)
         z = precondition(r) if precondition else r
         rz_new = torch.dot(r.flatten(), z.flatten())
         p.mul_(rz_new / rz).add_(z)

@@ -1,0 +1,97 @@
+"""The upwind length equations of Yezzi & Prince (2003) on a voxel grid.
+
+L0 (from the inner boundary) and L1 (from the outer one) satisfy sum_d w_d (L - L[nbr_d]) = 1
+with the upwind neighbour nbr_d of each axis on the side h comes from and weights
+w_d = |T_d| / dx_d (T = grad h / |grad h|). A neighbour counts only if it is strictly upwind,
+so in increasing (L0) or decreasing (L1) order of h the system is triangular: one pass in that
+order solves it exactly (:func:`ordered_solve`), which is what upwind relaxation sweeps
+(:func:`relax`, kept as the iterative reference) converge to after as many sweeps as the
+longest upwind chain. Grids are (X, Y, Z); lengths in mm.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import torch
+
+
+def upwind_table(h: np.ndarray, region: np.ndarray, spacing, lower: bool, real=np.float64):
+    """The upwind system of L0 (``lower``) or L1 on the voxels of ``region``, in raster order.
+
+    Returns (flat, nbrs, wts): the voxels' flat indices, their three upwind neighbours (3, n)
+    (the lower-h side for L0, the higher-h side for L1) and the weights |T_d| / dx_d (3, n)
+    with T = grad h / |grad h| (central differences). A neighbour that is not strictly upwind
+    gets weight 0 (it cannot inform the voxel), which makes the system causal: triangular in
+    increasing (L0) or decreasing (L1) order of h. Raster order keeps the neighbour reads
+    close in memory (they are the costly part); indices are int32 where the grid allows.
+    """
+    hf = h.ravel()
+    index = np.int32 if h.size < 2**31 else np.int64
+    flat = np.flatnonzero(region).astype(index, copy=False)
+    here = hf[flat]
+    strides = np.array(h.strides) // h.itemsize
+    nbrs = np.empty((3, len(flat)), dtype=index)
+    wts = np.empty((3, len(flat)), dtype=real)
+    norm = np.zeros(len(flat), dtype=real)
+    for d in range(3):
+        h_plus, h_minus = hf[flat + strides[d]], hf[flat - strides[d]]
+        np.subtract(h_plus, h_minus, out=wts[d])
+        np.abs(wts[d], out=wts[d])
+        wts[d] *= 1 / (2 * spacing[d])
+        norm += wts[d] ** 2
+        pick_minus = h_minus < h_plus if lower else h_minus > h_plus
+        nbrs[d] = flat + np.where(pick_minus, -strides[d], strides[d]).astype(index)
+        upwind = (np.minimum(h_minus, h_plus) < here if lower
+                  else np.maximum(h_minus, h_plus) > here)
+        wts[d] *= upwind                    # not strictly upwind: no information
+    norm = 1 / (np.sqrt(norm) + 1e-30)
+    for d in range(3):
+        wts[d] *= norm / spacing[d]
+    return flat, nbrs, wts
+
+
+def ordered_solve(values: np.ndarray, h: np.ndarray, flat, nbrs, wts, lower: bool):
+    """Solve the equations of :func:`upwind_table`'s voxels exactly, in upwind order of h
+    (increasing for L0 = ``lower``, decreasing for L1): Yezzi & Prince's ordered traversal.
+    ``values`` (X, Y, Z) holds the known lengths off ``flat`` (the boundaries); returns a copy
+    with ``flat`` solved. A voxel with no upwind neighbour (a local extremum of h) gets 0.
+    """
+    out = values.ravel().copy()
+    order = np.argsort(h.ravel()[flat])
+    _forward_substitution(out, flat, nbrs, wts, order if lower else order[::-1])
+    return out.reshape(values.shape)
+
+
+@numba.njit(cache=True, nogil=True)
+def _forward_substitution(out, flat, nbrs, wts, order):  # pragma: no cover (compiled)
+    # sequential by nature: each voxel needs its upwind neighbours first, so a compiled loop
+    # (one pass, ~30 ns a voxel) instead of array operations
+    for i in order:
+        w0, w1, w2 = wts[0, i], wts[1, i], wts[2, i]
+        total = w0 + w1 + w2
+        if total > 0:
+            out[flat[i]] = (1 + w0 * out[nbrs[0, i]] + w1 * out[nbrs[1, i]]
+                            + w2 * out[nbrs[2, i]]) / total
+        else:
+            out[flat[i]] = 0
+
+
+def relax(values: np.ndarray, flat, nbrs, wts, tol: float, max_iter: int,
+           device: str = "cpu"):
+    """The same equations by upwind relaxation (Jacobi sweeps as torch gathers) until the max
+    change is below ``tol`` mm: the iterative reference of :func:`ordered_solve`."""
+    L = torch.from_numpy(values.ravel().copy()).to(device)
+    flat_t, nb, w = (torch.from_numpy(a).to(device) for a in (flat, nbrs, wts))
+    wsum = w.sum(0)
+    stuck = wsum <= 0
+    wsum = torch.where(stuck, torch.ones_like(wsum), wsum)
+    sweeps, change = 0, float("inf")
+    while sweeps < max_iter:
+        new = torch.where(stuck, torch.zeros_like(wsum), (1 + (w * L[nb]).sum(0)) / wsum)
+        change = float((new - L[flat_t]).abs().max()) if len(flat) else 0.0
+        L[flat_t] = new
+        sweeps += 1
+        if change < tol:
+            break
+    return L.cpu().numpy().reshape(values.shape), sweeps, change
