@@ -1,13 +1,16 @@
 """Feature stage timing and memory: the geodesic feature of a ball and of an ellipsoid at a
-stated working grid, converged, beside a plain conv3d Jacobi baseline (the authors'
-fixed-sweep style) at the same tolerance, and the peak memory of one frame at a larger grid.
+stated working grid, converged, one frame alone and frame after frame of a breathing ellipsoid
+(each frame warm-started from the previous one, as `bladder4d feature` does), beside a plain
+conv3d Jacobi baseline (the authors' fixed-sweep style) at the same tolerance, and the peak
+memory of one frame at a larger grid.
 
     python scripts/bench_feature.py [--grid 128] [--threads 2] [--baseline-seconds 60]
                                     [--memory-grid 256]
-Prints seconds per frame (first call and the median of three warm calls: a sequence is the
-warm case), CG iterations and residual; the baseline's sweeps, time and residual (stopped
-after --baseline-seconds); and the peak resident memory of a child process computing one
-frame at --memory-grid (torch and numpy imports included).
+Prints seconds per frame (first call and the median of three repeated calls of the same frame;
+for the sequence, the median over its frames after the first), CG iterations and residual; the
+baseline's sweeps, time and residual (stopped after --baseline-seconds); and the peak resident
+memory of a child process computing one frame at --memory-grid (torch and numpy imports
+included).
 """
 
 import argparse
@@ -34,6 +37,31 @@ def organ(grid: int, params: dict, kind: str) -> np.ndarray:
     g = np.indices((n, n, n)).astype(float) - (n - 1) / 2
     axes = np.array([a, a, a]) if kind == "ball" else np.array([a, 0.7 * a, 0.5 * a])
     return ((g / axes.reshape(3, 1, 1, 1)) ** 2).sum(0) <= 1
+
+
+def breathing(grid: int, params: dict, frames: int = 9) -> list[np.ndarray]:
+    """An ellipsoid (axes a, 0.7 a, 0.5 a as in :func:`organ`) whose axes change by up to
+    4-5 % over a cycle of 10 frames."""
+    a = (grid / 2 - params["margin"] - 2) / 1.6
+    n = int(2 * a + 12)
+    g = np.indices((n, n, n)).astype(np.float32) - (n - 1) / 2
+    out = []
+    for t in range(frames):
+        s = np.sin(np.pi * t / 10) ** 2
+        axes = np.array([a * (1 - 0.04 * s), 0.7 * a * (1 + 0.05 * s), 0.5 * a * (1 - 0.03 * s)])
+        out.append(((g / axes.reshape(3, 1, 1, 1)) ** 2).sum(0) <= 1)
+    return out
+
+
+def timed_sequence(masks: list[np.ndarray], params: dict) -> tuple[float, list[int]]:
+    """Median seconds per frame after the first, and every frame's CG iterations."""
+    field, seconds, iterations = None, [], []
+    for mask in masks:
+        start = time.perf_counter()
+        field = geodesic_field(mask, np.eye(4), params, previous=field)
+        seconds.append(time.perf_counter() - start)
+        iterations.append(field.diagnostics["laplace_iterations"])
+    return statistics.median(seconds[1:]), iterations
 
 
 def timed(mask: np.ndarray, params: dict) -> tuple[float, float, dict]:
@@ -79,6 +107,10 @@ def main() -> None:
         print(f"ours      {kind:9s} grid={d['grid']}  seconds/frame={warm:.2f} (first call "
               f"{first:.2f})  laplace={d['laplace_seconds']:.2f}s  cg_iterations="
               f"{d['laplace_iterations']}  residual={d['laplace_residual']:.1e}")
+    per_frame, iterations = timed_sequence(breathing(args.grid, p), p)
+    results["sequence"] = per_frame
+    print(f"ours      sequence  {len(iterations)} frames of a breathing ellipsoid, warm-started: "
+          f"seconds/frame={per_frame:.2f} (median after the first)  cg_iterations={iterations}")
     # baseline: plain Jacobi with conv3d from h = 0 in the shell, same boundaries (ball)
     shape = tuple(d["grid"])
     a = (args.grid / 2 - p["margin"] - 2) / 1.6

@@ -125,6 +125,32 @@ def test_ball_feature_with_the_papers_cross_erosion():
     assert f.mean() == pytest.approx(field.radius / (field.radius - r_in), rel=0.015)
 
 
+def test_upwind_table_matches_a_numpy_reference():
+    from bladder4d.features.lengths import upwind_table
+    rng = np.random.default_rng(1)
+    h = rng.random((9, 10, 11))
+    region = np.zeros(h.shape, dtype=bool)
+    region[1:-1, 1:-1, 1:-1] = rng.random((7, 8, 9)) < 0.7
+    spacing = (1.0, 0.8, 1.5)
+    for lower in (True, False):
+        flat, nbrs, wts = upwind_table(h, region, spacing, lower)
+        idx = np.argwhere(region)
+        assert np.array_equal(flat, np.ravel_multi_index(idx.T, h.shape))
+        grads, expect_nbrs = [], []
+        for d in range(3):
+            step = np.eye(3, dtype=int)[d]
+            plus, minus = h[tuple((idx + step).T)], h[tuple((idx - step).T)]
+            side = np.where((minus < plus) == lower, -1, 1)
+            expect_nbrs.append(np.ravel_multi_index((idx + side[:, None] * step).T, h.shape))
+            upwind = np.where(side < 0, minus, plus)
+            strictly = upwind < h[region] if lower else upwind > h[region]
+            grads.append((np.abs(plus - minus) / (2 * spacing[d]), strictly))
+        norm = np.sqrt(sum(g**2 for g, _ in grads))
+        expect_wts = [np.where(s, g / norm / spacing[d], 0) for d, (g, s) in enumerate(grads)]
+        assert np.array_equal(nbrs, np.array(expect_nbrs))
+        assert np.allclose(wts, np.array(expect_wts), rtol=1e-12, atol=0)
+
+
 def test_ordered_solve_equals_relaxation():
     mask = _ellipsoid_mask(40, (13.0, 9.0, 7.0))
     ordered = geodesic_field(mask, np.eye(4), dict(P, dtype="float64"))

@@ -131,7 +131,8 @@ def thickness_between(inner, fixed, values, guess, l0_start, l1_start, spacing, 
     rim[box] = inner[box] & ndimage.binary_dilation(shell[box], cross)
     l0_region = shell
     if near is not None and (near & shell).any():
-        l0_region = shell & (h <= h[near & shell].max())
+        band = bounding_box(near)
+        l0_region = shell & (h <= h[band][near[band] & shell[band]].max())
     diagnostics = {"laplace_iterations": lap.iterations, "laplace_residual": lap.residual,
                    "laplace_seconds": laplace_seconds, "h": h.astype(np.float32, copy=False)}
     del lap
@@ -177,14 +178,16 @@ def _inner_boundary(work: np.ndarray, spacing: np.ndarray, length: float, params
         # (on the mask's bounding box plus one voxel: the EDT is the costly step)
         box = bounding_box(work)
         padded = np.pad(work[box], 1)  # background all round, even where the box is the grid
-        below = np.zeros(work.shape)
-        below[box] = ndimage.distance_transform_edt(padded, sampling=spacing)[1:-1, 1:-1, 1:-1]
+        below = ndimage.distance_transform_edt(padded, sampling=spacing)[1:-1, 1:-1, 1:-1]
         below -= 0.5 * float(np.min(spacing))
-        inner = below > depth
+        inner = np.zeros_like(work)
+        inner[box] = below > depth
         if not inner.any():
             raise BadInput(f"{name}: a {depth:.2f} mm erosion leaves nothing (shape too thin "
                            "for the feature)")
-        return inner, np.where(inner, depth - below, 0.0), float(depth)
+        start = np.zeros(work.shape, dtype=np.float32)
+        start[box] = np.where(inner[box], depth - below, 0.0)
+        return inner, start, float(depth)
     cross = ndimage.generate_binary_structure(3, 1)
     erosion = int(round(params["erosion_depth"]))
     inner = ndimage.binary_erosion(work, cross, iterations=erosion) if erosion else work.copy()

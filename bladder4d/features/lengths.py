@@ -23,32 +23,41 @@ def upwind_table(h: np.ndarray, region: np.ndarray, spacing, lower: bool, real=n
     (the lower-h side for L0, the higher-h side for L1) and the weights |T_d| / dx_d (3, n)
     with T = grad h / |grad h| (central differences). A neighbour that is not strictly upwind
     gets weight 0 (it cannot inform the voxel), which makes the system causal: triangular in
-    increasing (L0) or decreasing (L1) order of h. Raster order keeps the neighbour reads
-    close in memory (they are the costly part); indices are int32 where the grid allows.
+    increasing (L0) or decreasing (L1) order of h. ``region`` must not touch the grid's faces.
+    Indices are int32 where the grid allows.
     """
-    hf = h.ravel()
     index = np.int32 if h.size < 2**31 else np.int64
     flat = np.flatnonzero(region).astype(index, copy=False)
-    here = hf[flat]
-    strides = np.array(h.strides) // h.itemsize
     nbrs = np.empty((3, len(flat)), dtype=index)
     wts = np.empty((3, len(flat)), dtype=real)
-    norm = np.zeros(len(flat), dtype=real)
-    for d in range(3):
-        h_plus, h_minus = hf[flat + strides[d]], hf[flat - strides[d]]
-        np.subtract(h_plus, h_minus, out=wts[d])
-        np.abs(wts[d], out=wts[d])
-        wts[d] *= 1 / (2 * spacing[d])
-        norm += wts[d] ** 2
-        pick_minus = h_minus < h_plus if lower else h_minus > h_plus
-        nbrs[d] = flat + np.where(pick_minus, -strides[d], strides[d]).astype(index)
-        upwind = (np.minimum(h_minus, h_plus) < here if lower
-                  else np.maximum(h_minus, h_plus) > here)
-        wts[d] *= upwind                    # not strictly upwind: no information
-    norm = 1 / (np.sqrt(norm) + 1e-30)
-    for d in range(3):
-        wts[d] *= norm / spacing[d]
+    strides = (np.array(h.strides) // h.itemsize).astype(index)
+    _fill_table(h.ravel(), flat, strides, np.asarray(spacing, dtype=np.float64), lower,
+                nbrs, wts)
     return flat, nbrs, wts
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_table(h, flat, strides, spacing, lower, nbrs, wts):  # pragma: no cover (compiled)
+    # one pass over the voxels (an array version needs ~20 full-size temporaries: 5x slower)
+    for i in range(len(flat)):
+        v = flat[i]
+        here = h[v]
+        norm = 0.0
+        for d in range(3):
+            plus, minus = h[v + strides[d]], h[v - strides[d]]
+            grad = abs(plus - minus) / (2 * spacing[d])
+            norm += grad * grad
+            if lower:
+                pick_minus = minus < plus
+                upwind = min(minus, plus) < here
+            else:
+                pick_minus = minus > plus
+                upwind = max(minus, plus) > here
+            nbrs[d, i] = v - strides[d] if pick_minus else v + strides[d]
+            wts[d, i] = grad if upwind else 0.0
+        scale = 1 / (np.sqrt(norm) + 1e-30)
+        for d in range(3):
+            wts[d, i] *= scale / spacing[d]
 
 
 def ordered_solve(values: np.ndarray, h: np.ndarray, flat, nbrs, wts, lower: bool):
