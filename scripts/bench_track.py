@@ -50,12 +50,15 @@ def contour_error(tracked: np.ndarray, seq_path: Path) -> np.ndarray:
                      .distance(points).mean() for t, points in enumerate(tracked)])
 
 
-def run_deformetrica(python: str, seq_path: Path, source: np.ndarray, cfg: dict, tmp: Path,
-                     subsample: int, threads: int) -> tuple[np.ndarray, np.ndarray]:
+def run_deformetrica(python: str, seq_path: Path, source: np.ndarray, tmp: Path,
+                     subsample: int, threads: int, kernel_width: float = 8.0,
+                     time_points: int = 15) -> tuple[np.ndarray, np.ndarray]:
+    """Deformetrica frame to frame with the authors' settings (kernel width 8 mm for both the
+    deformation and the PointCloud attachment, 15 time points), whatever our config says."""
     seq = open_sequence(seq_path)
     rng = np.random.default_rng(0)
-    arrays = {"source": source, "kernel_width": cfg["track"]["kernel_width"],
-              "time_points": cfg["track"]["time_points"], "max_iterations": 100}
+    arrays = {"source": source, "kernel_width": kernel_width, "time_points": time_points,
+              "max_iterations": 100}
     for t in range(1, seq.n_frames):
         pts = boundary_voxel_centres(seq.frame(t), seq.affine)
         if subsample and len(pts) > subsample:
@@ -76,6 +79,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--config", default=None)
     ap.add_argument("--deformetrica", default=None, help="python of Deformetrica's venv")
+    ap.add_argument("--deformetrica-kernel-width", type=float, default=8.0,
+                    help="Deformetrica's kernel width, mm (the authors': 8)")
     ap.add_argument("--subsample", type=int, default=0,
                     help="Deformetrica target points per frame (0 = all; the paper: 210)")
     args = ap.parse_args()
@@ -101,8 +106,8 @@ def main() -> None:
         print("ours          per-frame mean error (mm):", np.round(err.mean(1), 3).tolist())
         if args.deformetrica:
             tracked, seconds = run_deformetrica(args.deformetrica, tmp / "seq.nii.gz",
-                                                ours["trajectories"][0], cfg, tmp,
-                                                args.subsample, args.threads)
+                                                ours["trajectories"][0], tmp, args.subsample,
+                                                args.threads, args.deformetrica_kernel_width)
             derr = truth_error(tracked, tmp / "truth.h5")
             dper = float(np.mean(seconds[1:]))
             dcontour = contour_error(tracked, tmp / "seq.nii.gz")

@@ -115,3 +115,30 @@ def test_varifold_tensor_form_and_cell_summary_against_a_direct_sum():
     d_exact, d_summed = float(varifold(moved, faces, exact)), float(varifold(moved, faces, summed))
     assert d_summed == pytest.approx(d_exact, rel=0.03)
     assert float(varifold(exact.points, faces, exact)) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_varifold_product_gradient_equals_autograd():
+    from bladder4d.tracking.attachments import VarifoldProduct
+    from bladder4d.tracking.kernels import gaussian
+
+    gen = torch.Generator().manual_seed(3)
+    args = [(torch.randn(n, d, dtype=torch.float64, generator=gen) * s).requires_grad_(True)
+            for n, d, s in ((40, 3, 5.0), (40, 6, 1.0), (55, 3, 5.0), (55, 6, 1.0))]
+    double = torch.tensor([1.0, 1.0, 1.0, 2.0, 2.0, 2.0], dtype=torch.float64)
+
+    def plain(c1, t1, c2, t2):
+        return (gaussian(c1, c2, 4.0) * ((t1 * double) @ t2.T)).sum()
+
+    ours = torch.autograd.grad(VarifoldProduct.apply(*args, 4.0), args)
+    reference = torch.autograd.grad(plain(*args), args)
+    with torch.no_grad():
+        assert float(VarifoldProduct.apply(*args, 4.0)) == pytest.approx(float(plain(*args)),
+                                                                          rel=1e-12)
+    for a, b in zip(ours, reference, strict=True):
+        assert torch.allclose(a, b, rtol=0, atol=1e-10 * float(b.abs().max()))
+    # the self term (one tensor on both sides) sums both sides' gradients
+    c, t = args[0], args[1]
+    ours = torch.autograd.grad(VarifoldProduct.apply(c, t, c, t, 4.0), (c, t))
+    reference = torch.autograd.grad(plain(c, t, c, t), (c, t))
+    for a, b in zip(ours, reference, strict=True):
+        assert torch.allclose(a, b, rtol=0, atol=1e-10 * float(b.abs().max()))

@@ -85,8 +85,47 @@ def normal_tensors(normals: torch.Tensor) -> torch.Tensor:
 def _varifold_product(c1, t1, c2, t2, width):
     """<S1, S2> of unoriented varifolds, sum K(c_i, c_j) (n_i . n_j)^2 / (|n_i| |n_j|),
     written as the Frobenius product of the tensors n n^T / |n| (one matmul)."""
-    double = torch.tensor([1.0, 1.0, 1.0, 2.0, 2.0, 2.0], dtype=t1.dtype, device=t1.device)
-    return (gaussian(c1, c2, width) * ((t1 * double) @ t2.T)).sum()
+    return VarifoldProduct.apply(c1, t1, c2, t2, width)
+
+
+class VarifoldProduct(torch.autograd.Function):
+    """sum_ij K_ij F_ij with K = exp(-|c1_i - c2_j|^2 / w^2) and F = (t1 * [1,1,1,2,2,2]) t2^T,
+    for centres c (n, 3) and tensors t (n, 6), with the gradient written out (M = K * F):
+
+      d/dc1 = -(2 / w^2) (diag(M 1) c1 - M c2),   d/dt1 = (K t2) * [1,1,1,2,2,2],
+
+    and the transposed forms for c2, t2. The attachment is the other hot loop of a
+    registration: one kernel matrix and two matmuls each way instead of autograd's ~20 passes
+    over the (n1, n2) matrices (tests check it against autograd of the plain expression).
+    """
+
+    @staticmethod
+    def forward(ctx, c1, t1, c2, t2, width):
+        double = torch.tensor([1.0, 1.0, 1.0, 2.0, 2.0, 2.0], dtype=t1.dtype, device=t1.device)
+        k = gaussian(c1, c2, width)
+        m = torch.mul(k, (t1 * double) @ t2.T)
+        ctx.save_for_backward(c1, t1, c2, t2, k, m, double)
+        ctx.width = width
+        ctx.same = c1 is c2 and t1 is t2   # the self term: M is symmetric
+        return m.sum()
+
+    @staticmethod
+    def backward(ctx, grad):
+        c1, t1, c2, t2, k, m, double = ctx.saved_tensors
+        s = -2.0 / ctx.width**2 * grad
+        if ctx.same:  # both sides are the same tensors: twice one side's gradient
+            return (2 * s * (m.sum(1, keepdim=True) * c1 - m @ c1),
+                    2 * grad * (k @ t1) * double, None, None, None)
+        grads = [None] * 5
+        if ctx.needs_input_grad[0]:
+            grads[0] = s * (m.sum(1, keepdim=True) * c1 - m @ c2)
+        if ctx.needs_input_grad[1]:
+            grads[1] = grad * (k @ t2) * double
+        if ctx.needs_input_grad[2]:
+            grads[2] = s * (m.sum(0)[:, None] * c2 - m.T @ c1)
+        if ctx.needs_input_grad[3]:
+            grads[3] = grad * (k.T @ (t1 * double))
+        return tuple(grads)
 
 
 def pointcloud(points: torch.Tensor, tris: torch.Tensor, target: Target) -> torch.Tensor:

@@ -16,5 +16,13 @@ def sq_distances(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 
 
 def gaussian(x: torch.Tensor, y: torch.Tensor, sigma: float) -> torch.Tensor:
-    """(N, M) Gaussian kernel matrix, exp(-|x_i - y_j|^2 / sigma^2) (Deformetrica's convention)."""
-    return torch.exp(-sq_distances(x, y) / sigma**2)
+    """(N, M) Gaussian kernel matrix, exp(-|x_i - y_j|^2 / sigma^2) (Deformetrica's convention).
+
+    Built in one (N, M) buffer, in place (autograd-safe: no in-place step overwrites a value
+    a backward needs): on a CPU each fresh (N, M) temporary costs about as much as the
+    arithmetic. Round-off can leave |x - y|^2 a hair below 0 for coincident points, which
+    moves K by ~1e-7: harmless, so unclamped.
+    """
+    d = x.pow(2).sum(1)[:, None] + y.pow(2).sum(1)[None, :]
+    d.addmm_(x, y.T, alpha=-2.0)
+    return d.mul_(-1.0 / sigma**2).exp_()
