@@ -3,8 +3,11 @@ vertices), optionally side by side with Deformetrica 4.3 on the same frames.
 
     python scripts/bench_track.py [--frames 11] [--threads 2] [--config FILE]
                                   [--deformetrica /tmp/dfca/bin/python] [--subsample 0]
-Prints per-frame seconds, the extrapolated time of a 400-frame subject, and the mean/max
-vertex error against the phantom's truth (frames 0..10 reach the peak of the breathing cycle).
+Prints seconds per frame (the mean over the tracked frames after the first, whose one-off
+warm-up of ~1 s a long run amortises; the mean with it beside it), the time of a 400-frame
+subject (first frame + 399 of the others), the mean/max vertex error against the phantom's
+truth (frames 0..10 reach the peak of the breathing cycle) and the inverted quads.
+`--config configs/fast.toml` times the fast preset (4 time points).
 
 Deformetrica (not a dependency; the authors' settings: Registration, PointCloud attachment,
 kernel width 8, 15 time points, GradientAscent, frame to frame on the boundary voxel centres;
@@ -96,10 +99,14 @@ def main() -> None:
         total = time.perf_counter() - start
         ours = read_stage(tmp / "track.h5", "track")
         err = truth_error(ours["trajectories"], tmp / "truth.h5")
-        per_frame = float(np.mean(ours["diagnostics/seconds"][1:]))
+        seconds = ours["diagnostics/seconds"][1:]
+        per_frame = float(np.mean(seconds[1:]))
+        subject = (seconds[0] + 399 * per_frame) / 60
         print(f"ours          vertices={summary['vertices']}  frames={summary['frames']}  "
-              f"seconds/frame={per_frame:.2f}  400-frame subject ~ {400 * per_frame / 60:.1f} "
-              f"min  total={total:.1f}s")
+              f"time_points={cfg['track']['time_points']}  seconds/frame={per_frame:.2f} "
+              f"(with the first frame {np.mean(seconds):.2f})  400-frame subject ~ "
+              f"{subject:.1f} min  total={total:.1f}s  inverted quads="
+              f"{int(ours['diagnostics/inverted_quads'].sum())}")
         print(f"ours          truth error mean={err.mean():.3f} mm  worst-frame mean="
               f"{err.mean(1).max():.3f} mm  max={err.max():.3f} mm  contour error last="
               f"{summary['error_last_mm']:.3f} mm")
@@ -109,9 +116,11 @@ def main() -> None:
                                                 ours["trajectories"][0], tmp, args.subsample,
                                                 args.threads, args.deformetrica_kernel_width)
             derr = truth_error(tracked, tmp / "truth.h5")
-            dper = float(np.mean(seconds[1:]))
+            dper = float(np.mean(seconds[1:]))  # every registration (each starts afresh)
             dcontour = contour_error(tracked, tmp / "seq.nii.gz")
-            print(f"deformetrica  seconds/frame={dper:.2f}  truth error mean={derr.mean():.3f}"
+            print(f"deformetrica  seconds/frame={dper:.2f} (median {np.median(seconds[1:]):.2f}, "
+                  f"range {np.min(seconds[1:]):.1f}-{np.max(seconds[1:]):.1f})"
+                  f"  truth error mean={derr.mean():.3f}"
                   f" mm  worst-frame mean={derr.mean(1).max():.3f} mm  max={derr.max():.3f} mm"
                   f"  contour error last={dcontour[-1]:.3f} mm")
             print("deformetrica  per-frame mean error (mm):",

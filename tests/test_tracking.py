@@ -65,6 +65,27 @@ def test_tracking_the_phantom_against_ground_truth(tracked):
     assert np.isfinite(tr["trajectories"]).all()
 
 
+def test_the_fast_preset_meets_the_same_goals(phantom_files, tmp_path):
+    from pathlib import Path
+
+    from bladder4d.config import tomllib
+
+    seq, truth, cfg = phantom_files
+    fast = tomllib.loads((Path(__file__).parents[1] / "configs" / "fast.toml").read_text())
+    cfg = {section: dict(values) for section, values in cfg.items()}
+    cfg["track"].update(fast["track"])
+    assert cfg["track"]["time_points"] < 15  # really the faster integration
+    pipeline.track_stage(seq, tmp_path / "track.h5", cfg, None, None, None, False, False)
+    tr = read_stage(tmp_path / "track.h5", "track")
+    score = pipeline.score_stage(tmp_path / "track.h5", truth, None)
+    per_frame = np.array(score["per_frame_mean_mm"])
+    assert per_frame.max() <= 0.5
+    assert score["vertex_error_max_mm"] <= 1.5
+    assert tr["error"][-1] <= 0.4
+    assert per_frame[6] <= per_frame[3] and per_frame[11] <= per_frame[9]
+    assert tr["diagnostics/inverted_quads"].sum() == 0
+
+
 def test_resume_gives_the_same_result_as_an_uninterrupted_run(phantom_files, tmp_path):
     seq, _, cfg = phantom_files
     cfg = {k: dict(v) for k, v in cfg.items()}
