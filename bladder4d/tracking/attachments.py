@@ -49,7 +49,11 @@ class Target:
         tensors = normal_tensors(normals)
         if cell > 0:
             cells = torch.floor(centres / cell).to(torch.int64)
-            _, index = torch.unique(cells, dim=0, return_inverse=True)
+            cells -= cells.min(0).values
+            extent = cells.max(0).values + 1
+            # one int64 key per cell: a 1-D unique is ~10x faster than unique(dim=0)
+            key = (cells[:, 0] * extent[1] + cells[:, 1]) * extent[2] + cells[:, 2]
+            _, index = torch.unique(key, return_inverse=True)
             n_cells = int(index.max()) + 1
             area = normals.norm(dim=1, keepdim=True)
             summed = torch.zeros((n_cells, 4), dtype=dtype, device=device)
