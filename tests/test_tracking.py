@@ -47,13 +47,11 @@ def test_shooting_conserves_the_hamiltonian():
                                                              rel=1e-6)
 
 
-def test_tracking_the_phantom_against_ground_truth(tracked):
-    out, summary, seq, truth, cfg = tracked
-    tr = read_stage(out / "track.h5", "track")
-    score = pipeline.score_stage(out / "track.h5", truth, None)
+def assert_tracking_goals(track_path, truth) -> None:
+    """The issue's goals on the quick phantom (12 frames, two cycles of 6)."""
+    tr = read_stage(track_path, "track")
+    score = pipeline.score_stage(track_path, truth, None)
     per_frame = np.array(score["per_frame_mean_mm"])
-    # The issue's goals, with the packaged defaults on the quick phantom (12 frames, two cycles
-    # of 6): measured worst-frame mean 0.36 mm, max 1.25 mm, last contour error 0.19 mm.
     assert per_frame.max() <= 0.5
     assert score["vertex_error_max_mm"] <= 1.5
     assert tr["error"][-1] <= 0.4
@@ -65,7 +63,15 @@ def test_tracking_the_phantom_against_ground_truth(tracked):
     assert np.isfinite(tr["trajectories"]).all()
 
 
+def test_tracking_the_phantom_against_ground_truth(tracked):
+    # the packaged defaults: measured worst-frame mean 0.36 mm, max 1.25 mm, last contour
+    # error 0.19 mm
+    out, _, _, truth, _ = tracked
+    assert_tracking_goals(out / "track.h5", truth)
+
+
 def test_the_fast_preset_meets_the_same_goals(phantom_files, tmp_path):
+    # configs/fast.toml (3 time points): measured 0.36 mm, 1.24 mm, 0.19 mm
     from pathlib import Path
 
     from bladder4d.config import tomllib
@@ -76,14 +82,7 @@ def test_the_fast_preset_meets_the_same_goals(phantom_files, tmp_path):
     cfg["track"].update(fast["track"])
     assert cfg["track"]["time_points"] < 15  # really the faster integration
     pipeline.track_stage(seq, tmp_path / "track.h5", cfg, None, None, None, False, False)
-    tr = read_stage(tmp_path / "track.h5", "track")
-    score = pipeline.score_stage(tmp_path / "track.h5", truth, None)
-    per_frame = np.array(score["per_frame_mean_mm"])
-    assert per_frame.max() <= 0.5
-    assert score["vertex_error_max_mm"] <= 1.5
-    assert tr["error"][-1] <= 0.4
-    assert per_frame[6] <= per_frame[3] and per_frame[11] <= per_frame[9]
-    assert tr["diagnostics/inverted_quads"].sum() == 0
+    assert_tracking_goals(tmp_path / "track.h5", truth)
 
 
 def test_resume_gives_the_same_result_as_an_uninterrupted_run(phantom_files, tmp_path):
