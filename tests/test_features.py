@@ -151,6 +151,19 @@ def test_upwind_table_matches_a_numpy_reference():
         assert np.allclose(wts, np.array(expect_wts), rtol=1e-12, atol=0)
 
 
+def test_the_compiled_passes_work_without_a_writable_cache(monkeypatch):
+    import numba.core.caching
+
+    from bladder4d.features import lengths
+
+    # no cache locator at all: what numba meets with a read-only install and home
+    monkeypatch.setattr(numba.core.caching.CacheImpl, "_locator_classes", [])
+    with pytest.raises(RuntimeError, match="no locator"):
+        numba.njit(cache=True)(lambda x: x + 1)
+    add_one = lengths._compiled(lambda x: x + 1)
+    assert add_one(1) == 2
+
+
 def test_ordered_solve_equals_relaxation():
     mask = _ellipsoid_mask(40, (13.0, 9.0, 7.0))
     ordered = geodesic_field(mask, np.eye(4), dict(P, dtype="float64"))

@@ -16,6 +16,16 @@ import numpy as np
 import torch
 
 
+def _compiled(function):
+    """numba-compile ``function``, cached on disk where numba finds a writable place (beside
+    the package or in the user's cache); without one (a read-only install and home, as on
+    some clusters), compiled afresh in each process (~1 s) instead of failing."""
+    try:
+        return numba.njit(cache=True, nogil=True)(function)
+    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+        return numba.njit(nogil=True)(function)
+
+
 def upwind_table(h: np.ndarray, region: np.ndarray, spacing, lower: bool, real=np.float64):
     """The upwind system of L0 (``lower``) or L1 on the voxels of ``region``, in raster order.
 
@@ -36,7 +46,7 @@ def upwind_table(h: np.ndarray, region: np.ndarray, spacing, lower: bool, real=n
     return flat, nbrs, wts
 
 
-@numba.njit(cache=True, nogil=True)
+@_compiled
 def _fill_table(h, flat, strides, spacing, lower, nbrs, wts):  # pragma: no cover (compiled)
     # one pass over the voxels (an array version needs ~20 full-size temporaries: 5x slower)
     for i in range(len(flat)):
@@ -72,7 +82,7 @@ def ordered_solve(values: np.ndarray, h: np.ndarray, flat, nbrs, wts, lower: boo
     return out.reshape(values.shape)
 
 
-@numba.njit(cache=True, nogil=True)
+@_compiled
 def _forward_substitution(out, flat, nbrs, wts, order):  # pragma: no cover (compiled)
     # sequential by nature: each voxel needs its upwind neighbours first, so a compiled loop
     # (one pass, ~30 ns a voxel) instead of array operations
