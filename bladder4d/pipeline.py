@@ -141,7 +141,8 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
     if resume and checkpoint.exists():
         ck = read_stage(checkpoint, "track")
         if ck.attrs.get("config") != json.dumps(config, sort_keys=True):
-            raise BadInput(f"{checkpoint}: made with other parameters; rerun without --resume")
+            raise BadInput(f"{checkpoint}: a checkpoint made with other parameters; delete it "
+                           "(or rerun without --resume) to start afresh")
         state = TrackState(list(ck["frames"].astype(int)), list(ck["trajectories"]),
                            {k.split("/", 1)[1]: list(v) for k, v in ck.data.items()
                             if k.startswith("diagnostics/")}, ck.data.get("momenta"))

@@ -8,12 +8,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 
 from bladder4d import config, pipeline
 from bladder4d.cli import main
 from bladder4d.errors import BadInput
+from bladder4d.io.stagefile import read_stage
 from bladder4d.workflow import read_manifest
 
 TINY = """
@@ -151,6 +153,17 @@ def test_batch_runs_reruns_nothing_and_redoes_only_what_is_missing(subjects, tmp
     assert {k for k in changed if not k.startswith("compare/")} == {
         "s2/features.h5", "s2/correlate/correlation.h5"}
     assert "compare/s2/correlation.h5" in changed
+
+    # a track job killed mid-run (a cluster time limit) leaves its checkpoint: the rerun
+    # continues it (here every frame is in it, so nothing is recomputed: same timings)
+    done = read_stage(out / "s1" / "track.h5", "track")
+    (out / "s1" / "track.h5").rename(out / "s1" / "track.h5.partial")
+    fourth = batch(manifest, "-o", out, "--config", tiny, "--cores", 2)
+    assert fourth.returncode == 0, fourth.stderr
+    resumed = read_stage(out / "s1" / "track.h5", "track")
+    assert np.array_equal(resumed["diagnostics/seconds"], done["diagnostics/seconds"])
+    assert np.array_equal(resumed["trajectories"], done["trajectories"])
+    assert not (out / "s1" / "track.h5.partial").exists()
 
 
 @needs_snakemake
