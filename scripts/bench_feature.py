@@ -29,10 +29,15 @@ from bladder4d.features.geodesic import geodesic_field
 from bladder4d.features.laplace import solve_laplace
 
 
+def ball_radius(grid: int, params: dict) -> float:
+    """The radius a (voxels) whose sphere of R = 1.6 a, plus the margins, fills ``grid``."""
+    return (grid / 2 - params["margin"] - 2) / 1.6
+
+
 def organ(grid: int, params: dict, kind: str) -> np.ndarray:
     """A ball (or an ellipsoid of the same major axis) whose R = 1.6 a sphere box (+margins)
     is the requested working grid."""
-    a = (grid / 2 - params["margin"] - 2) / 1.6
+    a = ball_radius(grid, params)
     n = int(2 * a + 8)
     g = np.indices((n, n, n)).astype(float) - (n - 1) / 2
     axes = np.array([a, a, a]) if kind == "ball" else np.array([a, 0.7 * a, 0.5 * a])
@@ -42,7 +47,7 @@ def organ(grid: int, params: dict, kind: str) -> np.ndarray:
 def breathing(grid: int, params: dict, frames: int = 9) -> list[np.ndarray]:
     """An ellipsoid (axes a, 0.7 a, 0.5 a as in :func:`organ`) whose axes change by up to
     4-5 % over a cycle of 10 frames."""
-    a = (grid / 2 - params["margin"] - 2) / 1.6
+    a = ball_radius(grid, params)
     n = int(2 * a + 12)
     g = np.indices((n, n, n)).astype(np.float32) - (n - 1) / 2
     out = []
@@ -113,7 +118,7 @@ def main() -> None:
           f"seconds/frame={per_frame:.2f} (median after the first)  cg_iterations={iterations}")
     # baseline: plain Jacobi with conv3d from h = 0 in the shell, same boundaries (ball)
     shape = tuple(d["grid"])
-    a = (args.grid / 2 - p["margin"] - 2) / 1.6
+    a = ball_radius(args.grid, p)
     c = (np.array(shape) - 1) / 2
     gg = np.indices(shape).astype(float)
     dist = np.sqrt(((gg - c.reshape(3, 1, 1, 1)) ** 2).sum(0))

@@ -90,10 +90,8 @@ class Multigrid:
         for fine, coarse in zip(self.levels[:-1], self.levels[1:], strict=True):
             f, c = fine.free.shape, coarse.free.shape
             self.transfers.append((
-                [torch.empty(s, dtype=free.dtype, device=free.device)
-                 for s in ((c[0], f[1], f[2]), (c[0], c[1], f[2]))],
-                [torch.empty(s, dtype=free.dtype, device=free.device)
-                 for s in ((f[0], c[1], c[2]), (f[0], f[1], c[2]))]))
+                [fine.free.new_empty(s) for s in ((c[0], f[1], f[2]), (c[0], c[1], f[2]))],
+                [fine.free.new_empty(s) for s in ((f[0], c[1], c[2]), (f[0], f[1], c[2]))]))
 
     def __call__(self, r: torch.Tensor) -> torch.Tensor:
         """M^-1 r (a level-0 buffer: valid until the next call)."""

@@ -117,17 +117,17 @@ class VarifoldProduct(torch.autograd.Function):
     def backward(ctx, grad):
         c1, t1, c2, t2, k, m, double = ctx.saved_tensors
         s = -2.0 / ctx.width**2 * grad
-        if ctx.same:  # both sides are the same tensors: twice one side's gradient
-            return (2 * s * (m.sum(1, keepdim=True) * c1 - m @ c1),
-                    2 * grad * (k @ t1) * double, None, None, None)
+        need = ctx.needs_input_grad
         grads = [None] * 5
-        if ctx.needs_input_grad[0]:
+        if ctx.same or need[0]:
             grads[0] = s * (m.sum(1, keepdim=True) * c1 - m @ c2)
-        if ctx.needs_input_grad[1]:
+        if ctx.same or need[1]:
             grads[1] = grad * (k @ t2) * double
-        if ctx.needs_input_grad[2]:
+        if ctx.same:  # one tensor on both sides: M is symmetric, both sides give the same
+            return 2 * grads[0], 2 * grads[1], None, None, None
+        if need[2]:
             grads[2] = s * (m.sum(0)[:, None] * c2 - m.T @ c1)
-        if ctx.needs_input_grad[3]:
+        if need[3]:
             grads[3] = grad * (k.T @ (t1 * double))
         return tuple(grads)
 
