@@ -20,41 +20,76 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
 from bladder4d.io.nifti import apply_affine
 
 
 @dataclass(frozen=True)
 class Motion:
-    """The analytic motion, all in world mm. ``scale`` is (T, 3), ``amplitude`` (T,)."""
+    """A known, invertible motion of world points (mm), one map per frame t:
+
+        Phi_t(X) = c + drift(t) + Twist_t( L(t) (X - c) + a(t) g(X) d ),
+        g(X) = exp(-|X - p|^2 / (2 w^2)),
+
+    with ``linear`` L(t) (T, 3, 3) (breathing-like scaling, any invertible matrix),
+    ``amplitude`` a(t) (T,) mm of a local push at ``push_centre`` p along the unit
+    ``push_direction`` d, a twist about the axis ``twist_axis`` u through c by
+    ``twist`` (T,) radians per mm along u, and a rigid ``drift`` (T, 3) mm. The twist keeps the
+    coordinate along u, so it inverts in closed form; the push part inverts by a contraction
+    (a(t) / w < 1.6, checked by :func:`check_invertible`).
+    """
 
     centre: np.ndarray
-    scale: np.ndarray
+    linear: np.ndarray
     amplitude: np.ndarray
     push_centre: np.ndarray
     push_direction: np.ndarray
     push_width: float
+    twist: np.ndarray | None = None
+    twist_axis: np.ndarray | None = None
+    drift: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
         return len(self.amplitude)
 
+    def _bump(self, points: np.ndarray) -> np.ndarray:
+        return np.exp(-((points - self.push_centre) ** 2).sum(-1) / (2 * self.push_width**2))
+
+    def _twist(self, rel: np.ndarray, t: int, sign: float) -> np.ndarray:
+        """Rotate (N, 3) offsets from c about u by sign * twist(t) * (offset . u)."""
+        if self.twist is None or self.twist[t] == 0:
+            return rel
+        u = self.twist_axis
+        along = rel @ u
+        angle = sign * self.twist[t] * along
+        cos, sin = np.cos(angle)[:, None], np.sin(angle)[:, None]
+        # Rodrigues' rotation of each offset by its own angle
+        return rel * cos + np.cross(u, rel) * sin + along[:, None] * u * (1 - cos)
+
+    def _drift(self, t: int) -> np.ndarray:
+        return np.zeros(3) if self.drift is None else self.drift[t]
+
     def forward(self, points: np.ndarray, t: int) -> np.ndarray:
         """Phi_t: frame-0 world points (N, 3) -> their true positions at frame t (N, 3)."""
         points = np.asarray(points, dtype=np.float64)
-        bump = np.exp(-((points - self.push_centre) ** 2).sum(-1) / (2 * self.push_width**2))
-        return (self.centre + self.scale[t] * (points - self.centre)
-                + self.amplitude[t] * bump[:, None] * self.push_direction)
+        inner = ((points - self.centre) @ self.linear[t].T
+                 + self.amplitude[t] * self._bump(points)[:, None] * self.push_direction)
+        return self.centre + self._drift(t) + self._twist(inner, t, 1.0)
 
     def inverse(self, points: np.ndarray, t: int, tol: float = 1e-7) -> np.ndarray:
-        """Phi_t^-1 by fixed-point iteration (a contraction for the parameters we allow)."""
+        """Phi_t^-1 (N, 3) -> (N, 3): the twist and drift undone in closed form, the push by
+        fixed-point iteration (a contraction for the amplitudes we allow)."""
         points = np.asarray(points, dtype=np.float64)
-        ref = self.centre + (points - self.centre) / self.scale[t]
+        inner = self._twist(points - self.centre - self._drift(t), t, -1.0)
+        inv = np.linalg.inv(self.linear[t]).T
+        ref = self.centre + inner @ inv
+        if self.amplitude[t] == 0:
+            return ref
+        push = self.amplitude[t] * (self.push_direction @ inv)
         for _ in range(200):
-            bump = np.exp(-((ref - self.push_centre) ** 2).sum(-1) / (2 * self.push_width**2))
-            new = self.centre + (
-                points - self.centre - self.amplitude[t] * bump[:, None] * self.push_direction
-            ) / self.scale[t]
+            new = self.centre + inner @ inv - self._bump(ref)[:, None] * push
             if np.abs(new - ref).max() < tol:
                 return new
             ref = new
@@ -65,18 +100,27 @@ class Motion:
         return np.stack([self.forward(points, t) for t in range(self.n_frames)])
 
     def to_arrays(self) -> dict[str, np.ndarray]:
+        t = self.n_frames
         return {
-            "motion/centre": self.centre, "motion/scale": self.scale,
+            "motion/centre": self.centre, "motion/linear": self.linear,
             "motion/amplitude": self.amplitude, "motion/push_centre": self.push_centre,
             "motion/push_direction": self.push_direction,
             "motion/push_width": np.float64(self.push_width),
+            "motion/twist": np.zeros(t) if self.twist is None else self.twist,
+            "motion/twist_axis": (np.array([0.0, 0.0, 1.0]) if self.twist_axis is None
+                                  else self.twist_axis),
+            "motion/drift": np.zeros((t, 3)) if self.drift is None else self.drift,
         }
 
     @classmethod
     def from_arrays(cls, data: dict[str, np.ndarray]) -> Motion:
-        return cls(data["motion/centre"], data["motion/scale"], data["motion/amplitude"],
+        """Read :meth:`to_arrays`' datasets (older files: ``motion/scale`` (T, 3), diagonal)."""
+        linear = (data["motion/linear"] if "motion/linear" in data
+                  else np.stack([np.diag(s) for s in data["motion/scale"]]))
+        return cls(data["motion/centre"], linear, data["motion/amplitude"],
                    data["motion/push_centre"], data["motion/push_direction"],
-                   float(data["motion/push_width"]))
+                   float(data["motion/push_width"]), data.get("motion/twist"),
+                   data.get("motion/twist_axis"), data.get("motion/drift"))
 
 
 def phantom_affine(shape, voxel_size) -> np.ndarray:
@@ -108,7 +152,8 @@ def make_motion(p: dict) -> Motion:
     a = p["semi_axes"][0]
     push_centre = centre + np.array([0.4 * a, 0.0, 0.9 * p["dome"]])
     direction = (centre - push_centre) / np.linalg.norm(centre - push_centre)
-    return Motion(centre, scale, p["push"] * s, push_centre, direction, float(p["push_width"]))
+    linear = np.stack([np.diag(row) for row in scale])
+    return Motion(centre, linear, p["push"] * s, push_centre, direction, float(p["push_width"]))
 
 
 def make_frames(p: dict) -> tuple[np.ndarray, np.ndarray, Motion]:
@@ -129,3 +174,93 @@ def make_frames(p: dict) -> tuple[np.ndarray, np.ndarray, Motion]:
             inside ^= near & (rng.random(shape) < p["noise"])
         frames[..., t] = inside
     return frames, affine, motion
+
+
+# ------------------------------------------------------------- known motions of a user's mask
+MOTIONS: dict[str, dict] = {
+    # relative scaling along the organ's principal axes at the cycle's peak, push amplitude
+    # (mm), rigid drift (mm, world) and twist (degrees over the organ's half-length)
+    "still": {"scaling": (0.0, 0.0, 0.0), "push": 0.0, "drift": (0.0, 0.0, 0.0), "twist": 0.0},
+    "breathing": {"scaling": (0.10, 0.06, -0.10), "push": 5.0, "drift": (0.0, 0.0, 0.0),
+                  "twist": 0.0},
+    "large": {"scaling": (0.18, 0.12, -0.18), "push": 8.0, "drift": (4.0, -3.0, 5.0),
+              "twist": 0.0},
+    "contraction": {"scaling": (-0.25, -0.20, -0.18), "push": 4.0, "drift": (0.0, 0.0, 0.0),
+                    "twist": 0.0},
+    "twist": {"scaling": (0.05, 0.05, -0.05), "push": 0.0, "drift": (0.0, 0.0, 0.0),
+              "twist": 20.0},
+}
+"""Motion presets of :func:`organ_motion`; every one returns to rest at multiples of the
+period (s(t) = sin^2(pi t / period)). ``contraction`` halves the volume at its peak
+(0.75 x 0.80 x 0.82 = 0.49), like end-diastole to end-systole."""
+
+
+def principal_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centroid (3,), unit principal axes as columns (3, 3), largest first, and the
+    half-lengths (3,) mm (2 standard deviations) of world points (N, 3)."""
+    centre = points.mean(0)
+    values, vectors = np.linalg.eigh(np.cov((points - centre).T))
+    order = values.argsort()[::-1]
+    return centre, vectors[:, order], 2 * np.sqrt(np.maximum(values[order], 1e-12))
+
+
+def organ_motion(mask: np.ndarray, affine: np.ndarray, preset: str, frames: int,
+                 period: int) -> Motion:
+    """A :data:`MOTIONS` preset fitted to an organ: mask (X, Y, Z) bool on ``affine``.
+
+    Scaling runs along the organ's principal axes (oblique to the grid in general), the push
+    presses the organ's far end along its first axis towards the centroid (Gaussian width a
+    quarter of the organ's length, at least 8 mm), the twist turns about the first axis.
+    """
+    spec = MOTIONS[preset]
+    inside = apply_affine(affine, np.argwhere(mask).astype(np.float64))
+    centre, axes, half = principal_axes(inside)
+    t = np.arange(frames, dtype=np.float64)
+    s = np.sin(np.pi * t / period) ** 2
+    scale = axes @ np.diag(spec["scaling"]) @ axes.T
+    linear = np.eye(3)[None] + s[:, None, None] * scale[None]
+    far = inside[np.argmax((inside - centre) @ axes[:, 0])]
+    direction = (centre - far) / np.linalg.norm(centre - far)
+    width = max(8.0, 0.5 * half[0])
+    twist = s * np.radians(spec["twist"]) / half[0]
+    drift = s[:, None] * np.asarray(spec["drift"], dtype=np.float64)
+    return Motion(centre, linear, spec["push"] * s, far, direction, width, twist, axes[:, 0],
+                  drift)
+
+
+def moving_frames(mask: np.ndarray, affine: np.ndarray, motion: Motion, *,
+                  grid_affine: np.ndarray | None = None, smoothing_mm: float = 0.7,
+                  margin_mm: float = 6.0) -> tuple[np.ndarray, np.ndarray]:
+    """Rasterise ``mask`` (X, Y, Z) on ``affine`` moved by every frame of ``motion``.
+
+    Frame t is {x : m(Phi_t^-1(x)) > 0.5}, m the mask smoothed by a Gaussian of
+    ``smoothing_mm`` and interpolated trilinearly, so that the frames are sub-voxel
+    consistent with the truth. The output lattice has the voxel axes of ``grid_affine``
+    (default ``affine``: the input's own grid, anisotropic or oblique as it is), cropped to
+    the organ's extent over all frames plus ``margin_mm``. Returns (X', Y', Z', T) uint8
+    frames and their (4, 4) affine.
+    """
+    lattice = np.asarray(affine if grid_affine is None else grid_affine, dtype=np.float64)
+    spacing = np.sqrt((affine[:3, :3] ** 2).sum(0))
+    field = ndimage.gaussian_filter(mask.astype(np.float32), smoothing_mm / spacing)
+    inside = apply_affine(affine, np.argwhere(mask).astype(np.float64))
+    lo, hi = inside.min(0), inside.max(0)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                         for z in (lo[2], hi[2])])
+    reach = np.concatenate([motion.forward(corners, t) for t in range(motion.n_frames)])
+    grow = margin_mm + float(np.abs(motion.amplitude).max())
+    ijk = apply_affine(np.linalg.inv(lattice), reach)
+    steps = grow / np.sqrt((lattice[:3, :3] ** 2).sum(0))
+    start = np.floor(ijk.min(0) - steps).astype(int)
+    shape = tuple(int(n) for n in np.ceil(ijk.max(0) + steps).astype(int) - start + 1)
+    out_affine = lattice.copy()
+    out_affine[:3, 3] = apply_affine(lattice, start.astype(np.float64))
+    grid = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
+    world = apply_affine(out_affine, grid.reshape(-1, 3).astype(np.float64))
+    to_source = np.linalg.inv(affine)
+    frames = np.zeros((*shape, motion.n_frames), dtype=np.uint8)
+    for t in range(motion.n_frames):
+        source = apply_affine(to_source, motion.inverse(world, t))
+        values = ndimage.map_coordinates(field, source.T, order=1, cval=0.0)
+        frames[..., t] = (values > 0.5).reshape(shape)
+    return frames, out_affine

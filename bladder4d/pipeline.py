@@ -15,9 +15,10 @@ from bladder4d import phantom as phantom_mod
 from bladder4d.errors import BadInput
 from bladder4d.geometry import TriangleSurface
 from bladder4d.io import atomic_path, open_sequence, read_stage, write_stage
-from bladder4d.mesh import QuadMesh, load_mesh_file, mask_surface, quad_remesh
+from bladder4d.mesh import QuadMesh, load_mesh_file, quad_remesh
 from bladder4d.mesh.remesh import quality
 from bladder4d.mesh.surface import largest_component, solid_surface
+from bladder4d.mesh.topology import describe_repair, organ_solid
 
 log = logging.getLogger("bladder4d")
 
@@ -53,16 +54,21 @@ def make_phantom(output: Path, truth: Path, config: dict) -> dict:
 # ----------------------------------------------------------------------------- mesh
 def surface_of(source: Path, config: dict, frame: int = 0, label: int | None = None):
     """The organ's triangle surface in world mm, from a mask frame or a mesh file, plus
-    the raw (unsmoothed) marching-cubes surface the mesh quality is measured against."""
+    the raw (unsmoothed) marching-cubes surface the mesh quality is measured against, the
+    sequence (None for a mesh file) and the topology repair's record."""
     if source.suffix.lower() in MESH_SUFFIXES:
         verts, tris = load_mesh_file(source)
-        return verts, tris, (verts, tris), None
+        return verts, tris, (verts, tris), None, {}
     seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
-    mask = seq.frame(frame)
-    smooth = config["mesh"]["smoothing"]
-    verts, tris = mask_surface(mask, seq.affine, smooth, name=f"{source} frame {frame}")
-    raw = mask_surface(mask, seq.affine, 0.0, name=str(source)) if smooth > 0 else (verts, tris)
-    return verts, tris, raw, seq
+    m = config["mesh"]
+    solid, repair = organ_solid(seq.frame(frame), seq.affine, smoothing_mm=m["smoothing"],
+                                topology=m["topology"], vertices=m["vertices"],
+                                edge_length_mm=m["edge_length"], name=f"{source} frame {frame}")
+    if repair["voxels_changed"]:
+        log.warning("%s frame %d: %s", source, frame, describe_repair(repair))
+    verts, tris = solid_surface(solid, seq.affine, m["smoothing"])
+    raw = solid_surface(solid, seq.affine) if m["smoothing"] > 0 else (verts, tris)
+    return verts, tris, raw, seq, repair
 
 
 def mesh_from(source: Path, config: dict, frame: int = 0, label: int | None = None):
@@ -70,7 +76,7 @@ def mesh_from(source: Path, config: dict, frame: int = 0, label: int | None = No
     m = config["mesh"]
     if m["edge_length"] <= 0 and m["vertices"] < m["min_vertices"]:
         raise BadInput(f"--vertices {m['vertices']}: below the minimum of {m['min_vertices']}")
-    verts, tris, raw, seq = surface_of(source, config, frame, label)
+    verts, tris, raw, seq, repair = surface_of(source, config, frame, label)
     mesh, record = quad_remesh(verts, tris, vertices=m["vertices"], edge_length=m["edge_length"],
                                relax_iterations=m["relax_iterations"], name=str(source))
     if raw[0] is not verts:  # smoothed: measure against the raw marching-cubes surface
@@ -80,6 +86,7 @@ def mesh_from(source: Path, config: dict, frame: int = 0, label: int | None = No
         record["seconds"] = started
     if seq is not None:
         record["voxel_size_mm"] = [float(s) for s in seq.spacing]
+        record["topology_repair"] = repair
     return mesh, record, seq
 
 
@@ -145,7 +152,8 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
                            "(or rerun without --resume) to start afresh")
         state = TrackState(list(ck["frames"].astype(int)), list(ck["trajectories"]),
                            {k.split("/", 1)[1]: list(v) for k, v in ck.data.items()
-                            if k.startswith("diagnostics/")}, ck.data.get("momenta"))
+                            if k.startswith("diagnostics/")}, ck.data.get("momenta"),
+                           list(ck["affine_start"]))
         mesh = QuadMesh(ck["trajectories"][0], ck["faces"])
         log.info("resuming from frame %d (%s)", state.frames[-1] + 1, checkpoint)
     elif checkpoint.exists():
@@ -182,6 +190,7 @@ def _write_track(path, state, mesh, seq, config, sources, mesh_record):
     for key, values in state.diagnostics.items():
         data[f"diagnostics/{key}"] = np.array(values)
     data["error"] = data["diagnostics/error"]  # the contract's /error: mean contour distance
+    data["affine_start"] = np.stack(state.affines)
     if state.momenta is not None:
         data["momenta"] = state.momenta
     write_stage(path, "track", data, config=config, sources=sources,

@@ -1,18 +1,21 @@
-"""Data attachments between the deformed frame-0 contour and a frame's contour, all in ~mm^2.
+"""Data attachments between the deformed reference contour and a frame's contour, in ~mm^2.
 
-Each attachment is a small function ``(points (P, 3), tris (K, 3), target) -> scalar`` chosen by
-name from :data:`ATTACHMENTS`; ``points``/``tris`` are the deformed source surface. Kernel
-distances are divided by the target's self-norm and multiplied by the kernel width squared, so
-that a small uniform offset delta costs about delta^2 in all three.
+Each attachment is a small function ``(centres (C, 3), tensors (C, 6), target, width) ->
+scalar`` chosen by name from :data:`ATTACHMENTS`: the reference contour's cell elements carried
+by the flow (:func:`transported`), ``width`` (mm) the attachment kernel's. Kernel distances are divided by the target's
+self-norm and multiplied by the width squared, so that a small uniform offset delta costs about
+delta^2 in all three.
 
-Source and target are the same kind of object (marching-cubes surfaces of two frames, built with
-the same resolution), so that the attachment is exactly zero when the shapes agree; matching the
-coarse quad mesh itself to a fine contour would bias the vertices (chords lie inside the surface).
+Source and target are the same kind of object (the smoothed marching-cubes surfaces of two
+frames, summed over the same absolute cells), so that the attachment is exactly zero, and the
+identity the optimum, when the two masks agree. The tracked mesh vertices are carried by the
+flow as passive points: matching the coarse quad mesh itself to a fine contour would bias and
+slide them (its chords lie inside the surface).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -20,54 +23,94 @@ import torch
 from bladder4d.tracking.kernels import gaussian, sq_distances
 
 
+_CELL_OFFSET = 1 << 20  # cell indices are shifted by this to key them as non-negative int64
+
+
+def cell_keys(centres: torch.Tensor, cell: float) -> torch.Tensor:
+    """(K,) int64 key of the cubic cell of side ``cell`` mm that holds each centre (K, 3).
+
+    The grid is absolute (anchored at the coordinates' origin), so that two surfaces in the
+    same coordinates are summed over the same cells: the source and target summaries of two
+    equal masks are then equal, and the attachment between them is exactly zero.
+    """
+    cells = torch.floor(centres / cell).to(torch.int64) + _CELL_OFFSET
+    return (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
+
+
+def cell_summary(points: torch.Tensor, tris: torch.Tensor, cell: float):
+    """The varifold of a triangle surface (vertices (P, 3) mm, triangles (K, 3)) summed per
+    cubic cell of ``cell`` mm (0: every triangle its own element): area-weighted centres
+    (C, 3) mm, tensors (C, 6) (sums of n n^T / |n|) and oriented area vectors (C, 3) mm^2."""
+    centres, normals = triangle_elements(points, tris)
+    tensors = normal_tensors(normals)
+    if cell <= 0:
+        return centres, tensors, normals
+    _, index = torch.unique(cell_keys(centres, cell), return_inverse=True)
+    n_cells = int(index.max()) + 1
+    area = normals.norm(dim=1, keepdim=True)
+    sums = centres.new_zeros((n_cells, 13)).index_add_(
+        0, index, torch.cat([centres * area, area, tensors, normals], 1))
+    return sums[:, :3] / sums[:, 3:4].clamp_min(1e-12), sums[:, 4:10], sums[:, 10:]
+
+
+_SYM = ((0, 3, 4), (3, 1, 5), (4, 5, 2))  # (xx, yy, zz, xy, xz, yz) -> 3 x 3
+
+
+def transported(tensors: torch.Tensor, normals: torch.Tensor, jacobians: torch.Tensor):
+    """Varifold elements (C, 6) with oriented area vectors (C, 3) carried by a map whose
+    Jacobians at them are (C, 3, 3) (or one (3, 3) for an affine map).
+
+    Area vectors map as n -> det(J) J^-T n; a cell's tensor sum n n^T / |n| (nearly flat within
+    a cell) maps as T -> |det J| M T M^T / |M u|, M = J^-T, u the cell's unit normal, which is
+    exact for a flat cell and the identity when J = I. Returns the tensors (C, 6) and area
+    vectors (C, 3).
+    """
+    m = torch.linalg.inv(jacobians).transpose(-1, -2)
+    det = torch.linalg.det(jacobians)
+    unit = normals / normals.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    full = tensors[:, [i for row in _SYM for i in row]].view(-1, 3, 3)
+    moved = m @ full @ m.transpose(-1, -2)
+    stretch = (m @ unit[:, :, None]).squeeze(-1).norm(dim=1)
+    moved = moved * (det.abs() / stretch.clamp_min(1e-12)).reshape(-1, 1, 1)
+    six = torch.stack([moved[:, 0, 0], moved[:, 1, 1], moved[:, 2, 2], moved[:, 0, 1],
+                       moved[:, 0, 2], moved[:, 1, 2]], 1)
+    return six, det.reshape(-1, 1) * (m @ normals[:, :, None]).squeeze(-1)
+
+
 @dataclass
 class Target:
-    """A frame's contour as a triangle surface: vertices (P, 3) mm, triangles (K, 3), the
-    triangles' centres (K, 3) and area vectors (K, 3) (mm^2), and its varifold summarised on
-    cells of ``cell`` mm: centres (C, 3) and summed tensors n n^T / |n| (C, 6)."""
+    """A frame's contour: marching-cubes vertices ``points`` (P, 3) mm and triangles ``tris``
+    (K, 3), summed per cell of the absolute grid (:func:`cell_summary`): ``cell_centres``
+    (C, 3), ``cell_tensors`` (C, 6), ``cell_normals`` (C, 3). The reference frame's summary is
+    the source that registrations carry; its self-products are cached per kernel width.
+    """
 
     points: torch.Tensor
     tris: torch.Tensor
-    centres: torch.Tensor
-    normals: torch.Tensor
-    width: float
-    cell_centres: torch.Tensor | None = None
-    cell_tensors: torch.Tensor | None = None
-    self_points: float = 0.0
-    self_varifold: float = 0.0
+    cell_centres: torch.Tensor
+    cell_tensors: torch.Tensor
+    cell_normals: torch.Tensor
+    _self: dict = field(default_factory=dict, repr=False)
 
     @classmethod
-    def from_surface(cls, verts: np.ndarray, tris: np.ndarray, width: float,
-                     dtype=torch.float32, device="cpu", cell: float = 0.0) -> Target:
+    def from_surface(cls, verts: np.ndarray, tris: np.ndarray, dtype=torch.float32,
+                     device="cpu", cell: float = 0.0) -> Target:
         """``cell`` > 0 (mm) sums the varifold's triangles per cubic cell (at their
         area-weighted centre): exact in the tensors, an O((cell / width)^2) shift in the
         kernel, and many fewer kernel entries against a fine contour."""
-        as_t = lambda a, dt=dtype: torch.as_tensor(np.ascontiguousarray(a), dtype=dt,  # noqa: E731
-                                                   device=device)
-        points, faces = as_t(verts), as_t(tris, torch.int64)
-        centres, normals = triangle_elements(points, faces)
-        tensors = normal_tensors(normals)
-        if cell > 0:
-            cells = torch.floor(centres / cell).to(torch.int64)
-            cells -= cells.min(0).values
-            extent = cells.max(0).values + 1
-            # one int64 key per cell: a 1-D unique is ~10x faster than unique(dim=0)
-            key = (cells[:, 0] * extent[1] + cells[:, 1]) * extent[2] + cells[:, 2]
-            _, index = torch.unique(key, return_inverse=True)
-            n_cells = int(index.max()) + 1
-            area = normals.norm(dim=1, keepdim=True)
-            summed = torch.zeros((n_cells, 4), dtype=dtype, device=device)
-            summed.index_add_(0, index, torch.cat([centres * area, area], 1))
-            cell_centres = summed[:, :3] / summed[:, 3:].clamp_min(1e-12)
-            cell_tensors = torch.zeros((n_cells, 6), dtype=dtype, device=device)
-            cell_tensors.index_add_(0, index, tensors)
-        else:
-            cell_centres, cell_tensors = centres, tensors
-        target = cls(points, faces, centres, normals, width, cell_centres, cell_tensors)
-        with torch.no_grad():
-            target.self_varifold = float(_varifold_product(cell_centres, cell_tensors,
-                                                           cell_centres, cell_tensors, width))
-        return target
+        points = torch.as_tensor(np.ascontiguousarray(verts), dtype=dtype, device=device)
+        faces = torch.as_tensor(np.ascontiguousarray(tris), dtype=torch.int64, device=device)
+        return cls(points, faces, *cell_summary(points, faces, cell))
+
+    def self_product(self, kind: str, width: float) -> float:
+        """<T, T> of the ``kind`` ("varifold" or "points") measure at kernel ``width`` mm."""
+        key = (kind, width)
+        if key not in self._self:
+            with torch.no_grad():
+                c, t = self.cell_centres, self.cell_tensors
+                self._self[key] = float(_varifold_product(c, t, c, t, width) if kind == "varifold"
+                                        else gaussian(c, c, width).mean())
+        return self._self[key]
 
 
 def triangle_elements(points: torch.Tensor, tris: torch.Tensor):
@@ -132,30 +175,31 @@ class VarifoldProduct(torch.autograd.Function):
         return tuple(grads)
 
 
-def pointcloud(points: torch.Tensor, tris: torch.Tensor, target: Target) -> torch.Tensor:
-    """Kernel distance between uniform point measures (Deformetrica's PointCloud)."""
-    w = target.width
-    if not target.self_points:  # computed on first use (a fine contour makes it costly)
-        with torch.no_grad():
-            target.self_points = float(gaussian(target.points, target.points, w).mean())
-    ss = gaussian(points, points, w).mean()
-    st = gaussian(points, target.points, w).mean()
-    return w**2 * (ss - 2 * st + target.self_points) / target.self_points
+def pointcloud(centres: torch.Tensor, tensors: torch.Tensor, target: Target,
+               width: float) -> torch.Tensor:
+    """Kernel distance between uniform measures on the cell centres (Deformetrica's
+    PointCloud on the summaries)."""
+    tt = target.self_product("points", width)
+    ss = gaussian(centres, centres, width).mean()
+    st = gaussian(centres, target.cell_centres, width).mean()
+    return width**2 * (ss - 2 * st + tt) / tt
 
 
-def varifold(points: torch.Tensor, tris: torch.Tensor, target: Target) -> torch.Tensor:
-    """Unoriented varifold distance between the source's triangles and the target's."""
-    centres, normals = triangle_elements(points, tris)
-    tensors = normal_tensors(normals)
-    w = target.width
-    ss = _varifold_product(centres, tensors, centres, tensors, w)
-    st = _varifold_product(centres, tensors, target.cell_centres, target.cell_tensors, w)
-    return w**2 * (ss - 2 * st + target.self_varifold) / target.self_varifold
+def varifold(centres: torch.Tensor, tensors: torch.Tensor, target: Target,
+             width: float) -> torch.Tensor:
+    """Unoriented varifold distance between source elements (centres (C, 3), tensors (C, 6))
+    and the target's cells."""
+    tt = target.self_product("varifold", width)
+    ss = _varifold_product(centres, tensors, centres, tensors, width)
+    st = _varifold_product(centres, tensors, target.cell_centres, target.cell_tensors, width)
+    return width**2 * (ss - 2 * st + tt) / tt
 
 
-def chamfer(points: torch.Tensor, tris: torch.Tensor, target: Target) -> torch.Tensor:
-    """Symmetric mean squared nearest-neighbour distance between the vertex sets (mm^2)."""
-    d = sq_distances(points, target.points)
+def chamfer(centres: torch.Tensor, tensors: torch.Tensor, target: Target,
+            width: float) -> torch.Tensor:
+    """Symmetric mean squared nearest-neighbour distance between the cell centres (mm^2);
+    ``width`` is unused."""
+    d = sq_distances(centres, target.cell_centres)
     return 0.5 * (d.min(1).values.mean() + d.min(0).values.mean())
 
 

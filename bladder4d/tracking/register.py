@@ -1,18 +1,20 @@
-"""One registration: momenta at the control points that shoot a mesh onto a contour."""
+"""One registration: an affine start, then momenta at the control points whose geodesic flow
+carries the reference contour onto a frame's contour (and the mesh vertices with it)."""
 
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from bladder4d.errors import RunFailed
-from bladder4d.tracking.attachments import ATTACHMENTS, Target
+from bladder4d.tracking.attachments import ATTACHMENTS, Target, transported
 from bladder4d.tracking.kernels import gaussian
-from bladder4d.tracking.shooting import shoot
+from bladder4d.tracking.shooting import shoot, shoot_jacobians
 
 
 def grid_control_points(vertices: np.ndarray, spacing: float, margin: float) -> np.ndarray:
@@ -26,10 +28,14 @@ def grid_control_points(vertices: np.ndarray, spacing: float, margin: float) -> 
 
 @dataclass
 class Registration:
-    """Result: momenta (C, 3), deformed vertices (N, 3) mm, and the optimisation's figures."""
+    """Result of :func:`register`: the affine start ``affine`` (4, 4) (in the registration's
+    coordinates), ``momenta`` (C, 3) at the affinely moved control points, the carried
+    ``points`` (N, 3) mm at t = 1, and the optimisation's figures (``attachment`` in mm^2 at
+    the finest width, ``iterations`` of both stages, ``retries`` after a divergence)."""
 
+    affine: torch.Tensor
     momenta: torch.Tensor
-    vertices: torch.Tensor
+    points: torch.Tensor
     loss: float
     attachment: float
     iterations: int
@@ -37,93 +43,189 @@ class Registration:
     retries: int
 
 
-def register(
-    source: Target,
-    target: Target,
-    params: dict,
-    controls: torch.Tensor | None = None,
-    momenta: torch.Tensor | None = None,
-) -> Registration:
-    """Minimise attachment(flow(source), target) + gamma * mu^T K(q, q) mu / C over the momenta.
+# The optimisers tried in turn when one diverges (NaN or exploding loss): each retry changes the
+# step, a shorter first step of the line search and then plain Adam, rather than repeating it.
+ATTEMPTS = (("lbfgs", 1.0), ("lbfgs", 0.1), ("adam", 0.05))
 
-    ``source`` is the mesh as a surface (its points are the N vertices, mm). The geodesic from
-    ``controls`` (C, 3) mm (default: the vertices themselves, as in the paper) flows the
-    vertices. ``momenta`` (C, 3) warm-starts (e.g. the previous frame's). Gradients by autograd.
-    Adam on
-    u = mu * (mean row sum of K), which reads in mm per unit time, or L-BFGS. Stops when the
-    loss fell by less than ``tolerance`` (relative) over 10 Adam steps or one L-BFGS iteration,
-    or after ``max_iterations`` Adam steps / ``lbfgs_iterations`` L-BFGS iterations.
-    A NaN or exploding loss is retried with a 4x smaller step, twice; then RunFailed.
+
+def minimise(objective: Callable[[torch.Tensor], torch.Tensor], start: torch.Tensor, *,
+             max_iterations: int, tolerance: float, optimizer: str = "lbfgs",
+             step: float = 1.0, chunk: int = 5) -> tuple[torch.Tensor, int]:
+    """Minimise a scalar ``objective(x)`` from ``start`` until its relative decrease over
+    ``chunk`` iterations is below ``tolerance`` or ``max_iterations`` are spent.
+
+    ``optimizer`` "lbfgs" (strong-Wolfe line search whose first trial step is ``step``) or
+    "adam" (learning rate ``step``, in the units of x). Returns (x, iterations). Raises
+    FloatingPointError on a non-finite or exploding loss.
     """
-    vertices = source.points
-    q0 = vertices if controls is None else controls
-    sigma = params["kernel_width"]
-    with torch.no_grad():
-        k0 = gaussian(q0, q0, sigma)
-        scale = float(k0.sum(1).mean())
-    start = momenta.detach() * scale if momenta is not None else torch.zeros_like(q0)
-    lr = params["learning_rate"]
-    started = time.perf_counter()
-    for retry in range(3):
-        try:
-            result = _optimise(source, target, params, q0, controls is not None, k0,
-                               start.clone(), scale, lr)
-        except FloatingPointError:
-            lr /= 4
-            continue
-        result.seconds = time.perf_counter() - started
-        result.retries = retry
-        return result
-    raise RunFailed("registration diverged (NaN or exploding loss) even with a 16x smaller step")
-
-
-def _optimise(source, target, params, q0, separate, k0, u, scale, lr) -> Registration:
-    sigma, gamma = params["kernel_width"], params["regularity"]
-    attach = ATTACHMENTS[params["attachment"]]
-    u.requires_grad_(True)
-
-    def flow(mu):
-        q1, _, x1 = shoot(q0, mu, sigma, params["time_points"], params["method"],
-                          points=source.points if separate else None)
-        return x1 if separate else q1
-
-    def objective():
-        mu = u / scale
-        data = attach(flow(mu), source.tris, target)
-        energy = (k0 * (mu @ mu.T)).sum() / len(q0) * scale
-        return data + gamma * energy, data
-
-    history: list[float] = []
-    lbfgs = params["optimizer"] == "lbfgs"
-    if lbfgs:
-        opt = torch.optim.LBFGS([u], lr=1.0, max_iter=params["lbfgs_inner"],
+    x = start.detach().clone().requires_grad_(True)
+    if optimizer == "lbfgs":
+        opt = torch.optim.LBFGS([x], lr=step, max_iter=chunk, history_size=20,
+                                tolerance_grad=1e-12, tolerance_change=1e-14,
                                 line_search_fn="strong_wolfe")
     else:
-        opt = torch.optim.Adam([u], lr=lr)
+        opt = torch.optim.Adam([x], lr=step)
 
     def closure():
         opt.zero_grad()
-        loss, _ = objective()
+        loss = objective(x)
         loss.backward()
         return loss
 
-    it = 0
-    steps = params["lbfgs_iterations"] if lbfgs else params["max_iterations"]
-    for it in range(1, steps + 1):  # noqa: B007 (it is reported)
-        loss = float(opt.step(closure).detach()) if lbfgs else float(closure().detach())
-        if not lbfgs:
-            opt.step()
-        if not math.isfinite(loss) or (history and loss > 1e3 * max(history[0], 1e-12)):
-            raise FloatingPointError
-        history.append(loss)
-        window = 1 if lbfgs else 10
-        if len(history) > window and (
-            history[-1 - window] - loss < params["tolerance"] * abs(history[-1 - window])
-        ):
-            break
     with torch.no_grad():
-        loss_t, data = objective()
-        x1 = flow(u / scale)
-    if not torch.isfinite(x1).all() or not math.isfinite(float(loss_t)):
+        first = float(objective(x))
+    if not math.isfinite(first):
         raise FloatingPointError
-    return Registration((u / scale).detach(), x1.detach(), float(loss_t), float(data), it, 0.0, 0)
+    previous, done = first, 0
+    while done < max_iterations:
+        if optimizer == "lbfgs":
+            opt.step(closure)
+            done += chunk
+        else:
+            for _ in range(chunk):
+                opt.step(closure)
+            done += chunk
+        with torch.no_grad():
+            loss = float(objective(x))
+        if not math.isfinite(loss) or loss > 1e3 * max(first, 1e-12):
+            raise FloatingPointError
+        if previous - loss <= tolerance * abs(previous):
+            break
+        previous = loss
+    return x.detach(), done
+
+
+def _with_retries(run: Callable[[str, float], tuple], what: str) -> tuple:
+    for retry, (optimizer, step) in enumerate(ATTEMPTS):
+        try:
+            return (*run(optimizer, step), retry)
+        except FloatingPointError:
+            continue
+    raise RunFailed(f"{what} diverged (NaN or exploding loss) with every optimiser tried "
+                    f"({', '.join(f'{o} step {s}' for o, s in ATTEMPTS)})")
+
+
+def _as_matrix(params: torch.Tensor, radius: float) -> torch.Tensor:
+    """params = [M (9), b (3)] -> the (4, 4) affine x -> x + M x / radius + b (all twelve in
+    mm at the organ's radius, so that one step size suits them all)."""
+    top = torch.cat([torch.eye(3, dtype=params.dtype, device=params.device)
+                     + params[:9].view(3, 3) / radius, params[9:, None]], 1)
+    bottom = torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=params.dtype, device=params.device)
+    return torch.cat([top, bottom])
+
+
+def _as_params(matrix: torch.Tensor, radius: float) -> torch.Tensor:
+    eye = torch.eye(3, dtype=matrix.dtype, device=matrix.device)
+    return torch.cat([((matrix[:3, :3] - eye) * radius).reshape(9), matrix[:3, 3]])
+
+
+def _best_start(objective, candidates: Sequence[torch.Tensor]) -> torch.Tensor:
+    """The candidate start with the lowest objective: a warm start is used only where it beats
+    the identity, so that a frame equal to the reference comes back to rest exactly."""
+    with torch.no_grad():
+        losses = [float(objective(c)) for c in candidates]
+    finite = [(v, i) for i, v in enumerate(losses) if math.isfinite(v)]
+    return candidates[min(finite)[1] if finite else 0]
+
+
+def register(
+    source: Target,
+    target: Target,
+    *,
+    controls: torch.Tensor,
+    points: torch.Tensor | None = None,
+    kernel_width_mm: float = 12.0,
+    regularity: float = 3e-2,
+    time_points: int = 3,
+    method: str = "midpoint",
+    attachment: str = "varifold",
+    attachment_widths_mm: Sequence[float] = (8.0, 4.0),
+    affine_start: bool = True,
+    max_iterations: int = 10,
+    tolerance: float = 1e-3,
+    momenta: torch.Tensor | None = None,
+    affine: torch.Tensor | None = None,
+) -> Registration:
+    """Register the reference contour ``source`` onto ``target``, both cell summaries in the
+    same mm coordinates and on the same absolute cells (:class:`Target`).
+
+    1. Affine start (``affine_start``): x -> A x + b minimising the attachment, from the
+       identity or the warm start ``affine`` (4, 4), whichever fits better.
+    2. LDDMM: momenta at the moved ``controls`` (C, 3) mm minimising
+       attachment(flow(A source + b), target) + ``regularity`` * mu^T K(q, q) mu / C, with the
+       Gaussian deformation kernel of ``kernel_width_mm`` (K = exp(-|x-y|^2 / sigma^2)) and the
+       geodesic shot on ``time_points`` steps of ``method``; from zero or the warm start
+       ``momenta`` (C, 3), whichever fits better. The source's cells ride on the flow, their
+       varifold tensors carried by its Jacobians (:func:`transported`).
+
+    Each stage runs over ``attachment_widths_mm``, coarse to fine, each until the relative
+    decrease of the loss is below ``tolerance`` or after ``max_iterations`` L-BFGS
+    iterations. ``points`` (N, 3) mm (default: the controls) are carried by the final flow.
+    When the two contours are equal, the identity is the optimum, and the result.
+    """
+    attach = ATTACHMENTS[attachment]
+    started = time.perf_counter()
+    c0, t0, n0 = source.cell_centres, source.cell_tensors, source.cell_normals
+    dtype, device = c0.dtype, c0.device
+    radius = float(c0.norm(dim=1).pow(2).mean().sqrt())
+    identity = torch.zeros(12, dtype=dtype, device=device)
+    params, iterations, retries = identity, 0, 0
+
+    def affinely(p):
+        matrix = _as_matrix(p, radius)
+        return (c0 @ matrix[:3, :3].T + matrix[:3, 3],
+                *transported(t0, n0, matrix[:3, :3].expand(len(c0), 3, 3)))
+
+    if affine_start:
+        for level, width in enumerate(attachment_widths_mm):
+            def fit(p, w=width):
+                centres, tensors, _ = affinely(p)
+                return attach(centres, tensors, target, w)
+
+            candidates = [params] if level else [identity] + (
+                [_as_params(affine.to(dtype), radius)] if affine is not None else [])
+            params, its, tries = _with_retries(
+                lambda opt, step, f=fit, s=_best_start(fit, candidates): minimise(
+                    f, s, max_iterations=max_iterations, tolerance=tolerance, optimizer=opt,
+                    step=step),
+                "the affine start")
+            iterations, retries = iterations + its, retries + tries
+    with torch.no_grad():
+        matrix = _as_matrix(params, radius)
+        y0, ty, ny = affinely(params)
+        q0 = controls @ matrix[:3, :3].T + matrix[:3, 3]
+        carried = None if points is None else points @ matrix[:3, :3].T + matrix[:3, 3]
+        k0 = gaussian(q0, q0, kernel_width_mm)
+        scale = float(k0.sum(1).mean())  # u = mu * scale reads in mm of displacement
+
+    def data_term(mu, width):
+        centres, jac = shoot_jacobians(q0, mu, kernel_width_mm, y0, time_points, method)
+        return attach(centres, transported(ty, ny, jac)[0], target, width)
+
+    def energy(mu):
+        return (k0 * (mu @ mu.T)).sum() / len(q0) * scale
+
+    u = torch.zeros_like(q0)
+    for level, width in enumerate(attachment_widths_mm):
+        def objective(v, w=width):
+            mu = v / scale
+            return data_term(mu, w) + regularity * energy(mu)
+
+        candidates = [u] if level else [u] + ([momenta.to(dtype) * scale]
+                                              if momenta is not None else [])
+        u, its, tries = _with_retries(
+            lambda opt, step, f=objective, s=_best_start(objective, candidates): minimise(
+                f, s, max_iterations=max_iterations, tolerance=tolerance, optimizer=opt,
+                step=step),
+            "the registration")
+        iterations, retries = iterations + its, retries + tries
+    with torch.no_grad():
+        mu = u / scale
+        data = float(data_term(mu, attachment_widths_mm[-1]))
+        loss = data + regularity * float(energy(mu))
+        moved = shoot(q0, mu, kernel_width_mm, time_points, method, points=carried)
+        final = moved[0] if points is None else moved[2]
+    if not torch.isfinite(final).all() or not math.isfinite(loss):
+        raise RunFailed("the registration gave non-finite points")
+    return Registration(matrix, mu, final, loss, data, iterations,
+                        time.perf_counter() - started, retries)

@@ -14,7 +14,8 @@ from bladder4d.errors import BadInput, RunFailed
 from bladder4d.geometry import TriangleSurface
 from bladder4d.io.nifti import Sequence
 from bladder4d.mesh import QuadMesh, inverted_faces
-from bladder4d.mesh.surface import largest_component, solid_surface
+from bladder4d.mesh.surface import solid_surface
+from bladder4d.mesh.topology import organ_solid
 from bladder4d.tracking.attachments import Target
 from bladder4d.tracking.register import grid_control_points, register
 
@@ -23,18 +24,35 @@ log = logging.getLogger("bladder4d")
 
 @dataclass
 class TrackState:
-    """What a checkpoint holds: results of the finished frames and the warm start."""
+    """What a checkpoint holds: results of the finished frames and the warm start.
+
+    ``affines`` are each frame's affine start (4, 4), world mm to world mm; ``momenta`` the
+    last registration's (C, 3)."""
 
     frames: list[int] = field(default_factory=list)
     trajectories: list[np.ndarray] = field(default_factory=list)
     diagnostics: dict[str, list[float]] = field(default_factory=dict)
     momenta: np.ndarray | None = None
+    affines: list[np.ndarray] = field(default_factory=list)
 
-    def add(self, t: int, vertices: np.ndarray, **diag: float) -> None:
+    def add(self, t: int, vertices: np.ndarray, affine: np.ndarray, **diag: float) -> None:
         self.frames.append(t)
         self.trajectories.append(vertices)
+        self.affines.append(affine)
         for key, value in diag.items():
             self.diagnostics.setdefault(key, []).append(float(value))
+
+
+def _shifted(affine: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """An affine about ``centre`` (the registration's origin) as a world affine, T A T^-1."""
+    shift = np.eye(4)
+    shift[:3, 3] = centre
+    return shift @ affine @ np.linalg.inv(shift)
+
+
+def contour_tolerance(spacing: np.ndarray) -> float:
+    """Largest acceptable mean contour error of a frame, mm: half the mean voxel size."""
+    return 0.5 * float(np.mean(spacing))
 
 
 def track(
@@ -48,58 +66,87 @@ def track(
 ) -> TrackState:
     """Track ``mesh`` (on frame ``frames[0]``) through ``frames`` of ``seq``.
 
-    Mode ``anchored``: the first mesh is registered to every frame's contour, warm-started from
-    the previous frame's momenta (no accumulation of errors). Mode ``sequential`` (the paper):
-    frame t's tracked mesh is registered to frame t+1's contour. ``on_frame`` is called after each
-    frame (checkpointing, progress). The registrations run on the torch ``device``. Returns the
+    The reference frame's smoothed marching-cubes contour is registered onto every frame's
+    contour, built the same way (``anchored``, warm-started from the previous frame's affine
+    and momenta when they fit better than the identity), or frame t-1's contour onto frame
+    t's (``sequential``, the paper); the mesh vertices are the control points and ride on
+    the flow. ``on_frame`` is called after each frame (checkpointing, progress). Returns the
     state with (T, N, 3) world-mm trajectories.
     """
     p = config["track"]
     smoothing = config["mesh"]["smoothing"]
     dtype = torch.float64 if p["dtype"] == "float64" else torch.float32
     centre = mesh.vertices.mean(0)  # registration runs in centred coordinates (float32 safety)
-    faces_tri = mesh.triangles
     state = state or TrackState()
     done = set(state.frames)
+    widths = [p["attachment_width"] * 2.0**k for k in reversed(range(p["coarse_to_fine"]))]
+    options = {"kernel_width_mm": p["kernel_width"], "regularity": p["regularity"],
+               "time_points": p["time_points"], "method": p["method"],
+               "attachment": p["attachment"], "attachment_widths_mm": widths,
+               "affine_start": p["affine_start"], "max_iterations": p["max_iterations"],
+               "tolerance": p["tolerance"]}
+
+    def contour(solid):  # each frame's target, and the reference, built alike
+        verts, tris = solid_surface(solid, seq.affine, smoothing, p["contour_step"])
+        return Target.from_surface(verts - centre, tris, dtype, device, p["attachment_cell"])
+
+    m = config["mesh"]
+    repaired: list[int] = []
+
+    def clean(t):  # the frame as the mesh was made: one component, the same topology repair
+        solid, record = organ_solid(seq.frame(t), seq.affine, smoothing_mm=smoothing,
+                                    topology=m["topology"], vertices=len(mesh.vertices),
+                                    edge_length_mm=m["edge_length"],
+                                    name=f"{seq.name} frame {t}")
+        if record["voxels_changed"]:
+            repaired.append(t)
+        return solid
+
+    reference = None
     for t in frames:
         if t in done:
             continue
         started = time.perf_counter()
         # one cleaning of the frame serves both surfaces: the raw one (the contour error) and
-        # the smoothed target, contoured like the t = 0 mesh
-        solid = largest_component(seq.frame(t), f"{seq.name} frame {t}")
+        # the smoothed target
+        solid = clean(t)
         raw = TriangleSurface(*solid_surface(solid, seq.affine))
         if not state.frames:
             dist = raw.distance(mesh.vertices)
             if dist.mean() > 2 * seq.spacing.max():
                 raise BadInput(f"mesh does not lie on frame {t}'s surface (mean distance "
                                f"{dist.mean():.2f} mm): made from another sequence?")
-            state.add(t, mesh.vertices.copy(), error=dist.mean(), error_max=dist.max(),
-                      error_p95=np.percentile(dist, 95), loss=0.0, attachment=0.0,
-                      iterations=0, seconds=time.perf_counter() - started, retries=0,
-                      inverted_quads=0)
+            reference = contour(solid)
+            state.add(t, mesh.vertices.copy(), np.eye(4), error=dist.mean(),
+                      error_max=dist.max(), error_p95=np.percentile(dist, 95), loss=0.0,
+                      attachment=0.0, iterations=0, seconds=time.perf_counter() - started,
+                      retries=0, inverted_quads=0)
             if on_frame:
                 on_frame(state)
             continue
-        verts, tris = solid_surface(solid, seq.affine, smoothing, p["contour_step"])
-        target = Target.from_surface(verts - centre, tris, p["attachment_width"], dtype,
-                                     device, cell=p["attachment_cell"])
-        start = mesh.vertices if p["mode"] == "anchored" else state.trajectories[-1]
-        source = Target.from_surface(start - centre, faces_tri, p["attachment_width"], dtype,
-                                     device)
-        controls = None
+        target = contour(solid)
+        anchored = p["mode"] == "anchored"
+        if reference is None:  # resumed: rebuild the reference contour
+            ref_frame = state.frames[0] if anchored else state.frames[-1]
+            reference = contour(clean(ref_frame))
+        start = mesh.vertices if anchored else state.trajectories[-1]
+        as_t = lambda a: torch.as_tensor(a, dtype=dtype, device=device)  # noqa: E731
+        vertices_t = as_t(start - centre)
+        controls = vertices_t
         if p["controls"] == "grid":
-            grid = grid_control_points(start - centre, p["control_spacing"], p["kernel_width"] / 2)
-            controls = torch.as_tensor(grid, dtype=dtype, device=device)
-        momenta = (None if state.momenta is None
-                   else torch.as_tensor(state.momenta, dtype=dtype, device=device))
-        if momenta is not None and controls is not None and len(momenta) != len(controls):
-            momenta = None
+            controls = as_t(grid_control_points(start - centre, p["control_spacing"],
+                                                p["kernel_width"] / 2))
+        warm = anchored and state.momenta is not None and len(state.momenta) == len(controls)
         try:
-            result = register(source, target, p, controls, momenta)
+            result = register(
+                reference, target, controls=controls,
+                points=None if p["controls"] == "vertices" else vertices_t,
+                momenta=as_t(state.momenta) if warm else None,
+                affine=as_t(_shifted(state.affines[-1], -centre)) if anchored else None,
+                **options)
         except RunFailed as exc:
             raise RunFailed(f"{seq.name}: frame {t}: {exc}") from None
-        vertices = result.vertices.double().cpu().numpy() + centre
+        vertices = result.points.double().cpu().numpy() + centre
         if not np.isfinite(vertices).all():
             raise RunFailed(f"{seq.name}: frame {t}: non-finite vertices")
         dist = raw.distance(vertices)
@@ -107,11 +154,23 @@ def track(
         if len(inverted):
             log.warning("frame %d: %d inverted quads", t, len(inverted))
         state.momenta = result.momenta.double().cpu().numpy()
-        state.add(t, vertices, error=dist.mean(), error_max=dist.max(),
+        state.add(t, vertices, _shifted(result.affine.double().cpu().numpy(), centre),
+                  error=dist.mean(), error_max=dist.max(),
                   error_p95=np.percentile(dist, 95), loss=result.loss,
                   attachment=result.attachment, iterations=result.iterations,
                   seconds=time.perf_counter() - started, retries=result.retries,
                   inverted_quads=len(inverted))
+        if not anchored:
+            reference = target
         if on_frame:
             on_frame(state)
+    if repaired:
+        log.warning("%s: topology repaired below the mesh's resolution on %d frame(s), as for "
+                    "the mesh", seq.name, len(repaired))
+    limit = contour_tolerance(seq.spacing)
+    far = [f for f, e in zip(state.frames, state.diagnostics["error"], strict=True) if e > limit]
+    if far:
+        shown = ", ".join(map(str, far[:10])) + (" ..." if len(far) > 10 else "")
+        log.warning("%s: %d frame(s) with a mean contour error above %.2f mm (half a voxel): "
+                    "%s", seq.name, len(far), limit, shown)
     return state

@@ -115,3 +115,43 @@ def shoot(
     x0 = points if points is not None else q0[:0]
     end = odeint(_Geodesic(sigma, n), torch.cat([q0, mu0, x0]), t, method=method)[-1]
     return end[:n], end[n : 2 * n], (end[2 * n :] if points is not None else None)
+
+
+class _GeodesicWithJacobians(torch.nn.Module):
+    """The geodesic's right-hand side with points x (M, 3) and their flow Jacobians J (M, 3, 3):
+    dJ/dt = Dv(x) J, Dv(x) = -(2 / sigma^2) sum_i K(x, q_i) mu_i (x - q_i)^T. State
+    [q; mu; x; J as (3M, 3) rows]."""
+
+    def __init__(self, sigma: float, n_controls: int, n_points: int):
+        super().__init__()
+        self.sigma, self.n, self.m = sigma, n_controls, n_points
+
+    def forward(self, t, state):
+        n, m = self.n, self.m
+        q, mu, x = state[:n], state[n : 2 * n], state[2 * n : 2 * n + m]
+        jac = state[2 * n + m :].view(m, 3, 3)
+        dq, dmu, dx = GeodesicRHS.apply(q, mu, x, self.sigma)
+        g = gaussian(x, q, self.sigma)
+        moments = g @ (mu[:, :, None] * q[:, None, :]).reshape(n, 9)      # sum K mu q^T
+        grad_v = (-2.0 / self.sigma**2) * (dx[:, :, None] * x[:, None, :] - moments.view(m, 3, 3))
+        return torch.cat([dq, dmu, dx, (grad_v @ jac).reshape(3 * m, 3)])
+
+
+def shoot_jacobians(
+    q0: torch.Tensor,
+    mu0: torch.Tensor,
+    sigma: float,
+    points: torch.Tensor,
+    time_points: int = 3,
+    method: str = "midpoint",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Flow ``points`` (M, 3) mm along the geodesic of (q0, mu0) (N, 3) from t = 0 to 1, with
+    the Jacobians (M, 3, 3) of the flow at them (identity at t = 0). Returns (x(1), J(1))."""
+    if method not in METHODS:
+        raise ValueError(f"unknown integration method {method!r}; choose from {METHODS}")
+    t = torch.linspace(0.0, 1.0, time_points, dtype=q0.dtype, device=q0.device)
+    n, m = len(q0), len(points)
+    eye = torch.eye(3, dtype=q0.dtype, device=q0.device).expand(m, 3, 3).reshape(3 * m, 3)
+    end = odeint(_GeodesicWithJacobians(sigma, n, m), torch.cat([q0, mu0, points, eye]), t,
+                 method=method)[-1]
+    return end[2 * n : 2 * n + m], end[2 * n + m :].view(m, 3, 3)

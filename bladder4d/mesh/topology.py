@@ -1,0 +1,167 @@
+"""Topology repair of a mask below the mesh's resolution: handles and tunnels a quad mesh with
+edges of a few mm cannot represent are closed or cut, with the least change of the mask.
+
+Real segmentations carry voxel-scale tunnels (a heart's trabeculae, a kidney's hilum); the
+meshed surface must have the topology that the mesh can carry, and every frame of a sequence
+the same, so that frame 0's mesh and the tracking targets agree.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from scipy import ndimage
+
+from bladder4d.errors import BadInput
+from bladder4d.io.nifti import voxel_sizes
+
+log = logging.getLogger("bladder4d")
+
+TOPOLOGY_MODES = ("auto", "sphere", "keep")
+
+
+def euler_characteristic(verts: np.ndarray, tris: np.ndarray) -> int:
+    """V - E + F of a triangle surface (2 for a sphere, 0 for a torus, 2 - 2g for genus g)."""
+    edges = np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1)
+    n_edges = len(np.unique(edges[:, 0].astype(np.int64) * len(verts) + edges[:, 1]))
+    return int(len(verts) - n_edges + len(tris))
+
+
+def ball(radius_mm: float, spacing: np.ndarray) -> np.ndarray:
+    """Boolean structuring element of the voxels within ``radius_mm`` of the centre, on a grid
+    of ``spacing`` (3,) mm: a ball in world mm, an ellipsoid in voxels on thick slices."""
+    half = np.floor(radius_mm / spacing + 1e-9).astype(int)
+    grid = np.meshgrid(*[np.arange(-h, h + 1) * s for h, s in zip(half, spacing, strict=True)],
+                       indexing="ij")
+    return sum(g**2 for g in grid) <= radius_mm**2 + 1e-9
+
+
+def _largest(mask: np.ndarray) -> np.ndarray:
+    labels, n = ndimage.label(mask)
+    if n <= 1:
+        return ndimage.binary_fill_holes(mask)
+    keep = np.bincount(labels.ravel())[1:].argmax() + 1
+    return ndimage.binary_fill_holes(labels == keep)
+
+
+def repair_topology(
+    solid: np.ndarray,
+    affine: np.ndarray,
+    euler_of,
+    *,
+    mode: str = "auto",
+    edge_length_mm: float = 5.0,
+    before: int | None = None,
+) -> tuple[np.ndarray, dict]:
+    """Close or cut the handles of ``solid`` (X, Y, Z) bool, one filled component.
+
+    ``euler_of(mask)`` gives the Euler characteristic of the surface that will be meshed.
+    Candidates are the closing and the opening by balls of growing radius (world mm, so
+    anisotropy-aware), the largest component kept; the smallest change that reaches the goal
+    wins. Modes: ``sphere`` (genus 0, radius up to a quarter of the organ's smallest extent),
+    ``auto`` (only handles smaller than about one edge: radius up to half of
+    ``edge_length_mm``; larger handles, such as a torus's, stay), ``keep`` (no change).
+    ``before``: the solid's Euler characteristic when the caller knows it. Returns the mask and
+    a record: Euler characteristic before/after, voxels changed, the operation and its
+    radius (mm), the largest change (mm from the original surface). Raises BadInput in mode
+    ``sphere`` when no candidate reaches genus 0.
+    """
+    if mode not in TOPOLOGY_MODES:
+        raise BadInput(f"mesh.topology must be one of {', '.join(TOPOLOGY_MODES)}, got {mode!r}")
+    before = euler_of(solid) if before is None else before
+    record = {"topology": mode, "euler_before": before, "euler_after": before,
+              "voxels_changed": 0, "operation": "none", "radius_mm": 0.0,
+              "largest_change_mm": 0.0}
+    if mode == "keep" or before >= 2:
+        return solid, record
+    spacing = voxel_sizes(affine)
+    extent = np.array([s.stop - s.start for s in ndimage.find_objects(solid.astype(np.uint8))[0]])
+    limit = (edge_length_mm / 2 if mode == "auto"
+             else max(0.25 * float((extent * spacing).min()), 2 * spacing.max()))
+    step = float(spacing.min())
+    radii = np.arange(step, limit + 1e-9, step / 2) if limit >= step else np.array([step])
+    best = None  # (euler, -changed, radius, operation, mask)
+    for radius in radii:
+        element = ball(float(radius), spacing)
+        pad = np.array(element.shape) // 2 + 1
+        padded = np.pad(solid, [(p, p) for p in pad])
+        for operation, op in (("closing", ndimage.binary_closing),
+                              ("opening", ndimage.binary_opening)):
+            out = op(padded, element)
+            crop = tuple(slice(p, p + n) for p, n in zip(pad, solid.shape, strict=True))
+            candidate = _largest(out[crop])
+            if not candidate.any():
+                continue
+            euler = euler_of(candidate)
+            changed = int((candidate ^ solid).sum())
+            key = (euler, -changed)
+            if best is None or key > best[:2]:
+                best = (euler, -changed, float(radius), operation, candidate)
+        if best is not None and best[0] >= 2:
+            break
+    if best is None or best[0] <= before:
+        if mode == "sphere":
+            raise BadInput(f"cannot make the mask a sphere topologically (Euler "
+                           f"characteristic {before}) by closing or opening up to "
+                           f"{limit:.1f} mm; set mesh.topology = \"keep\" to mesh it as it is")
+        return solid, record
+    euler, changed, radius, operation, repaired = best
+    moved = repaired ^ solid
+    # distance of each changed voxel from the original surface (mm)
+    inside = ndimage.distance_transform_edt(solid, sampling=spacing)
+    outside = ndimage.distance_transform_edt(~solid, sampling=spacing)
+    largest = float(np.maximum(inside, outside)[moved].max()) if moved.any() else 0.0
+    record.update(euler_after=euler, voxels_changed=-changed, operation=operation,
+                  radius_mm=radius, largest_change_mm=largest)
+    return repaired, record
+
+
+def describe_repair(record: dict) -> str:
+    """One line for a repair record of :func:`repair_topology`."""
+    return (f"topology repaired by a {record['operation']} of {record['radius_mm']:.1f} mm "
+            f"(Euler characteristic {record['euler_before']} -> {record['euler_after']}, "
+            f"{record['voxels_changed']} voxels changed, at most "
+            f"{record['largest_change_mm']:.1f} mm from the surface)")
+
+
+def organ_solid(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, topology: str,
+                vertices: int, edge_length_mm: float = 0.0,
+                name: str = "mask") -> tuple[np.ndarray, dict]:
+    """The organ as one filled solid (X, Y, Z) bool with the topology its mesh can carry.
+
+    The largest component, cavities filled (:func:`largest_component`), then
+    :func:`repair_topology` judged on the surface that is meshed (marching cubes after the
+    ``smoothing_mm`` Gaussian). The mesh's edge is ``edge_length_mm`` or, when 0, the edge of
+    ``vertices`` quads over that surface's area. Works on the organ's box.
+    """
+    from bladder4d.mesh.surface import bounding_box, largest_component, solid_surface
+
+    solid = largest_component(mask, name)
+    spacing = voxel_sizes(affine)
+    pad = int(np.ceil(max(edge_length_mm, 12.0) / spacing.min())) + 3
+    box = bounding_box(solid, pad=pad)
+    part = solid[box]
+
+    def euler_of(m):
+        return euler_characteristic(*solid_surface(m, affine, smoothing_mm))
+
+    verts, tris = solid_surface(part, affine, smoothing_mm)
+    before = euler_characteristic(verts, tris)
+    if before >= 2 or topology == "keep":
+        return solid, {"topology": topology, "euler_before": before, "euler_after": before,
+                       "voxels_changed": 0, "operation": "none", "radius_mm": 0.0,
+                       "largest_change_mm": 0.0}
+    if edge_length_mm <= 0:
+        corners = verts[tris]
+        area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0],
+                                             corners[:, 2] - corners[:, 0]), axis=1).sum()
+        edge_length_mm = float(np.sqrt(area / max(vertices, 1)))
+    try:
+        part, record = repair_topology(part, affine, euler_of, mode=topology,
+                                       edge_length_mm=edge_length_mm, before=before)
+    except BadInput as exc:
+        raise BadInput(f"{name}: {exc}") from None
+    solid = np.zeros_like(solid)
+    solid[box] = part
+    return solid, record
