@@ -23,20 +23,42 @@ from bladder4d.errors import BadInput, RunFailed
 log = logging.getLogger("bladder4d")
 
 
+def thread_count(threads: int | None) -> int | None:
+    """The thread bound in force: ``--threads``, else ``$SLURM_CPUS_PER_TASK`` (checked)."""
+    if threads:
+        return threads
+    text = os.environ.get("SLURM_CPUS_PER_TASK")
+    if not text:
+        return None
+    if not text.strip().isdigit() or int(text) < 1:
+        raise click.UsageError(f"SLURM_CPUS_PER_TASK={text!r} is not a positive whole number")
+    return int(text)
+
+
+def limit_threads(n: int) -> None:
+    """Bound every thread pool to ``n``: torch's intra-op pool, numba's, and the BLAS/OpenMP
+    pools (through threadpoolctl, which reaches libraries already loaded), and the environment
+    for any started later. Oversubscribed pools on a shared node cost more than they give."""
+    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                 "NUMBA_NUM_THREADS"):
+        os.environ[name] = str(n)
+    import numba
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    torch.set_num_threads(n)
+    numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+    threadpool_limits(limits=n)
+
+
 def _setup(threads: int | None, verbose: int, quiet: bool) -> None:
     level = logging.ERROR if quiet else (logging.DEBUG if verbose > 1 else
                                          logging.INFO if verbose else logging.WARNING)
     logging.basicConfig(level=level, stream=sys.stderr, format="bladder4d: %(message)s",
                         force=True)
-    if threads:
-        os.environ["OMP_NUM_THREADS"] = str(threads)
-        import torch
-
-        torch.set_num_threads(threads)
-    elif os.environ.get("SLURM_CPUS_PER_TASK"):
-        import torch
-
-        torch.set_num_threads(int(os.environ["SLURM_CPUS_PER_TASK"]))
+    n = thread_count(threads)
+    if n:
+        limit_threads(n)
 
 
 def common(func):
@@ -47,14 +69,19 @@ def common(func):
     @click.option("--config", "config_path", type=click.Path(), default=None,
                   help="TOML parameter file (see configs/paper.toml); flags override it.")
     @click.option("--threads", type=click.IntRange(1, 1024), default=None,
-                  help="Torch/BLAS threads (default: torch's; SLURM_CPUS_PER_TASK if set).")
+                  help="Bound on every thread pool: torch, numba, BLAS (default: "
+                       "$SLURM_CPUS_PER_TASK if set, else all cores).")
     @click.option("-v", "--verbose", count=True, help="More logging; tracebacks on errors.")
     @click.option("-q", "--quiet", is_flag=True, help="Only errors on stderr; no progress bar.")
     @click.option("--json", "as_json", is_flag=True,
                   help="Print a one-line JSON summary on stdout.")
     @functools.wraps(func)
     def wrapper(*args, threads, verbose, quiet, as_json, **kwargs):
-        _setup(threads, verbose, quiet)
+        try:
+            _setup(threads, verbose, quiet)
+        except click.UsageError as exc:
+            click.echo(f"bladder4d: error: {exc.message}", err=True)
+            sys.exit(2)
         kwargs["progress"] = not quiet
         name = click.get_current_context().info_name
         try:

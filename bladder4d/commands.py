@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from bladder4d import config as config_mod
+from bladder4d import phantom as phantom_mod
 from bladder4d import pipeline
 from bladder4d.cli import common, default_output, main
 
@@ -24,10 +25,19 @@ existing = click.Path(exists=False, dir_okay=True, path_type=Path)
 @click.option("--noise", type=click.FloatRange(0, 1), default=None,
               help="Probability of flipping a voxel near the boundary.")
 @click.option("--seed", type=int, default=None, help="Random seed of the noise.")
+@click.option("--from", "source", type=click.Path(path_type=Path), default=None,
+              help="Move this organ mask (frame 0; --label of a label map) instead.")
+@click.option("--motion", type=click.Choice(list(phantom_mod.MOTIONS)), default="breathing",
+              show_default=True, help="Known motion of --from (README: the presets).")
+@click.option("--label", type=int, default=None, help="Organ label of --from's label map.")
 @common
-def phantom(destination, truth, frames, period, shape, voxel_size, noise, seed, config_path,
-            output, **_):
-    """Write a synthetic 4D bladder-like mask sequence with known motion (OUTPUT.nii.gz)."""
+def phantom(destination, truth, frames, period, shape, voxel_size, noise, seed, source, motion,
+            label, config_path, output, **_):
+    """Write a 4D mask sequence with known motion (OUTPUT.nii.gz) and its truth file.
+
+    By default a synthetic bladder-like organ; with --from, your own organ mask moved by a
+    known motion, so that `run` and `score` show how well tracking works on your anatomy.
+    """
     cfg = config_mod.load(config_path, {"phantom": {
         "frames": frames, "period": period, "shape": list(shape) if shape else None,
         "voxel_size": list(voxel_size) if voxel_size else None, "noise": noise, "seed": seed}})
@@ -35,7 +45,7 @@ def phantom(destination, truth, frames, period, shape, voxel_size, noise, seed, 
     if not str(target).endswith((".nii", ".nii.gz")):
         raise click.BadParameter("must end in .nii or .nii.gz", param_hint="OUTPUT")
     truth = truth or default_output(target, "_truth.h5")
-    return pipeline.make_phantom(target, truth, cfg)
+    return pipeline.make_phantom(target, truth, cfg, source, motion, label)
 
 
 @main.command()

@@ -26,12 +26,36 @@ MESH_SUFFIXES = (".ply", ".obj", ".stl", ".vtk", ".vtu", ".off")
 
 
 # ----------------------------------------------------------------------------- phantom
-def make_phantom(output: Path, truth: Path, config: dict) -> dict:
-    """Write the phantom 4D NIfTI and its ground-truth motion file."""
+def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = None,
+                 motion: str = "breathing", label: int | None = None) -> dict:
+    """Write a phantom 4D NIfTI and its ground-truth motion file.
+
+    Without ``source``: the analytic bladder-like phantom of ``[phantom]``. With ``source`` (a
+    mask, frame 0 of it, or ``label`` of a label map): that organ moved by the ``motion``
+    preset of :data:`bladder4d.phantom.MOTIONS`, on the source's own grid (cropped to the
+    organ's reach), for ``[phantom]`` frames and period.
+    """
     p = config["phantom"]
-    if p["frames"] < 1 or min(p["shape"]) < 16:
-        raise BadInput("phantom: need at least 1 frame and a grid of at least 16 voxels a side")
-    frames, affine, motion = phantom_mod.make_frames(p)
+    if p["frames"] < 1:
+        raise BadInput("phantom: need at least 1 frame")
+    if source is None:
+        if min(p["shape"]) < 16:
+            raise BadInput("phantom: need a grid of at least 16 voxels a side")
+        frames, affine, known = phantom_mod.make_frames(p)
+        sources = [output]
+    else:
+        if motion not in phantom_mod.MOTIONS:
+            raise BadInput(f"--motion {motion}: choose from {', '.join(phantom_mod.MOTIONS)}")
+        seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
+        m = config["mesh"]
+        solid, repair = organ_solid(seq.frame(0), seq.affine, smoothing_mm=m["smoothing"],
+                                    topology=m["topology"], vertices=m["vertices"],
+                                    edge_length_mm=m["edge_length"], name=f"{source} frame 0")
+        if repair["voxels_changed"]:
+            log.warning("%s frame 0: %s", source, describe_repair(repair))
+        known = phantom_mod.organ_motion(solid, seq.affine, motion, p["frames"], p["period"])
+        frames, affine = phantom_mod.moving_frames(solid, seq.affine, known)
+        sources = [source, output]
     img = nib.Nifti1Image(frames, affine)
     img.header.set_xyzt_units("mm", "sec")
     img.header["pixdim"][4] = p["frame_interval"]
@@ -45,8 +69,9 @@ def make_phantom(output: Path, truth: Path, config: dict) -> dict:
             staged.replace(tmp)
         finally:
             staged.unlink(missing_ok=True)
-    write_stage(truth, "phantom_truth", {**motion.to_arrays(), "affine": affine},
-                config={"phantom": p}, sources=[output])
+    write_stage(truth, "phantom_truth", {**known.to_arrays(), "affine": affine},
+                config={"phantom": p}, sources=sources,
+                attrs={"motion": motion if source is not None else "phantom"})
     return {"output": str(output), "truth": str(truth), "frames": int(p["frames"]),
             "shape": list(frames.shape[:3]), "voxels_frame0": int(frames[..., 0].sum())}
 

@@ -30,7 +30,6 @@ vertices = 150
 [track]
 contour_step = 2
 max_iterations = 3
-lbfgs_inner = 5
 time_points = 6
 """
 

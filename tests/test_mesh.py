@@ -1,9 +1,12 @@
+import json
+
 import nibabel as nib
 import numpy as np
 import pytest
 
 from bladder4d import config, pipeline
 from bladder4d.errors import BadInput
+from bladder4d.io import read_stage
 from bladder4d.mesh import QuadMesh, load_mesh_file, mask_surface, quad_remesh
 from tests.conftest import shared_file
 
@@ -92,3 +95,69 @@ def test_bad_inputs(tmp_path):
     cfg["mesh"]["vertices"] = 5
     with pytest.raises(BadInput, match="minimum"):
         pipeline.mesh_from(tmp_path / "specks.nii.gz", cfg)
+
+
+def _torus(n: int, major: float, minor: float) -> np.ndarray:
+    g = np.indices((n, n, n)).astype(float) - (n - 1) / 2
+    ring = np.sqrt(g[0] ** 2 + g[1] ** 2) - major
+    return ring**2 + g[2] ** 2 <= minor**2
+
+
+def _euler(mask, affine=np.eye(4)):
+    from bladder4d.mesh.surface import solid_surface
+    from bladder4d.mesh.topology import euler_characteristic
+
+    return euler_characteristic(*solid_surface(mask, affine, 0.5))
+
+
+def test_a_voxel_scale_tunnel_is_closed_and_a_large_hole_kept():
+    from bladder4d.mesh.topology import organ_solid
+    from tests.conftest import ball
+
+    organ = ball(40, 14.0)
+    organ[19:21, 19:21, :] = False  # a 2-voxel tunnel through the ball: genus 1
+    assert _euler(organ) == 0
+    solid, record = organ_solid(organ, np.eye(4), smoothing_mm=0.5, topology="auto",
+                                vertices=342)
+    assert record["euler_before"] == 0 and record["euler_after"] == 2 == _euler(solid)
+    assert record["operation"] == "closing"
+    assert 0 < record["voxels_changed"] < 0.02 * organ.sum()
+    assert record["largest_change_mm"] <= 2.0
+    # a torus's hole is far larger than an edge: auto keeps it, sphere refuses to fake it
+    torus = _torus(48, 13.0, 6.0)
+    kept, record = organ_solid(torus, np.eye(4), smoothing_mm=0.5, topology="auto",
+                               vertices=342)
+    assert record["euler_after"] == 0 and (kept == torus).all()
+    with pytest.raises(BadInput, match="cannot make the mask a sphere"):
+        organ_solid(torus, np.eye(4), smoothing_mm=0.5, topology="sphere", vertices=342)
+    with pytest.raises(BadInput, match="mesh.topology must be one of"):
+        organ_solid(organ, np.eye(4), smoothing_mm=0.5, topology="genus0", vertices=342)
+
+
+def test_the_repair_ball_is_round_in_mm_on_thick_slices():
+    from bladder4d.mesh.topology import ball as element
+
+    spacing = np.array([1.0, 1.0, 2.5])
+    b = element(3.0, spacing)
+    assert b.shape == (7, 7, 3)  # +-3 voxels in plane, +-1 slice of 2.5 mm
+    offsets = (np.argwhere(b) - np.array(b.shape) // 2) * spacing
+    assert np.linalg.norm(offsets, axis=1).max() <= 3.0
+
+
+def test_the_frog_heart_meshes_after_the_repair(tmp_path):
+    import nibabel as nib
+
+    from tests.conftest import shared_file
+
+    img = nib.load(str(shared_file("frog/frog_labels.nii.gz")))
+    heart = np.asarray(img.dataobj)[210:310, 180:275, 45:95] == 6
+    affine = img.affine.copy()
+    affine[:3, 3] = affine[:3, :3] @ np.array([210.0, 180.0, 45.0])
+    nib.save(nib.Nifti1Image(heart.astype(np.uint8), affine), str(tmp_path / "heart.nii.gz"))
+    cfg = config.load()
+    pipeline.mesh_stage(tmp_path / "heart.nii.gz", tmp_path / "mesh.h5", cfg, 0, None, None)
+    stored = read_stage(tmp_path / "mesh.h5", "mesh")
+    quality = json.loads(stored.attrs["quality"])
+    assert quality["topology_repair"]["euler_before"] < 2
+    assert quality["euler_characteristic"] == 2 and quality["closed_manifold"]
+    assert quality["surface_distance_mean_mm"] <= 0.5

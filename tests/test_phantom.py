@@ -39,3 +39,54 @@ def test_same_seed_same_bytes(tmp_path):
     cfg["phantom"]["seed"] = 5
     pipeline.make_phantom(tmp_path / "c.nii.gz", tmp_path / "c.h5", cfg)
     assert (tmp_path / "a.nii.gz").read_bytes() != (tmp_path / "c.nii.gz").read_bytes()
+
+
+def test_known_motion_of_a_mask_maps_its_surface_onto_every_frame(tmp_path):
+    """`phantom --from`: drift, twist and push; an oblique grid of thick slices; the truth
+    carries the frame-0 surface onto each frame's surface within a voxel."""
+    from bladder4d.mesh.surface import solid_surface
+
+    organ = np.zeros((40, 36, 30), dtype=bool)
+    g = np.indices(organ.shape).astype(float)
+    organ[(((g[0] - 20) / 13) ** 2 + ((g[1] - 18) / 9) ** 2 + ((g[2] - 15) / 8) ** 2) <= 1] = True
+    affine = np.diag([1.0, 1.0, 1.5, 1.0])
+    c, s = np.cos(0.4), np.sin(0.4)
+    oblique = np.eye(4)
+    oblique[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.diag([1.2, 1.2, 2.5])
+    for preset in ("large", "twist", "contraction"):
+        motion = phantom.organ_motion(organ, affine, preset, 3, 4)
+        frames, out_affine = phantom.moving_frames(organ, affine, motion, grid_affine=oblique)
+        assert np.allclose(out_affine[:3, :3], oblique[:3, :3])
+        v0, _ = solid_surface(frames[..., 0] > 0, out_affine)
+        surface = TriangleSurface(*solid_surface(frames[..., 2] > 0, out_affine))
+        mapped = motion.forward(v0, 2)
+        assert surface.distance(mapped).mean() <= 0.3, preset
+        assert surface.distance(mapped).max() <= 2.5, preset  # one thick slice
+        assert surface.distance(v0).max() > 3.0, preset  # the motion is not the identity
+        inverse = motion.inverse(mapped, 2)
+        assert np.abs(inverse - v0).max() < 1e-5
+    volumes = frames.reshape(-1, 3).sum(0)
+    assert volumes[2] < 0.55 * volumes[0]  # contraction: -50 % at the peak
+
+
+def test_phantom_from_a_users_mask_on_the_command_line(tmp_path):
+    import nibabel as nib
+    from click.testing import CliRunner
+
+    from bladder4d.cli import main
+    from tests.conftest import ball
+
+    nib.save(nib.Nifti1Image(ball(32, 10.0).astype(np.uint8), np.diag([-1.0, 1.0, 2.0, 1.0])),
+             str(tmp_path / "organ.nii.gz"))
+    result = CliRunner().invoke(main, ["phantom", str(tmp_path / "seq.nii.gz"), "--from",
+                                       str(tmp_path / "organ.nii.gz"), "--motion", "large",
+                                       "--frames", "3", "--period", "4", "-q"])
+    assert result.exit_code == 0, result.output
+    seq = open_sequence(tmp_path / "seq.nii.gz")
+    assert seq.n_frames == 3 and np.allclose(seq.spacing, [1.0, 1.0, 2.0])
+    truth = read_stage(tmp_path / "seq_truth.h5", "phantom_truth")
+    assert np.abs(truth["motion/drift"][2]).max() > 3.0
+    bad = CliRunner().invoke(main, ["phantom", str(tmp_path / "x.nii.gz"), "--from",
+                                    str(tmp_path / "missing.nii.gz")])
+    assert bad.exit_code == 1 and "file not found" in bad.output
+    assert not (tmp_path / "x.nii.gz").exists()

@@ -119,22 +119,111 @@ def test_varifold_tensor_form_and_cell_summary_against_a_direct_sum():
     from tests.conftest import ball
 
     verts, tris = mask_surface(ball(28, 8.0), np.eye(4), 0.5)
-    exact = Target.from_surface(verts, tris, 4.0, torch.float64)
-    summed = Target.from_surface(verts, tris, 4.0, torch.float64, cell=2.0)
+    exact = Target.from_surface(verts, tris, torch.float64)
+    summed = Target.from_surface(verts, tris, torch.float64, cell=2.0)
     assert len(summed.cell_centres) < len(exact.cell_centres) / 3
     # the unoriented varifold self-product by its definition, in numpy
-    c, n = exact.centres.numpy(), exact.normals.numpy()
+    c, n = exact.cell_centres.numpy(), exact.cell_normals.numpy()
     k = np.exp(-((c[:, None] - c[None]) ** 2).sum(-1) / 4.0**2)
     norms = np.linalg.norm(n, axis=1)
     direct = (k * (n @ n.T) ** 2 / np.outer(norms, norms)).sum()
-    assert exact.self_varifold == pytest.approx(direct, rel=1e-10)
-    assert summed.self_varifold == pytest.approx(direct, rel=0.01)
+    assert exact.self_product("varifold", 4.0) == pytest.approx(direct, rel=1e-10)
+    assert summed.self_product("varifold", 4.0) == pytest.approx(direct, rel=0.01)
     # a moved source: the summary changes the distance by little
-    moved = torch.as_tensor(verts * 1.05 + 0.3)
-    faces = torch.as_tensor(tris)
-    d_exact, d_summed = float(varifold(moved, faces, exact)), float(varifold(moved, faces, summed))
+    moved = Target.from_surface(verts * 1.05 + 0.3, tris, torch.float64)
+    d_exact = float(varifold(moved.cell_centres, moved.cell_tensors, exact, 4.0))
+    d_summed = float(varifold(moved.cell_centres, moved.cell_tensors, summed, 4.0))
     assert d_summed == pytest.approx(d_exact, rel=0.03)
-    assert float(varifold(exact.points, faces, exact)) == pytest.approx(0.0, abs=1e-9)
+    # equal surfaces on the same absolute cells: exactly zero
+    assert float(varifold(summed.cell_centres, summed.cell_tensors, summed, 4.0)) == \
+        pytest.approx(0.0, abs=1e-9)
+
+
+def test_transported_elements_equal_the_elements_of_the_mapped_surface():
+    # each triangle its own (flat) element: the Jacobian transport is exact for an affine map
+    from bladder4d.mesh import mask_surface
+    from bladder4d.tracking.attachments import Target, transported
+    from tests.conftest import ball
+
+    verts, tris = mask_surface(ball(20, 6.0), np.eye(4), 0.5)
+    a = np.array([[1.2, 0.1, 0.0], [-0.2, 0.9, 0.3], [0.05, 0.0, 0.7]])
+    source = Target.from_surface(verts, tris, torch.float64)
+    mapped = Target.from_surface(verts @ a.T, tris, torch.float64)
+    jac = torch.as_tensor(a).expand(len(tris), 3, 3)
+    tensors, normals = transported(source.cell_tensors, source.cell_normals, jac)
+    assert torch.allclose(tensors, mapped.cell_tensors, atol=1e-12)
+    assert torch.allclose(normals, mapped.cell_normals, atol=1e-12)
+
+
+def test_flow_jacobians_equal_autograd_of_the_flow():
+    from bladder4d.tracking.shooting import shoot_jacobians
+
+    gen = torch.Generator().manual_seed(4)
+    q = torch.randn(15, 3, generator=gen, dtype=torch.float64) * 5
+    mu = torch.randn(15, 3, generator=gen, dtype=torch.float64) * 2
+    x = torch.randn(4, 3, generator=gen, dtype=torch.float64) * 5
+    _, jac = shoot_jacobians(q, mu, 6.0, x, 5, "rk4")
+    for i in range(len(x)):
+        flow = lambda p: shoot(q, mu, 6.0, 5, "rk4", points=p[None])[2][0]  # noqa: E731
+        reference = torch.autograd.functional.jacobian(flow, x[i])
+        assert torch.allclose(jac[i], reference, atol=1e-10)
+    assert (jac - torch.eye(3, dtype=torch.float64)).abs().max() > 0.05  # really deformed
+
+
+def _sphere_targets(shift=(0.0, 0.0, 0.0), scale=1.0):
+    from bladder4d.mesh import mask_surface
+    from bladder4d.tracking.attachments import Target
+    from tests.conftest import ball
+
+    source = mask_surface(ball(40, 10.0), np.eye(4), 0.5)
+    moved = mask_surface(ball(40, 10.0 * scale, centre=19.5 + np.array(shift)), np.eye(4), 0.5)
+    centre = source[0].mean(0)
+    return [Target.from_surface(v - centre, f, torch.float64, cell=3.0) for v, f in
+            (source, moved)], torch.as_tensor(source[0][::40] - centre)
+
+
+def test_a_frame_equal_to_the_reference_is_registered_to_the_identity():
+    from bladder4d.tracking.register import register
+
+    (source, _), controls = _sphere_targets()
+    # a warm start far from rest (as after a frame of large motion) must not stick
+    warm = torch.full_like(controls, 0.3)
+    shifted = torch.eye(4, dtype=torch.float64)
+    shifted[:3, 3] = torch.tensor([2.0, -1.0, 0.5])
+    result = register(source, source, controls=controls, momenta=warm, affine=shifted)
+    assert (result.points - controls).norm(dim=1).max() < 1e-6
+
+
+def test_an_affine_motion_is_found_by_the_affine_start():
+    from bladder4d.tracking.register import register
+
+    (source, target), controls = _sphere_targets(shift=(3.0, -2.0, 1.0), scale=1.15)
+    result = register(source, target, controls=controls, regularity=1e3)  # no LDDMM to speak of
+    truth = controls * 1.15 + torch.tensor([3.0, -2.0, 1.0], dtype=torch.float64)
+    assert (result.points - truth).norm(dim=1).mean() < 0.5
+
+
+def test_a_diverging_optimiser_is_retried_with_another_step(monkeypatch):
+    import importlib
+
+    register_module = importlib.import_module("bladder4d.tracking.register")
+    register = register_module.register
+
+    (source, target), controls = _sphere_targets(shift=(2.0, 0.0, 0.0))
+    seen = []
+    real = register_module.minimise
+
+    def first_diverges(objective, start, *, optimizer, step, **kw):
+        seen.append((optimizer, step))
+        if len(seen) == 1:
+            raise FloatingPointError
+        return real(objective, start, optimizer=optimizer, step=step, **kw)
+
+    monkeypatch.setattr(register_module, "minimise", first_diverges)
+    result = register(source, target, controls=controls, attachment_widths_mm=(4.0,))
+    assert result.retries == 1
+    assert seen[0] != seen[1]  # the retry changed the step
+    assert torch.isfinite(result.points).all()
 
 
 def test_varifold_product_gradient_equals_autograd():
@@ -162,3 +251,32 @@ def test_varifold_product_gradient_equals_autograd():
     reference = torch.autograd.grad(plain(c, t, c, t), (c, t))
     for a, b in zip(ours, reference, strict=True):
         assert torch.allclose(a, b, rtol=0, atol=1e-10 * float(b.abs().max()))
+
+
+def test_a_sequence_that_comes_back_to_rest_returns_the_vertices(tmp_path):
+    """Frames equal to frame 0 (a still sequence, and the end of a cycle) give zero motion,
+    whatever the warm start of the frames before."""
+    import nibabel as nib
+
+    from bladder4d import phantom
+    from bladder4d.io import write_stage
+    from tests.conftest import ball, quick_config
+
+    organ = ball(36, 11.0) | ball(36, 7.0, centre=(17.5, 17.5, 26.0))  # a domed ball
+    affine = np.diag([1.0, -1.0, 1.5, 1.0])
+    motion = phantom.organ_motion(organ, affine, "large", 5, 4)
+    frames, out_affine = phantom.moving_frames(organ, affine, motion)
+    assert (frames[..., 4] == frames[..., 0]).all()  # the cycle is back at rest
+    nib.save(nib.Nifti1Image(frames, out_affine), str(tmp_path / "seq.nii.gz"))
+    write_stage(tmp_path / "truth.h5", "phantom_truth",
+                {**motion.to_arrays(), "affine": out_affine}, sources=[tmp_path / "seq.nii.gz"])
+    cfg = quick_config()
+    pipeline.track_stage(tmp_path / "seq.nii.gz", tmp_path / "t.h5", cfg, None, None, None,
+                         False, False)
+    traj = read_stage(tmp_path / "t.h5", "track")["trajectories"]
+    rest = np.linalg.norm(traj[4] - traj[0], axis=1)
+    assert rest.mean() <= 0.05
+    score = pipeline.score_stage(tmp_path / "t.h5", tmp_path / "truth.h5", None)
+    assert max(score["per_frame_mean_mm"]) <= 0.8  # large motion with drift
+    moved = np.linalg.norm(traj[2] - traj[0], axis=1).mean()
+    assert moved > 3.0  # it did move in between

@@ -141,6 +141,7 @@ def register(
     attachment: str = "varifold",
     attachment_widths_mm: Sequence[float] = (8.0, 4.0),
     affine_start: bool = True,
+    affine_regularity: float = 0.1,
     max_iterations: int = 10,
     tolerance: float = 1e-3,
     momenta: torch.Tensor | None = None,
@@ -149,8 +150,11 @@ def register(
     """Register the reference contour ``source`` onto ``target``, both cell summaries in the
     same mm coordinates and on the same absolute cells (:class:`Target`).
 
-    1. Affine start (``affine_start``): x -> A x + b minimising the attachment, from the
-       identity or the warm start ``affine`` (4, 4), whichever fits better.
+    1. Affine start (``affine_start``): x -> A x + b minimising the attachment plus
+       ``affine_regularity`` times the mean square of its twelve numbers in mm (the columns of
+       A - I scaled by the organ's rms radius, and b): the prior that settles what the
+       attachment cannot see, such as a rotation of a nearly round organ. From the identity or
+       the warm start ``affine`` (4, 4), whichever fits better.
     2. LDDMM: momenta at the moved ``controls`` (C, 3) mm minimising
        attachment(flow(A source + b), target) + ``regularity`` * mu^T K(q, q) mu / C, with the
        Gaussian deformation kernel of ``kernel_width_mm`` (K = exp(-|x-y|^2 / sigma^2)) and the
@@ -180,7 +184,7 @@ def register(
         for level, width in enumerate(attachment_widths_mm):
             def fit(p, w=width):
                 centres, tensors, _ = affinely(p)
-                return attach(centres, tensors, target, w)
+                return attach(centres, tensors, target, w) + affine_regularity * p.pow(2).mean()
 
             candidates = [params] if level else [identity] + (
                 [_as_params(affine.to(dtype), radius)] if affine is not None else [])

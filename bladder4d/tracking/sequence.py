@@ -83,7 +83,8 @@ def track(
     options = {"kernel_width_mm": p["kernel_width"], "regularity": p["regularity"],
                "time_points": p["time_points"], "method": p["method"],
                "attachment": p["attachment"], "attachment_widths_mm": widths,
-               "affine_start": p["affine_start"], "max_iterations": p["max_iterations"],
+               "affine_start": p["affine_start"],
+               "affine_regularity": p["affine_regularity"], "max_iterations": p["max_iterations"],
                "tolerance": p["tolerance"]}
 
     def contour(solid):  # each frame's target, and the reference, built alike

@@ -1,0 +1,157 @@
+"""Tracking on real organ shapes under known motions, with the peers side by side.
+
+    python scripts/bench_track_real.py [--organs heart,liver,stomach,kidney]
+        [--motions still,breathing,large,contraction,twist] [--frames 5] [--threads 2]
+        [--config FILE] [--ants ~/ants-env/bin/python] [--deformetrica ~/dfca-env/bin/python]
+
+Each organ of the frog label map (../shared/data/frog, 1 x 1 x 1.5 mm) is cleaned (largest
+component, topology repair as `bladder4d mesh` does it) and moved by each preset of
+`bladder4d phantom --from` (bladder4d.phantom.MOTIONS; still frames, breathing-like
+anisotropic scaling with a local push, large motion with rigid drift, a -50 % volume change,
+a twist), rasterised on a grid of the organ's own: flipped, anisotropic, oblique. The cycle's
+peak is the last frame (period 2 (frames - 1)); `still` uses 3 frames.
+
+Printed per organ and motion: the worst-frame mean and the max vertex error against the
+truth (mm), the mean contour error of the worst frame, seconds per frame (track stage, after
+frame 0), and the no-motion error (frame 0's vertices left in place) at the peak. With
+--ants / --deformetrica (their own virtual environments, ../shared/peers), the same mesh
+vertices are carried by ANTs SyN and by Deformetrica (the authors' settings, kernel width 8,
+15 time points, PointCloud on the boundary voxel centres) on the pair 0 -> peak, scored
+against the same truth, with their seconds per pair.
+"""
+
+import argparse
+import os
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import nibabel as nib
+import numpy as np
+import torch
+
+from bladder4d import config, phantom, pipeline
+from bladder4d.io import read_stage, write_stage
+from bladder4d.mesh.surface import boundary_voxel_centres, bounding_box
+from bladder4d.mesh.topology import organ_solid
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "frog"
+ORGANS = {"heart": 6, "liver": 10, "stomach": 15, "kidney": 8, "spleen": 14, "brain": 2}
+
+
+def rotation(axis, degrees: float) -> np.ndarray:
+    axis = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    a = np.radians(degrees)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k
+
+
+def lattice(kind: str) -> np.ndarray:
+    """Voxel axes (4, 4) of a benchmark grid (the origin is set by the crop)."""
+    out = np.eye(4)
+    if kind == "flipped 1x1x1.5":
+        out[:3, :3] = np.diag([-1.0, 1.0, 1.5])
+    elif kind == "oblique 1.2x1.2x3":
+        out[:3, :3] = rotation([1, 1, 0], 25) @ np.diag([1.2, 1.2, 3.0])
+    elif kind == "flipped 1x1x2.5":
+        out[:3, :3] = np.diag([1.0, -1.0, 2.5])
+    else:
+        out[:3, :3] = np.diag([1.0, 1.0, 1.5])
+    return out
+
+
+GRIDS = {"heart": "flipped 1x1x1.5", "liver": "native 1x1x1.5", "stomach": "oblique 1.2x1.2x3",
+         "kidney": "flipped 1x1x2.5", "spleen": "oblique 1.2x1.2x3", "brain": "flipped 1x1x2.5"}
+
+
+def organ_mask(labels: np.ndarray, affine: np.ndarray, label: int, cfg: dict):
+    m = cfg["mesh"]
+    solid, _ = organ_solid(labels == label, affine, smoothing_mm=m["smoothing"],
+                           topology="sphere", vertices=m["vertices"], name=f"label {label}")
+    box = bounding_box(solid, pad=2)
+    crop = affine.copy()
+    crop[:3, 3] = affine[:3, :3] @ np.array([b.start for b in box]) + affine[:3, 3]
+    return solid[box], crop
+
+
+def run_peer(python: str, script: str, arrays: dict, tmp: Path, threads: int):
+    np.savez(tmp / "peer_in.npz", **arrays)
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads),
+               ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS=str(threads))
+    subprocess.run([python, str(Path(__file__).with_name(script)), str(tmp / "peer_in.npz"),
+                    str(tmp / "peer_out.npz")], check=True, env=env, stdout=subprocess.DEVNULL,
+                   stderr=subprocess.DEVNULL)
+    out = np.load(tmp / "peer_out.npz")
+    return out["tracked"][-1], float(out["seconds"][-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--organs", default="heart,liver,stomach,kidney")
+    ap.add_argument("--motions", default=",".join(phantom.MOTIONS))
+    ap.add_argument("--frames", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--config", default=None)
+    ap.add_argument("--ants", default=None, help="python of ANTs' venv (antspyx)")
+    ap.add_argument("--deformetrica", default=None, help="python of Deformetrica's venv")
+    args = ap.parse_args()
+    if not DATA.exists():
+        raise SystemExit(f"{DATA} not found: the benchmark needs ../shared/data/frog")
+    torch.set_num_threads(args.threads)
+    cfg = config.load(args.config)
+    img = nib.load(str(DATA / "frog_labels.nii.gz"))
+    labels, affine = np.asarray(img.dataobj), np.asarray(img.affine, dtype=np.float64)
+    print("| organ (grid) | motion | no-motion error | ours: worst-frame mean / max | ours: "
+          "contour | ours: s/frame | ANTs SyN 0->peak: mean / max (s) | Deformetrica 0->peak: "
+          "mean / max (s) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for organ in args.organs.split(","):
+        mask, mask_affine = organ_mask(labels, affine, ORGANS[organ], cfg)
+        grid = GRIDS[organ]
+        for motion in args.motions.split(","):
+            n = 3 if motion == "still" else args.frames
+            known = phantom.organ_motion(mask, mask_affine, motion, n, 2 * (n - 1))
+            frames, out_affine = phantom.moving_frames(mask, mask_affine, known,
+                                                       grid_affine=lattice(grid))
+            with tempfile.TemporaryDirectory() as tmp:
+                tmp = Path(tmp)
+                nib.save(nib.Nifti1Image(frames, out_affine), str(tmp / "seq.nii.gz"))
+                write_stage(tmp / "truth.h5", "phantom_truth",
+                            {**known.to_arrays(), "affine": out_affine}, config={},
+                            sources=[tmp / "seq.nii.gz"])
+                started = time.perf_counter()
+                summary = pipeline.track_stage(tmp / "seq.nii.gz", tmp / "track.h5", cfg, None,
+                                               None, None, False, False)
+                total = time.perf_counter() - started
+                tr = read_stage(tmp / "track.h5", "track")
+                traj = tr["trajectories"]
+                truth = known.trajectories(traj[0])
+                err = np.linalg.norm(traj - truth, axis=-1)
+                worst = int(err.mean(1).argmax())
+                peak = n - 1
+                still = np.linalg.norm(truth[peak] - traj[0], axis=-1).mean()
+                row = (f"| {organ} ({grid}) | {motion} | {still:.2f} | "
+                       f"{err.mean(1).max():.3f} / {err.max():.2f} | "
+                       f"{tr['error'][worst]:.3f} | {summary['seconds_per_frame']:.2f} |")
+                peers = {"frame_0": frames[..., 0], f"frame_{peak}": frames[..., peak],
+                         "targets": np.array([peak]), "affine": out_affine, "points": traj[0]}
+                for python, script, arrays in (
+                        (args.ants, "ants_pairs.py", peers),
+                        (args.deformetrica, "deformetrica_pairs.py", {
+                            "source": traj[0], "kernel_width": 8.0, "time_points": 15,
+                            "max_iterations": 100,
+                            "target_1": boundary_voxel_centres(frames[..., peak] > 0,
+                                                               out_affine)})):
+                    if python is None or motion == "still":
+                        row += " – |"
+                        continue
+                    moved, seconds = run_peer(python, script, arrays, tmp, args.threads)
+                    e = np.linalg.norm(moved - truth[peak], axis=-1)
+                    row += f" {e.mean():.3f} / {e.max():.2f} ({seconds:.1f} s) |"
+                print(row + f"  <!-- total {total:.1f} s, peak-frame ours "
+                      f"{err[peak].mean():.3f} -->", flush=True)
+
+
+if __name__ == "__main__":
+    main()
