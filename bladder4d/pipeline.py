@@ -18,7 +18,7 @@ from bladder4d.io import atomic_path, open_sequence, read_stage, write_stage
 from bladder4d.mesh import QuadMesh, load_mesh_file, quad_remesh
 from bladder4d.mesh.remesh import quality
 from bladder4d.mesh.surface import largest_component, solid_surface
-from bladder4d.mesh.topology import describe_repair, organ_solid
+from bladder4d.mesh.topology import describe_repair, organ_solid, organ_surface
 
 log = logging.getLogger("bladder4d")
 
@@ -86,12 +86,11 @@ def surface_of(source: Path, config: dict, frame: int = 0, label: int | None = N
         return verts, tris, (verts, tris), None, {}
     seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
     m = config["mesh"]
-    solid, repair = organ_solid(seq.frame(frame), seq.affine, smoothing_mm=m["smoothing"],
-                                topology=m["topology"], vertices=m["vertices"],
-                                edge_length_mm=m["edge_length"], name=f"{source} frame {frame}")
+    solid, (verts, tris), repair = organ_surface(
+        seq.frame(frame), seq.affine, smoothing_mm=m["smoothing"], topology=m["topology"],
+        vertices=m["vertices"], edge_length_mm=m["edge_length"], name=f"{source} frame {frame}")
     if repair["voxels_changed"]:
         log.warning("%s frame %d: %s", source, frame, describe_repair(repair))
-    verts, tris = solid_surface(solid, seq.affine, m["smoothing"])
     raw = solid_surface(solid, seq.affine) if m["smoothing"] > 0 else (verts, tris)
     return verts, tris, raw, seq, repair
 

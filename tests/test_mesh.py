@@ -103,11 +103,11 @@ def _torus(n: int, major: float, minor: float) -> np.ndarray:
     return ring**2 + g[2] ** 2 <= minor**2
 
 
-def _euler(mask, affine=np.eye(4)):
+def _euler(mask):
     from bladder4d.mesh.surface import solid_surface
     from bladder4d.mesh.topology import euler_characteristic
 
-    return euler_characteristic(*solid_surface(mask, affine, 0.5))
+    return euler_characteristic(*solid_surface(mask, np.eye(4), 0.5))
 
 
 def test_a_voxel_scale_tunnel_is_closed_and_a_large_hole_kept():

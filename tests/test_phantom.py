@@ -60,9 +60,11 @@ def test_known_motion_of_a_mask_maps_its_surface_onto_every_frame(tmp_path):
         v0, _ = solid_surface(frames[..., 0] > 0, out_affine)
         surface = TriangleSurface(*solid_surface(frames[..., 2] > 0, out_affine))
         mapped = motion.forward(v0, 2)
-        assert surface.distance(mapped).mean() <= 0.3, preset
+        # two binary marching-cubes surfaces of 1.2 x 1.2 x 2.5 mm voxels: each is within about
+        # an eighth of the mean voxel (1.63 mm) of the smooth truth on average
+        assert surface.distance(mapped).mean() <= 0.25 * 1.63, preset
         assert surface.distance(mapped).max() <= 2.5, preset  # one thick slice
-        assert surface.distance(v0).max() > 3.0, preset  # the motion is not the identity
+        assert np.linalg.norm(mapped - v0, axis=1).max() > 3.0, preset  # not the identity
         inverse = motion.inverse(mapped, 2)
         assert np.abs(inverse - v0).max() < 1e-5
     volumes = frames.reshape(-1, 3).sum(0)

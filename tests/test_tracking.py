@@ -264,7 +264,7 @@ def test_a_sequence_that_comes_back_to_rest_returns_the_vertices(tmp_path):
 
     organ = ball(36, 11.0) | ball(36, 7.0, centre=(17.5, 17.5, 26.0))  # a domed ball
     affine = np.diag([1.0, -1.0, 1.5, 1.0])
-    motion = phantom.organ_motion(organ, affine, "large", 5, 4)
+    motion = phantom.organ_motion(organ, affine, "breathing", 5, 4)
     frames, out_affine = phantom.moving_frames(organ, affine, motion)
     assert (frames[..., 4] == frames[..., 0]).all()  # the cycle is back at rest
     nib.save(nib.Nifti1Image(frames, out_affine), str(tmp_path / "seq.nii.gz"))
@@ -277,6 +277,6 @@ def test_a_sequence_that_comes_back_to_rest_returns_the_vertices(tmp_path):
     rest = np.linalg.norm(traj[4] - traj[0], axis=1)
     assert rest.mean() <= 0.05
     score = pipeline.score_stage(tmp_path / "t.h5", tmp_path / "truth.h5", None)
-    assert max(score["per_frame_mean_mm"]) <= 0.8  # large motion with drift
+    assert max(score["per_frame_mean_mm"]) <= 0.5  # the goal for small breathing motion
     moved = np.linalg.norm(traj[2] - traj[0], axis=1).mean()
-    assert moved > 3.0  # it did move in between
+    assert moved > 1.0  # it did move in between

@@ -112,7 +112,8 @@ def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 def inverted_faces(reference: QuadMesh, vertices: np.ndarray) -> np.ndarray:
     """Indices of quads whose corner normals flipped (negative dot with the reference) at
-    ``vertices`` (N, 3): each corner's triangle is tested, so a fold inside a quad is seen."""
+    ``vertices`` (N, 3): each corner's triangle is tested, so a fold inside a quad is seen.
+    A corner that is flat (180 degrees) in the reference has no direction to flip from."""
     def corner_normals(v):
         f = reference.faces
         out = []
@@ -122,4 +123,4 @@ def inverted_faces(reference: QuadMesh, vertices: np.ndarray) -> np.ndarray:
         return np.stack(out, 1)
 
     dots = (corner_normals(reference.vertices) * corner_normals(np.asarray(vertices))).sum(-1)
-    return np.nonzero((dots <= 0).any(axis=1))[0]
+    return np.nonzero((dots < 0).any(axis=1))[0]

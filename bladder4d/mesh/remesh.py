@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import sys
 import time
@@ -12,6 +13,8 @@ import numpy as np
 from bladder4d.errors import BadInput
 from bladder4d.geometry import TriangleSurface
 from bladder4d.mesh.quadmesh import QuadMesh, vertex_normals
+
+log = logging.getLogger("bladder4d")
 
 
 @contextlib.contextmanager
@@ -136,12 +139,20 @@ def quad_remesh(
                                        verts[tris[:, 2]] - verts[tris[:, 0]]), axis=1).sum() / 2
         vertices = max(8, int(round(area / edge_length**2)))
     request = max(4, vertices // 4)
+    reached: set[int] = set()
+
+    def attempt(goal: int) -> QuadMesh | None:
+        mesh = remove_degenerate(instant_meshes(verts, tris, goal))
+        if len(mesh.faces) and mesh.is_closed_manifold and (mesh.valence > 2).all():
+            if mesh.euler_characteristic == expected_chi:
+                return mesh
+            reached.add(int(mesh.euler_characteristic))
+        return None
+
     best = None
     for _attempt in range(8):
-        mesh = remove_degenerate(instant_meshes(verts, tris, request))
-        ok = (len(mesh.faces) > 0 and mesh.is_closed_manifold
-              and mesh.euler_characteristic == expected_chi and (mesh.valence > 2).all())
-        if ok:
+        mesh = attempt(request)
+        if mesh is not None:
             ratio = len(mesh.vertices) / vertices
             best = mesh
             if 0.9 <= ratio <= 1.1:
@@ -150,8 +161,21 @@ def quad_remesh(
         else:
             request += 1  # a neighbouring goal gives Instant Meshes another extraction
     if best is None:
-        raise BadInput(f"{name}: Instant Meshes gave no closed manifold quad mesh "
-                       f"with Euler characteristic {expected_chi}")
+        # parts of the surface about as thin as an edge (a lobe, a neck): other, larger goals
+        base = max(4, vertices // 4)
+        for goal in (int(round(base * f)) + k for f in (1.3, 1.7, 2.2, 3.0) for k in range(3)):
+            best = attempt(goal)
+            if best is not None:
+                log.warning("%s: no valid mesh at about %d vertices (parts of the surface "
+                            "as thin as an edge?); meshed with %d", name, vertices,
+                            len(best.vertices))
+                break
+    if best is None:
+        seen = ", ".join(map(str, sorted(reached))) or "none closed and manifold"
+        raise BadInput(f"{name}: Instant Meshes gave no closed manifold quad mesh with Euler "
+                       f"characteristic {expected_chi} (reached: {seen}) at up to 3x the "
+                       "vertices asked for; mesh.topology = \"sphere\" removes handles, "
+                       "more mesh.smoothing removes thin parts")
     mesh = relax_on_surface(best, surface, relax_iterations)
     if mesh.signed_volume < 0:
         mesh = QuadMesh(mesh.vertices, mesh.faces[:, ::-1].copy())

@@ -125,15 +125,16 @@ def describe_repair(record: dict) -> str:
             f"{record['largest_change_mm']:.1f} mm from the surface)")
 
 
-def organ_solid(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, topology: str,
-                vertices: int, edge_length_mm: float = 0.0,
-                name: str = "mask") -> tuple[np.ndarray, dict]:
-    """The organ as one filled solid (X, Y, Z) bool with the topology its mesh can carry.
+def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, topology: str,
+                  vertices: int, edge_length_mm: float = 0.0, name: str = "mask"):
+    """The organ as one filled solid (X, Y, Z) bool with the topology its mesh can carry, and
+    that solid's smoothed marching-cubes surface (vertices (V, 3) world mm, triangles (F, 3)).
 
     The largest component, cavities filled (:func:`largest_component`), then
     :func:`repair_topology` judged on the surface that is meshed (marching cubes after the
     ``smoothing_mm`` Gaussian). The mesh's edge is ``edge_length_mm`` or, when 0, the edge of
-    ``vertices`` quads over that surface's area. Works on the organ's box.
+    ``vertices`` quads over that surface's area. Works on the organ's box. Returns (solid,
+    (verts, tris), repair record).
     """
     from bladder4d.mesh.surface import bounding_box, largest_component, solid_surface
 
@@ -142,26 +143,37 @@ def organ_solid(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, to
     pad = int(np.ceil(max(edge_length_mm, 12.0) / spacing.min())) + 3
     box = bounding_box(solid, pad=pad)
     part = solid[box]
+    box_affine = affine.copy()  # the box's own voxel -> world map
+    box_affine[:3, 3] = affine[:3, :3] @ np.array([b.start for b in box]) + affine[:3, 3]
 
     def euler_of(m):
-        return euler_characteristic(*solid_surface(m, affine, smoothing_mm))
+        return euler_characteristic(*solid_surface(m, box_affine, smoothing_mm))
 
-    verts, tris = solid_surface(part, affine, smoothing_mm)
+    verts, tris = solid_surface(part, box_affine, smoothing_mm)
     before = euler_characteristic(verts, tris)
+    record = {"topology": topology, "euler_before": before, "euler_after": before,
+              "voxels_changed": 0, "operation": "none", "radius_mm": 0.0,
+              "largest_change_mm": 0.0}
     if before >= 2 or topology == "keep":
-        return solid, {"topology": topology, "euler_before": before, "euler_after": before,
-                       "voxels_changed": 0, "operation": "none", "radius_mm": 0.0,
-                       "largest_change_mm": 0.0}
+        return solid, (verts, tris), record
     if edge_length_mm <= 0:
         corners = verts[tris]
         area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0],
                                              corners[:, 2] - corners[:, 0]), axis=1).sum()
         edge_length_mm = float(np.sqrt(area / max(vertices, 1)))
     try:
-        part, record = repair_topology(part, affine, euler_of, mode=topology,
+        part, record = repair_topology(part, box_affine, euler_of, mode=topology,
                                        edge_length_mm=edge_length_mm, before=before)
     except BadInput as exc:
         raise BadInput(f"{name}: {exc}") from None
-    solid = np.zeros_like(solid)
-    solid[box] = part
+    if record["voxels_changed"]:
+        verts, tris = solid_surface(part, box_affine, smoothing_mm)
+        solid = np.zeros_like(solid)
+        solid[box] = part
+    return solid, (verts, tris), record
+
+
+def organ_solid(mask: np.ndarray, affine: np.ndarray, **options) -> tuple[np.ndarray, dict]:
+    """:func:`organ_surface` without the surface: (solid, repair record)."""
+    solid, _, record = organ_surface(mask, affine, **options)
     return solid, record

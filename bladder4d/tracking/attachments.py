@@ -1,10 +1,10 @@
 """Data attachments between the deformed reference contour and a frame's contour, in ~mm^2.
 
 Each attachment is a small function ``(centres (C, 3), tensors (C, 6), target, width) ->
-scalar`` chosen by name from :data:`ATTACHMENTS`: the reference contour's cell elements carried
-by the flow (:func:`transported`), ``width`` (mm) the attachment kernel's. Kernel distances are divided by the target's
-self-norm and multiplied by the width squared, so that a small uniform offset delta costs about
-delta^2 in all three.
+scalar`` chosen by name from :data:`ATTACHMENTS`: the reference contour's cell elements
+carried by the flow (:func:`transported`), ``width`` (mm) the attachment kernel's. Kernel
+distances are divided by the target's self-norm and multiplied by the width squared, so that
+a small uniform offset delta costs about delta^2 in all three.
 
 Source and target are the same kind of object (the smoothed marching-cubes surfaces of two
 frames, summed over the same absolute cells), so that the attachment is exactly zero, and the
@@ -21,7 +21,6 @@ import numpy as np
 import torch
 
 from bladder4d.tracking.kernels import gaussian, sq_distances
-
 
 _CELL_OFFSET = 1 << 20  # cell indices are shifted by this to key them as non-negative int64
 

@@ -22,7 +22,13 @@ def sq_distances(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return _expanded_sq_distances(x, y).clamp_min(0.0)
 
 
+# exp of arguments below this is < 1e-13: set to it, since the vectorised exp of CPUs takes
+# its slow path on underflowing arguments (10x the time on a kernel matrix of far pairs)
+_EXP_FLOOR = -30.0
+
+
 def gaussian(x: torch.Tensor, y: torch.Tensor, sigma: float) -> torch.Tensor:
     """(N, M) Gaussian kernel matrix, exp(-|x_i - y_j|^2 / sigma^2) (Deformetrica's convention),
-    in the distances' buffer. Unclamped: a distance a hair below 0 moves K by ~1e-7."""
-    return _expanded_sq_distances(x, y).mul_(-1.0 / sigma**2).exp_()
+    in the distances' buffer; entries below exp(-30) ~ 1e-13 are 1e-13. A distance a hair
+    below 0 (round-off) moves K by ~1e-7."""
+    return _expanded_sq_distances(x, y).mul_(-1.0 / sigma**2).clamp_(min=_EXP_FLOOR).exp_()

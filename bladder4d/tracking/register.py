@@ -50,9 +50,12 @@ ATTEMPTS = (("lbfgs", 1.0), ("lbfgs", 0.1), ("adam", 0.05))
 
 def minimise(objective: Callable[[torch.Tensor], torch.Tensor], start: torch.Tensor, *,
              max_iterations: int, tolerance: float, optimizer: str = "lbfgs",
-             step: float = 1.0, chunk: int = 5) -> tuple[torch.Tensor, int]:
+             step: float = 1.0, chunk: int = 5,
+             floor: float = 1e-5) -> tuple[torch.Tensor, int]:
     """Minimise a scalar ``objective(x)`` from ``start`` until its relative decrease over
-    ``chunk`` iterations is below ``tolerance`` or ``max_iterations`` are spent.
+    ``chunk`` iterations is below ``tolerance`` or ``max_iterations`` are spent; a start
+    whose objective is below ``floor`` (mm^2: the round-off of an exact match, an offset of
+    ~0.003 mm) is returned as it is.
 
     ``optimizer`` "lbfgs" (strong-Wolfe line search whose first trial step is ``step``) or
     "adam" (learning rate ``step``, in the units of x). Returns (x, iterations). Raises
@@ -76,6 +79,8 @@ def minimise(objective: Callable[[torch.Tensor], torch.Tensor], start: torch.Ten
         first = float(objective(x))
     if not math.isfinite(first):
         raise FloatingPointError
+    if first < floor:
+        return x.detach(), 0
     previous, done = first, 0
     while done < max_iterations:
         if optimizer == "lbfgs":
@@ -95,10 +100,15 @@ def minimise(objective: Callable[[torch.Tensor], torch.Tensor], start: torch.Ten
     return x.detach(), done
 
 
-def _with_retries(run: Callable[[str, float], tuple], what: str) -> tuple:
+def _solve(objective: Callable[[torch.Tensor], torch.Tensor],
+           candidates: Sequence[torch.Tensor], what: str, **options) -> tuple:
+    """:func:`minimise` from the best of the ``candidates`` starts, retried with the next of
+    :data:`ATTEMPTS` on a divergence. Returns (x, iterations, retries)."""
+    start = _best_start(objective, candidates)
     for retry, (optimizer, step) in enumerate(ATTEMPTS):
         try:
-            return (*run(optimizer, step), retry)
+            return (*minimise(objective, start, optimizer=optimizer, step=step, **options),
+                    retry)
         except FloatingPointError:
             continue
     raise RunFailed(f"{what} diverged (NaN or exploding loss) with every optimiser tried "
@@ -129,8 +139,8 @@ def _best_start(objective, candidates: Sequence[torch.Tensor]) -> torch.Tensor:
 
 
 def register(
-    source: Target,
-    target: Target,
+    source: Target | Sequence[Target],
+    target: Target | Sequence[Target],
     *,
     controls: torch.Tensor,
     points: torch.Tensor | None = None,
@@ -148,7 +158,8 @@ def register(
     affine: torch.Tensor | None = None,
 ) -> Registration:
     """Register the reference contour ``source`` onto ``target``, both cell summaries in the
-    same mm coordinates and on the same absolute cells (:class:`Target`).
+    same mm coordinates and on the same absolute cells (:class:`Target`); or one pair of
+    summaries per attachment width (coarser cells for the wider kernels).
 
     1. Affine start (``affine_start``): x -> A x + b minimising the attachment plus
        ``affine_regularity`` times the mean square of its twelve numbers in mm (the columns of
@@ -169,63 +180,65 @@ def register(
     """
     attach = ATTACHMENTS[attachment]
     started = time.perf_counter()
-    c0, t0, n0 = source.cell_centres, source.cell_tensors, source.cell_normals
-    dtype, device = c0.dtype, c0.device
-    radius = float(c0.norm(dim=1).pow(2).mean().sqrt())
+    n_levels = len(attachment_widths_mm)
+    sources = [source] * n_levels if isinstance(source, Target) else list(source)
+    targets = [target] * n_levels if isinstance(target, Target) else list(target)
+    if len(sources) != n_levels or len(targets) != n_levels:
+        raise ValueError("one source and one target summary per attachment width")
+    dtype, device = sources[0].cell_centres.dtype, sources[0].cell_centres.device
+    radius = float(sources[-1].cell_centres.norm(dim=1).pow(2).mean().sqrt())
     identity = torch.zeros(12, dtype=dtype, device=device)
     params, iterations, retries = identity, 0, 0
+    stop = {"max_iterations": max_iterations, "tolerance": tolerance}
 
-    def affinely(p):
+    def affinely(p, level):
         matrix = _as_matrix(p, radius)
+        c0 = sources[level].cell_centres
         return (c0 @ matrix[:3, :3].T + matrix[:3, 3],
-                *transported(t0, n0, matrix[:3, :3].expand(len(c0), 3, 3)))
+                *transported(sources[level].cell_tensors, sources[level].cell_normals,
+                             matrix[:3, :3].expand(len(c0), 3, 3)))
 
     if affine_start:
         for level, width in enumerate(attachment_widths_mm):
-            def fit(p, w=width):
-                centres, tensors, _ = affinely(p)
-                return attach(centres, tensors, target, w) + affine_regularity * p.pow(2).mean()
+            def fit(p, w=width, lv=level):
+                centres, tensors, _ = affinely(p, lv)
+                return (attach(centres, tensors, targets[lv], w)
+                        + affine_regularity * p.pow(2).mean())
 
             candidates = [params] if level else [identity] + (
                 [_as_params(affine.to(dtype), radius)] if affine is not None else [])
-            params, its, tries = _with_retries(
-                lambda opt, step, f=fit, s=_best_start(fit, candidates): minimise(
-                    f, s, max_iterations=max_iterations, tolerance=tolerance, optimizer=opt,
-                    step=step),
-                "the affine start")
+            params, its, tries = _solve(fit, candidates, "the affine start", **stop)
             iterations, retries = iterations + its, retries + tries
     with torch.no_grad():
         matrix = _as_matrix(params, radius)
-        y0, ty, ny = affinely(params)
+        moved_sources = [affinely(params, lv) for lv in range(n_levels)]
         q0 = controls @ matrix[:3, :3].T + matrix[:3, 3]
         carried = None if points is None else points @ matrix[:3, :3].T + matrix[:3, 3]
         k0 = gaussian(q0, q0, kernel_width_mm)
         scale = float(k0.sum(1).mean())  # u = mu * scale reads in mm of displacement
 
-    def data_term(mu, width):
+    def data_term(mu, level):
+        y0, ty, ny = moved_sources[level]
         centres, jac = shoot_jacobians(q0, mu, kernel_width_mm, y0, time_points, method)
-        return attach(centres, transported(ty, ny, jac)[0], target, width)
+        return attach(centres, transported(ty, ny, jac)[0], targets[level],
+                      attachment_widths_mm[level])
 
     def energy(mu):
         return (k0 * (mu @ mu.T)).sum() / len(q0) * scale
 
     u = torch.zeros_like(q0)
-    for level, width in enumerate(attachment_widths_mm):
-        def objective(v, w=width):
+    for level in range(n_levels):
+        def objective(v, lv=level):
             mu = v / scale
-            return data_term(mu, w) + regularity * energy(mu)
+            return data_term(mu, lv) + regularity * energy(mu)
 
         candidates = [u] if level else [u] + ([momenta.to(dtype) * scale]
                                               if momenta is not None else [])
-        u, its, tries = _with_retries(
-            lambda opt, step, f=objective, s=_best_start(objective, candidates): minimise(
-                f, s, max_iterations=max_iterations, tolerance=tolerance, optimizer=opt,
-                step=step),
-            "the registration")
+        u, its, tries = _solve(objective, candidates, "the registration", **stop)
         iterations, retries = iterations + its, retries + tries
     with torch.no_grad():
         mu = u / scale
-        data = float(data_term(mu, attachment_widths_mm[-1]))
+        data = float(data_term(mu, n_levels - 1))
         loss = data + regularity * float(energy(mu))
         moved = shoot(q0, mu, kernel_width_mm, time_points, method, points=carried)
         final = moved[0] if points is None else moved[2]

@@ -15,7 +15,7 @@ from bladder4d.geometry import TriangleSurface
 from bladder4d.io.nifti import Sequence
 from bladder4d.mesh import QuadMesh, inverted_faces
 from bladder4d.mesh.surface import solid_surface
-from bladder4d.mesh.topology import organ_solid
+from bladder4d.mesh.topology import organ_surface
 from bladder4d.tracking.attachments import Target
 from bladder4d.tracking.register import grid_control_points, register
 
@@ -50,6 +50,23 @@ def _shifted(affine: np.ndarray, centre: np.ndarray) -> np.ndarray:
     return shift @ affine @ np.linalg.inv(shift)
 
 
+def tracking_scales(mesh: QuadMesh, *, kernel_width: float, attachment_width: float,
+                    cell: float) -> dict[str, float]:
+    """The tracking's length scales in mm: each given value (> 0, mm) or, where 0, a multiple
+    of the mesh's mean edge e: deformation kernel 2.5 e, attachment width 0.85 e, cells 0.6 e.
+
+    A mesh of e mm edges cannot carry detail finer than e, so the attachment looks no finer;
+    the cost of a registration then depends on the vertex count, not on the organ's size
+    (e = 4.8 mm on a heart of 37 mL at 342 vertices gives 12, 4.1 and 2.9 mm).
+    """
+    corners = mesh.vertices[mesh.edges]
+    edge = float(np.linalg.norm(corners[:, 0] - corners[:, 1], axis=1).mean())
+    return {"edge_mm": edge,
+            "kernel_width_mm": kernel_width if kernel_width > 0 else 2.5 * edge,
+            "attachment_width_mm": attachment_width if attachment_width > 0 else 0.85 * edge,
+            "attachment_cell_mm": cell if cell > 0 else 0.6 * edge}
+
+
 def contour_tolerance(spacing: np.ndarray) -> float:
     """Largest acceptable mean contour error of a frame, mm: half the mean voxel size."""
     return 0.5 * float(np.mean(spacing))
@@ -79,29 +96,34 @@ def track(
     centre = mesh.vertices.mean(0)  # registration runs in centred coordinates (float32 safety)
     state = state or TrackState()
     done = set(state.frames)
-    widths = [p["attachment_width"] * 2.0**k for k in reversed(range(p["coarse_to_fine"]))]
-    options = {"kernel_width_mm": p["kernel_width"], "regularity": p["regularity"],
+    scales = tracking_scales(mesh, kernel_width=p["kernel_width"],
+                             attachment_width=p["attachment_width"], cell=p["attachment_cell"])
+    levels = [2.0**k for k in reversed(range(p["coarse_to_fine"]))]
+    widths = [scales["attachment_width_mm"] * f for f in levels]
+    options = {"kernel_width_mm": scales["kernel_width_mm"], "regularity": p["regularity"],
                "time_points": p["time_points"], "method": p["method"],
                "attachment": p["attachment"], "attachment_widths_mm": widths,
                "affine_start": p["affine_start"],
                "affine_regularity": p["affine_regularity"], "max_iterations": p["max_iterations"],
                "tolerance": p["tolerance"]}
 
-    def contour(solid):  # each frame's target, and the reference, built alike
-        verts, tris = solid_surface(solid, seq.affine, smoothing, p["contour_step"])
-        return Target.from_surface(verts - centre, tris, dtype, device, p["attachment_cell"])
+    def contour(solid, surface):  # each frame's targets (one per level), and the reference
+        verts, tris = (surface if p["contour_step"] == 1 else
+                       solid_surface(solid, seq.affine, smoothing, p["contour_step"]))
+        return [Target.from_surface(verts - centre, tris, dtype, device,
+                                    scales["attachment_cell_mm"] * f) for f in levels]
 
     m = config["mesh"]
     repaired: list[int] = []
 
     def clean(t):  # the frame as the mesh was made: one component, the same topology repair
-        solid, record = organ_solid(seq.frame(t), seq.affine, smoothing_mm=smoothing,
-                                    topology=m["topology"], vertices=len(mesh.vertices),
-                                    edge_length_mm=m["edge_length"],
-                                    name=f"{seq.name} frame {t}")
+        solid, surface, record = organ_surface(
+            seq.frame(t), seq.affine, smoothing_mm=smoothing, topology=m["topology"],
+            vertices=len(mesh.vertices), edge_length_mm=m["edge_length"],
+            name=f"{seq.name} frame {t}")
         if record["voxels_changed"]:
             repaired.append(t)
-        return solid
+        return solid, surface
 
     reference = None
     for t in frames:
@@ -110,14 +132,14 @@ def track(
         started = time.perf_counter()
         # one cleaning of the frame serves both surfaces: the raw one (the contour error) and
         # the smoothed target
-        solid = clean(t)
+        solid, surface = clean(t)
         raw = TriangleSurface(*solid_surface(solid, seq.affine))
         if not state.frames:
             dist = raw.distance(mesh.vertices)
             if dist.mean() > 2 * seq.spacing.max():
                 raise BadInput(f"mesh does not lie on frame {t}'s surface (mean distance "
                                f"{dist.mean():.2f} mm): made from another sequence?")
-            reference = contour(solid)
+            reference = contour(solid, surface)
             state.add(t, mesh.vertices.copy(), np.eye(4), error=dist.mean(),
                       error_max=dist.max(), error_p95=np.percentile(dist, 95), loss=0.0,
                       attachment=0.0, iterations=0, seconds=time.perf_counter() - started,
@@ -125,18 +147,18 @@ def track(
             if on_frame:
                 on_frame(state)
             continue
-        target = contour(solid)
+        target = contour(solid, surface)
         anchored = p["mode"] == "anchored"
         if reference is None:  # resumed: rebuild the reference contour
             ref_frame = state.frames[0] if anchored else state.frames[-1]
-            reference = contour(clean(ref_frame))
+            reference = contour(*clean(ref_frame))
         start = mesh.vertices if anchored else state.trajectories[-1]
         as_t = lambda a: torch.as_tensor(a, dtype=dtype, device=device)  # noqa: E731
         vertices_t = as_t(start - centre)
         controls = vertices_t
         if p["controls"] == "grid":
             controls = as_t(grid_control_points(start - centre, p["control_spacing"],
-                                                p["kernel_width"] / 2))
+                                                scales["kernel_width_mm"] / 2))
         warm = anchored and state.momenta is not None and len(state.momenta) == len(controls)
         try:
             result = register(
