@@ -77,18 +77,21 @@ def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = 
 
 
 # ----------------------------------------------------------------------------- mesh
-def surface_of(source: Path, config: dict, frame: int = 0, label: int | None = None):
+def surface_of(source: Path, config: dict, frame: int = 0, label: int | None = None,
+               topology: str | None = None):
     """The organ's triangle surface in world mm, from a mask frame or a mesh file, plus
     the raw (unsmoothed) marching-cubes surface the mesh quality is measured against, the
-    sequence (None for a mesh file) and the topology repair's record."""
+    sequence (None for a mesh file) and the topology repair's record (``topology``
+    overrides mesh.topology)."""
     if source.suffix.lower() in MESH_SUFFIXES:
         verts, tris = load_mesh_file(source)
         return verts, tris, (verts, tris), None, {}
     seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
     m = config["mesh"]
     solid, (verts, tris), repair = organ_surface(
-        seq.frame(frame), seq.affine, smoothing_mm=m["smoothing"], topology=m["topology"],
-        vertices=m["vertices"], edge_length_mm=m["edge_length"], name=f"{source} frame {frame}")
+        seq.frame(frame), seq.affine, smoothing_mm=m["smoothing"],
+        topology=topology or m["topology"], vertices=m["vertices"],
+        edge_length_mm=m["edge_length"], name=f"{source} frame {frame}")
     if repair["voxels_changed"]:
         log.warning("%s frame %d: %s", source, frame, describe_repair(repair))
     raw = solid_surface(solid, seq.affine) if m["smoothing"] > 0 else (verts, tris)
@@ -101,8 +104,21 @@ def mesh_from(source: Path, config: dict, frame: int = 0, label: int | None = No
     if m["edge_length"] <= 0 and m["vertices"] < m["min_vertices"]:
         raise BadInput(f"--vertices {m['vertices']}: below the minimum of {m['min_vertices']}")
     verts, tris, raw, seq, repair = surface_of(source, config, frame, label)
-    mesh, record = quad_remesh(verts, tris, vertices=m["vertices"], edge_length=m["edge_length"],
-                               relax_iterations=m["relax_iterations"], name=str(source))
+
+    def remesh():
+        return quad_remesh(verts, tris, vertices=m["vertices"], edge_length=m["edge_length"],
+                           relax_iterations=m["relax_iterations"], name=str(source))
+
+    try:
+        mesh, record = remesh()
+    except BadInput:
+        if m["topology"] != "auto" or repair.get("euler_after", 2) >= 2:
+            raise
+        # handles larger than half an edge that the mesh still cannot carry: genus 0
+        log.warning("%s: no quad mesh carries this surface's %d handle(s); making it a "
+                    "sphere topologically", source, (2 - repair["euler_after"]) // 2)
+        verts, tris, raw, seq, repair = surface_of(source, config, frame, label, "sphere")
+        mesh, record = remesh()
     if raw[0] is not verts:  # smoothed: measure against the raw marching-cubes surface
         started = record["seconds"]
         record.update({k: v for k, v in quality(mesh, TriangleSurface(*raw)).items()

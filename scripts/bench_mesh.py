@@ -1,17 +1,59 @@
-"""Mesh stage timing: an organ-like ellipsoid on a 128^3 grid -> 342-vertex pure-quad mesh.
+"""Mesh stage timing: an organ-like ellipsoid, and every soft organ of the frog label map.
 
-    python scripts/bench_mesh.py
-Prints one line: grid, vertices, seconds (marching cubes + Instant Meshes + cleanup).
+    python scripts/bench_mesh.py [--organs brain,heart,...]
+Prints one line for the 128^3 ellipsoid (marching cubes + Instant Meshes + cleanup, best of
+3), then one per soft organ of ../shared/data/frog (when present) on its own 1 x 1 x 1.5 mm
+grid and resampled onto an oblique grid of 1.2 x 1.2 x 3 mm slices: seconds of `mesh` from
+the label map's frame (component, topology repair, marching cubes, Instant Meshes, cleanup),
+vertices, Euler characteristic before and after the repair, and the mean distance to the
+mask's marching-cubes surface in voxels (goal <= 0.5 voxel, <= 5 s per organ).
 """
 
+import argparse
 import time
+from pathlib import Path
 
+import nibabel as nib
 import numpy as np
 
+from bladder4d import config, phantom
 from bladder4d.mesh import mask_surface, quad_remesh
+from bladder4d.mesh.surface import bounding_box
+from bladder4d.pipeline import mesh_from
+
+FROG = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "frog"
+SOFT_ORGANS = {"brain": 2, "duodenum": 3, "eye white": 5, "heart": 6, "ileum": 7, "kidney": 8,
+               "large intestine": 9, "liver": 10, "lung": 11, "spleen": 14, "stomach": 15}
+
+
+def oblique_grid() -> np.ndarray:
+    """Voxel axes of 1.2 x 1.2 x 3 mm slices turned 25 degrees about (1, 1, 0)."""
+    axis = np.array([1.0, 1.0, 0.0]) / np.sqrt(2)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    a = np.radians(25)
+    out = np.eye(4)
+    out[:3, :3] = (np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k) @ np.diag([1.2, 1.2, 3.0])
+    return out
+
+
+def organ_images(labels: np.ndarray, affine: np.ndarray, label: int):
+    """The organ's mask cropped from the label map, and resampled onto :func:`oblique_grid`
+    (the smoothed mask interpolated at the new voxel centres): two (mask, affine) pairs."""
+    mask = labels == label
+    box = bounding_box(mask, pad=3)
+    crop = affine.copy()
+    crop[:3, 3] = affine[:3, :3] @ np.array([b.start for b in box]) + affine[:3, 3]
+    mask = mask[box]
+    still = phantom.organ_motion(mask, crop, "still", 1, 2)
+    frames, oblique = phantom.moving_frames(mask, crop, still, grid_affine=oblique_grid(),
+                                            smoothing_mm=0.5)
+    return (mask, crop), (frames[..., 0] > 0, oblique)
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--organs", default=",".join(SOFT_ORGANS))
+    args = ap.parse_args()
     n = 128
     g = np.indices((n, n, n)).astype(float) - (n - 1) / 2
     mask = (g[0] / 45) ** 2 + (g[1] / 35) ** 2 + (g[2] / 28) ** 2 <= 1
@@ -24,6 +66,30 @@ def main() -> None:
     print(f"mesh  grid={n}^3  vertices={len(mesh.vertices)}  quads={len(mesh.faces)}  "
           f"seconds={min(times):.2f} (best of 3)  distance_mean_mm="
           f"{record['surface_distance_mean_mm']:.3f}")
+    if not FROG.exists():
+        print(f"{FROG} not found: the frog organs are skipped")
+        return
+    img = nib.load(str(FROG / "frog_labels.nii.gz"))
+    labels, affine = np.asarray(img.dataobj), np.asarray(img.affine, dtype=np.float64)
+    cfg = config.load()
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        for organ in args.organs.split(","):
+            for grid, (m, a) in zip(("1x1x1.5", "oblique 1.2x1.2x3"),
+                                    organ_images(labels, affine, SOFT_ORGANS[organ]),
+                                    strict=True):
+                path = Path(tmp) / "organ.nii.gz"
+                nib.save(nib.Nifti1Image(m.astype(np.uint8), a), str(path))
+                start = time.perf_counter()
+                mesh, record, seq = mesh_from(path, cfg)
+                seconds = time.perf_counter() - start
+                repair = record["topology_repair"]
+                print(f"{organ:16s} {grid:18s} seconds={seconds:.2f}  vertices="
+                      f"{record['vertices']}  chi {repair['euler_before']} -> "
+                      f"{record['euler_characteristic']}  distance="
+                      f"{record['surface_distance_mean_mm'] / seq.spacing.min():.3f} voxel",
+                      flush=True)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ truth (mm), the mean contour error of the worst frame, seconds per frame (track 
 frame 0), and the no-motion error (frame 0's vertices left in place) at the peak. With
 --ants / --deformetrica (their own virtual environments, ../shared/peers), the same mesh
 vertices are carried by ANTs SyN and by Deformetrica (the authors' settings, kernel width 8,
-15 time points, PointCloud on the boundary voxel centres) on the pair 0 -> peak, scored
+15 time points, PointCloud on at most 4000 boundary voxel centres) on the pair 0 -> peak, scored
 against the same truth, with their seconds per pair.
 """
 
@@ -75,6 +75,13 @@ def organ_mask(labels: np.ndarray, affine: np.ndarray, label: int, cfg: dict):
     return solid[box], crop
 
 
+def subsample(points: np.ndarray, n: int) -> np.ndarray:
+    """At most ``n`` of ``points`` (P, 3), a fixed random subset."""
+    if len(points) <= n:
+        return points
+    return points[np.random.default_rng(0).choice(len(points), n, replace=False)]
+
+
 def run_peer(python: str, script: str, arrays: dict, tmp: Path, threads: int):
     np.savez(tmp / "peer_in.npz", **arrays)
     env = dict(os.environ, OMP_NUM_THREADS=str(threads),
@@ -95,6 +102,9 @@ def main() -> None:
     ap.add_argument("--config", default=None)
     ap.add_argument("--ants", default=None, help="python of ANTs' venv (antspyx)")
     ap.add_argument("--deformetrica", default=None, help="python of Deformetrica's venv")
+    ap.add_argument("--deformetrica-points", type=int, default=4000,
+                    help="boundary voxel centres given to Deformetrica, at most (random "
+                         "subset; all of a liver's take it minutes per pair)")
     args = ap.parse_args()
     if not DATA.exists():
         raise SystemExit(f"{DATA} not found: the benchmark needs ../shared/data/frog")
@@ -141,8 +151,8 @@ def main() -> None:
                         (args.deformetrica, "deformetrica_pairs.py", {
                             "source": traj[0], "kernel_width": 8.0, "time_points": 15,
                             "max_iterations": 100,
-                            "target_1": boundary_voxel_centres(frames[..., peak] > 0,
-                                                               out_affine)})):
+                            "target_1": subsample(boundary_voxel_centres(
+                                frames[..., peak] > 0, out_affine), args.deformetrica_points)})):
                     if python is None or motion == "still":
                         row += " – |"
                         continue

@@ -75,3 +75,25 @@ def test_interrupted_atomic_write_keeps_the_previous_file(tmp_path):
             raise KeyboardInterrupt
     assert target.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.h5"]
+
+
+def test_a_sheared_affine_is_refused_in_every_input_path(tmp_path):
+    from click.testing import CliRunner
+
+    from bladder4d.cli import main
+
+    sheared = np.eye(4)
+    sheared[0, 1] = 0.3  # the y voxel axis leans towards x
+    data = np.zeros((8, 8, 8), np.uint8)
+    data[2:6, 2:6, 2:6] = 1
+    nib.save(nib.Nifti1Image(data, sheared), str(tmp_path / "one.nii.gz"))
+    (tmp_path / "frames").mkdir()
+    for t in range(2):
+        nib.save(nib.Nifti1Image(data, sheared), str(tmp_path / "frames" / f"f{t}.nii.gz"))
+    for source in (tmp_path / "one.nii.gz", tmp_path / "frames"):
+        with pytest.raises(BadInput, match="sheared"):
+            open_sequence(source)
+        result = CliRunner().invoke(main, ["mesh", str(source), "-o", str(tmp_path / "m.h5")])
+        assert result.exit_code == 1 and "sheared" in result.output
+        assert len(result.output.strip().splitlines()) == 1
+    assert not (tmp_path / "m.h5").exists()

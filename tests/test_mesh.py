@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import nibabel as nib
 import numpy as np
@@ -161,3 +162,34 @@ def test_the_frog_heart_meshes_after_the_repair(tmp_path):
     assert quality["topology_repair"]["euler_before"] < 2
     assert quality["euler_characteristic"] == 2 and quality["closed_manifold"]
     assert quality["surface_distance_mean_mm"] <= 0.5
+
+
+FROG_SOFT_ORGANS = {"brain": 2, "duodenum": 3, "eye white": 5, "heart": 6, "ileum": 7,
+                    "kidney": 8, "large intestine": 9, "liver": 10, "lung": 11, "spleen": 14,
+                    "stomach": 15}
+
+
+@pytest.fixture(scope="module")
+def frog_labels():
+    img = nib.load(str(shared_file("frog/frog_labels.nii.gz")))
+    return np.asarray(img.dataobj), np.asarray(img.affine, dtype=np.float64)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("organ", list(FROG_SOFT_ORGANS))
+def test_every_soft_frog_organ_meshes_on_its_grid_and_on_oblique_thick_slices(
+        organ, frog_labels, tmp_path):
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    from bench_mesh import organ_images
+
+    labels, affine = frog_labels
+    for mask, grid in organ_images(labels, affine, FROG_SOFT_ORGANS[organ]):
+        nib.save(nib.Nifti1Image(mask.astype(np.uint8), grid), str(tmp_path / "o.nii.gz"))
+        mesh, record, seq = pipeline.mesh_from(tmp_path / "o.nii.gz", config.load())
+        assert mesh.faces.shape[1] == 4 and mesh.is_closed_manifold
+        assert mesh.euler_characteristic == record["expected_euler_characteristic"]
+        assert mesh.signed_volume > 0
+        assert (mesh.valence > 2).all()
+        assert record["surface_distance_mean_mm"] <= 0.5 * seq.spacing.min()

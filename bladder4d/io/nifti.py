@@ -33,6 +33,20 @@ def voxel_sizes(affine: np.ndarray) -> np.ndarray:
     return np.sqrt((np.asarray(affine)[:3, :3] ** 2).sum(axis=0))
 
 
+def check_affine(affine: np.ndarray, name: str) -> np.ndarray:
+    """The (4, 4) affine of ``name`` as float64, refusing a singular, non-finite or sheared
+    one: the voxel axes must be orthogonal (any rotation, flip and voxel sizes are fine),
+    since the feature's stencils and the mesh's distances assume a box-shaped voxel."""
+    affine = np.asarray(affine, dtype=np.float64)
+    if not np.isfinite(affine).all() or abs(np.linalg.det(affine[:3, :3])) < 1e-12:
+        raise BadInput(f"{name}: the affine is singular or not finite")
+    axes = affine[:3, :3] / voxel_sizes(affine)
+    if np.abs(axes.T @ axes - np.eye(3)).max() > 1e-4:
+        raise BadInput(f"{name}: the affine is sheared (its voxel axes are not orthogonal); "
+                       "resample the image onto an orthogonal grid first")
+    return affine
+
+
 def natural_key(text: str) -> list:
     """Sort key that orders ``frame2`` before ``frame10``."""
     return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", text)]
@@ -156,7 +170,7 @@ def open_sequence(
         shapes = {img.shape for img in images}
         if len(shapes) != 1 or len(images[0].shape) != 3:
             raise BadInput(f"{source}: frames must all be 3D with one shape, got {sorted(shapes)}")
-        affine = np.asarray(images[0].affine, dtype=np.float64)
+        affine = check_affine(images[0].affine, str(files[0]))
         for p, img in zip(files, images, strict=True):
             if not np.allclose(img.affine, affine, atol=1e-4):
                 raise BadInput(f"{p}: affine differs from the first frame's")
@@ -171,8 +185,6 @@ def open_sequence(
     n_frames = shape[3] if len(shape) == 4 else 1
     if n_frames < 1:
         raise BadInput(f"{path}: image has no frames")
-    affine = np.asarray(img.affine, dtype=np.float64)
-    if not np.isfinite(affine).all() or abs(np.linalg.det(affine[:3, :3])) < 1e-12:
-        raise BadInput(f"{path}: the affine is singular or not finite")
+    affine = check_affine(img.affine, str(path))
     return Sequence([path], tuple(shape[:3]), n_frames, affine, _time_interval(img),
                     label, threshold, [img])

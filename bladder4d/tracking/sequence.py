@@ -51,20 +51,27 @@ def _shifted(affine: np.ndarray, centre: np.ndarray) -> np.ndarray:
 
 
 def tracking_scales(mesh: QuadMesh, *, kernel_width: float, attachment_width: float,
-                    cell: float) -> dict[str, float]:
-    """The tracking's length scales in mm: each given value (> 0, mm) or, where 0, a multiple
-    of the mesh's mean edge e: deformation kernel 2.5 e, attachment width 0.85 e, cells 0.6 e.
+                    cell: float, max_cells: int) -> dict[str, float]:
+    """The tracking's length scales in mm.
 
-    A mesh of e mm edges cannot carry detail finer than e, so the attachment looks no finer;
-    the cost of a registration then depends on the vertex count, not on the organ's size
-    (e = 4.8 mm on a heart of 37 mL at 342 vertices gives 12, 4.1 and 2.9 mm).
+    The deformation kernel is ``kernel_width`` mm, or 2.5 mean mesh edges where 0: the prior's
+    smoothness follows the organ's size (12 mm for a 37 mL heart meshed with 342 vertices).
+    The attachment looks at ``attachment_width`` mm on cells of ``cell`` mm, both scaled
+    together: down to at most 0.85 mesh edges on a small organ (no coarser than the mesh), up
+    where the surface would hold more than ``max_cells`` cells (area / cell^2): the cost
+    grows with the square of the cell count, so a liver is matched a little coarser instead
+    of 10x slower.
     """
+    v = mesh.vertices[mesh.faces]
+    area = 0.5 * float(np.linalg.norm(np.cross(v[:, 2] - v[:, 0], v[:, 3] - v[:, 1]),
+                                      axis=1).sum())
     corners = mesh.vertices[mesh.edges]
     edge = float(np.linalg.norm(corners[:, 0] - corners[:, 1], axis=1).mean())
-    return {"edge_mm": edge,
+    grow = min(1.0, 0.85 * edge / attachment_width)
+    grow = max(grow, float(np.sqrt(area / max_cells)) / cell)
+    return {"edge_mm": edge, "area_mm2": area,
             "kernel_width_mm": kernel_width if kernel_width > 0 else 2.5 * edge,
-            "attachment_width_mm": attachment_width if attachment_width > 0 else 0.85 * edge,
-            "attachment_cell_mm": cell if cell > 0 else 0.6 * edge}
+            "attachment_width_mm": attachment_width * grow, "attachment_cell_mm": cell * grow}
 
 
 def contour_tolerance(spacing: np.ndarray) -> float:
@@ -97,7 +104,8 @@ def track(
     state = state or TrackState()
     done = set(state.frames)
     scales = tracking_scales(mesh, kernel_width=p["kernel_width"],
-                             attachment_width=p["attachment_width"], cell=p["attachment_cell"])
+                             attachment_width=p["attachment_width"], cell=p["attachment_cell"],
+                             max_cells=p["attachment_max_cells"])
     levels = [2.0**k for k in reversed(range(p["coarse_to_fine"]))]
     widths = [scales["attachment_width_mm"] * f for f in levels]
     options = {"kernel_width_mm": scales["kernel_width_mm"], "regularity": p["regularity"],
@@ -115,12 +123,19 @@ def track(
 
     m = config["mesh"]
     repaired: list[int] = []
+    # the frames get the topology of the mesh: genus 0 when the mesh was made a sphere
+    topology = ("sphere" if m["topology"] != "keep" and mesh.euler_characteristic == 2
+                else m["topology"])
 
     def clean(t):  # the frame as the mesh was made: one component, the same topology repair
-        solid, surface, record = organ_surface(
-            seq.frame(t), seq.affine, smoothing_mm=smoothing, topology=m["topology"],
-            vertices=len(mesh.vertices), edge_length_mm=m["edge_length"],
-            name=f"{seq.name} frame {t}")
+        options = {"smoothing_mm": smoothing, "vertices": len(mesh.vertices),
+                   "edge_length_mm": m["edge_length"], "name": f"{seq.name} frame {t}"}
+        try:
+            solid, surface, record = organ_surface(seq.frame(t), seq.affine,
+                                                   topology=topology, **options)
+        except BadInput:  # a frame that cannot be made genus 0: the attachment does not need it
+            solid, surface, record = organ_surface(seq.frame(t), seq.affine, topology="auto",
+                                                   **options)
         if record["voxels_changed"]:
             repaired.append(t)
         return solid, surface
