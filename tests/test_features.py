@@ -115,6 +115,25 @@ def test_ball_feature_matches_the_analytic_value():
     assert f.mean() == pytest.approx(1.6 * a_digital / (0.6 * a_digital + e), rel=0.025)
 
 
+def test_ball_feature_on_thick_slices_is_unbiased():
+    # 1 x 1 x 1.5 mm: the erosion depth is measured from the surface half a voxel beyond the
+    # last inside centre along the direction to it (half a slice along z); measured -0.03 %
+    # bias and 1.1 % spread (with half the smallest step everywhere: +0.65 %)
+    a, spacing = 20.0, np.array([1.0, 1.0, 1.5])
+    n = np.ceil(2 * 1.7 * a / spacing).astype(int) + 4
+    centre = (n - 1) / 2
+    offsets = [(np.indices(tuple(n))[d] - centre[d]) * spacing[d] for d in range(3)]
+    mask = sum(o**2 for o in offsets) <= a**2
+    affine = np.diag([*spacing, 1.0])
+    affine[:3, 3] = -centre * spacing
+    field = geodesic_field(mask, affine, P)
+    f = field.sample(_sphere_points(400, a - 0.5, 0.0))["geodesic"]
+    a_digital = np.cbrt(mask.sum() * spacing.prod() * 3 / (4 * np.pi))
+    expected = field.radius / (field.radius - a_digital + P["erosion_depth"])
+    assert f.mean() == pytest.approx(expected, rel=0.005)
+    assert f.std() / f.mean() <= 0.015
+
+
 def test_ball_feature_with_the_papers_cross_erosion():
     a, n = 20.0, 80
     mask = ball(n, a)

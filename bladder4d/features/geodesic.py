@@ -158,6 +158,32 @@ def thickness_between(inner, fixed, values, guess, l0_start, l1_start, spacing, 
     return thickness, l0, l1, diagnostics
 
 
+def depth_below_surface(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+    """Depth (mm) of each inside voxel centre below the mask's surface (0 outside), (X, Y, Z).
+
+    The surface lies between the last inside and the first outside voxel centres: from the
+    exact distance d (mm) to the nearest outside voxel centre, along the unit direction u to
+    it, the half voxel on that side is taken off, 0.5 / sqrt(sum (u_i / s_i)^2): half a step
+    along any axis of an anisotropic grid (half a slice through thick slices, half a pixel in
+    plane) and half a step in every direction of an isotropic one. On the mask's bounding
+    box plus one voxel (the distance transform is the costly step).
+    """
+    spacing = np.asarray(spacing, dtype=np.float64)
+    box = bounding_box(mask)
+    padded = np.pad(mask[box], 1)  # background all round, even where the box is the grid
+    dist, nearest = ndimage.distance_transform_edt(padded, sampling=spacing,
+                                                   return_indices=True)
+    offsets = [(nearest[d] - np.arange(padded.shape[d]).reshape(
+        [-1 if k == d else 1 for k in range(3)])) for d in range(3)]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        # (u_i / s_i)^2 = (offset_i s_i / |d|)^2 / s_i^2 = offset_i^2 / |d|^2
+        inv = np.sqrt(sum(o.astype(np.float64) ** 2 for o in offsets)) / np.maximum(dist, 1e-12)
+        half = np.where(dist > 0, 0.5 / np.maximum(inv, 1e-12), 0.0)
+    out = np.zeros(mask.shape, dtype=np.float64)
+    out[box] = np.where(padded, dist - half, 0.0)[1:-1, 1:-1, 1:-1]
+    return out
+
+
 def _inner_boundary(work: np.ndarray, spacing: np.ndarray, length: float, params: dict,
                     name: str) -> tuple[np.ndarray, np.ndarray, float]:
     """S_in and the L0 start values on it (<= 0 mm: minus the depth below the inner surface).
@@ -173,13 +199,9 @@ def _inner_boundary(work: np.ndarray, spacing: np.ndarray, length: float, params
     if params["erosion"] == "euclidean":
         depth = (params["erosion_fraction"] * length if params["erosion_fraction"] > 0
                  else params["erosion_depth"])
-        # depth below the mask surface, which lies half a step outside the last inside voxel
-        # centres: the EDT to the nearest outside voxel centre minus half a step
-        # (on the mask's bounding box plus one voxel: the EDT is the costly step)
+        below = depth_below_surface(work, spacing)
         box = bounding_box(work)
-        padded = np.pad(work[box], 1)  # background all round, even where the box is the grid
-        below = ndimage.distance_transform_edt(padded, sampling=spacing)[1:-1, 1:-1, 1:-1]
-        below -= 0.5 * float(np.min(spacing))
+        below = below[box]
         inner = np.zeros_like(work)
         inner[box] = below > depth
         if not inner.any():
