@@ -105,14 +105,17 @@ def mesh_from(source: Path, config: dict, frame: int = 0, label: int | None = No
         raise BadInput(f"--vertices {m['vertices']}: below the minimum of {m['min_vertices']}")
     verts, tris, raw, seq, repair = surface_of(source, config, frame, label)
 
-    def remesh():
+    def remesh(other_goals=True):
         return quad_remesh(verts, tris, vertices=m["vertices"], edge_length=m["edge_length"],
-                           relax_iterations=m["relax_iterations"], name=str(source))
+                           relax_iterations=m["relax_iterations"], name=str(source),
+                           other_goals=other_goals)
 
+    # handles kept by `auto` that no quad mesh carries: genus 0 before other vertex goals
+    handles = m["topology"] == "auto" and repair.get("euler_after", 2) < 2
     try:
-        mesh, record = remesh()
+        mesh, record = remesh(other_goals=not handles)
     except BadInput:
-        if m["topology"] != "auto" or repair.get("euler_after", 2) >= 2:
+        if not handles:
             raise
         # handles larger than half an edge that the mesh still cannot carry: genus 0
         log.warning("%s: no quad mesh carries this surface's %d handle(s); making it a "

@@ -1,6 +1,6 @@
 """Tracking on real organ shapes under known motions, with the peers side by side.
 
-    python scripts/bench_track_real.py [--organs heart,liver,stomach,kidney]
+    python scripts/bench_track_real.py [--organs heart,liver,brain,kidney]
         [--motions still,breathing,large,contraction,twist] [--frames 5] [--threads 2]
         [--config FILE] [--ants ~/ants-env/bin/python] [--deformetrica ~/dfca-env/bin/python]
 
@@ -61,8 +61,9 @@ def lattice(kind: str) -> np.ndarray:
     return out
 
 
-GRIDS = {"heart": "flipped 1x1x1.5", "liver": "native 1x1x1.5", "stomach": "oblique 1.2x1.2x3",
-         "kidney": "flipped 1x1x2.5", "spleen": "oblique 1.2x1.2x3", "brain": "flipped 1x1x2.5"}
+GRIDS = {"heart": "flipped 1x1x1.5", "liver": "native 1x1x1.5", "brain": "oblique 1.2x1.2x3",
+         "kidney": "flipped 1x1x2.5", "spleen": "oblique 1.2x1.2x3",
+         "stomach": "oblique 1.2x1.2x3"}
 
 
 def organ_mask(labels: np.ndarray, affine: np.ndarray, label: int, cfg: dict):
@@ -95,7 +96,7 @@ def run_peer(python: str, script: str, arrays: dict, tmp: Path, threads: int):
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--organs", default="heart,liver,stomach,kidney")
+    ap.add_argument("--organs", default="heart,liver,brain,kidney")
     ap.add_argument("--motions", default=",".join(phantom.MOTIONS))
     ap.add_argument("--frames", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)

@@ -124,11 +124,13 @@ def quad_remesh(
     edge_length: float = 0.0,
     relax_iterations: int = 10,
     name: str = "surface",
+    other_goals: bool = True,
 ) -> tuple[QuadMesh, dict]:
     """Pure-quad, closed, outward mesh of a closed triangle surface (world mm).
 
     The target is ``vertices`` (± 20 %) or, when ``edge_length`` > 0, a mean edge of that many mm.
-    Returns the mesh and its quality record. Raises BadInput when no valid mesh comes out.
+    Returns the mesh and its quality record. Raises BadInput when no valid mesh comes out,
+    after trying larger vertex goals too when ``other_goals``.
     """
     started = time.perf_counter()
     surface = TriangleSurface(verts, tris)
@@ -160,7 +162,7 @@ def quad_remesh(
             request = max(4, int(round(request / ratio)))
         else:
             request += 1  # a neighbouring goal gives Instant Meshes another extraction
-    if best is None:
+    if best is None and other_goals:
         # parts of the surface about as thin as an edge (a lobe, a neck): other, larger goals
         base = max(4, vertices // 4)
         for goal in (int(round(base * f)) + k for f in (1.3, 1.7, 2.2, 3.0) for k in range(3)):

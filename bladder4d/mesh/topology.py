@@ -28,13 +28,26 @@ def euler_characteristic(verts: np.ndarray, tris: np.ndarray) -> int:
     return int(len(verts) - n_edges + len(tris))
 
 
-def ball(radius_mm: float, spacing: np.ndarray) -> np.ndarray:
-    """Boolean structuring element of the voxels within ``radius_mm`` of the centre, on a grid
-    of ``spacing`` (3,) mm: a ball in world mm, an ellipsoid in voxels on thick slices."""
-    half = np.floor(radius_mm / spacing + 1e-9).astype(int)
-    grid = np.meshgrid(*[np.arange(-h, h + 1) * s for h, s in zip(half, spacing, strict=True)],
-                       indexing="ij")
-    return sum(g**2 for g in grid) <= radius_mm**2 + 1e-9
+MAX_CHANGE = 0.2  # a repair may change at most this fraction of the organ's voxels
+
+
+def morphology(mask: np.ndarray, spacing: np.ndarray, radius_mm: float,
+               operation: str) -> np.ndarray:
+    """Closing or opening of ``mask`` by a ball of ``radius_mm`` (world mm on a grid of
+    ``spacing``), exact through Euclidean distance transforms: dilation is "within r of the
+    mask", erosion "more than r from the background". The cost does not grow with r, unlike
+    a structuring element's. The grid is padded so that the ball never meets its border."""
+    pad = int(np.ceil(radius_mm / spacing.min())) + 2
+    m = np.pad(mask, pad)
+
+    def dilate(x):
+        return ndimage.distance_transform_edt(~x, sampling=spacing) <= radius_mm
+
+    def erode(x):
+        return ndimage.distance_transform_edt(x, sampling=spacing) > radius_mm
+
+    out = erode(dilate(m)) if operation == "closing" else dilate(erode(m))
+    return out[pad:-pad, pad:-pad, pad:-pad]
 
 
 def _largest(mask: np.ndarray) -> np.ndarray:
@@ -58,9 +71,10 @@ def repair_topology(
 
     ``euler_of(mask)`` gives the Euler characteristic of the surface that will be meshed.
     Candidates are the closing and the opening by balls of growing radius (world mm, so
-    anisotropy-aware), the largest component kept; the smallest change that reaches the goal
-    wins. Modes: ``sphere`` (genus 0, radius up to a quarter of the organ's smallest extent),
-    ``auto`` (only handles smaller than about one edge: radius up to half of
+    anisotropy-aware), the largest component kept, none changing more than
+    :data:`MAX_CHANGE` of the organ; of those with the highest Euler characteristic, the
+    smallest change wins. Modes: ``sphere`` (genus 0, radius up to a quarter of the organ's
+    smallest extent), ``auto`` (only handles smaller than about one edge: radius up to half of
     ``edge_length_mm``; larger handles, such as a torus's, stay), ``keep`` (no change).
     ``before``: the solid's Euler characteristic when the caller knows it. Returns the mask and
     a record: Euler characteristic before/after, voxels changed, the operation and its
@@ -80,31 +94,36 @@ def repair_topology(
     limit = (edge_length_mm / 2 if mode == "auto"
              else max(0.25 * float((extent * spacing).min()), 2 * spacing.max()))
     step = float(spacing.min())
-    radii = np.arange(step, limit + 1e-9, step / 2) if limit >= step else np.array([step])
+    # radii from one voxel up, half-voxel steps at first, then growing by a quarter each
+    grid = np.unique(np.round(np.concatenate([step * np.arange(1.0, 3.01, 0.5),
+                                              step * 3.0 * 1.25 ** np.arange(1, 30)]), 6))
+    radii = grid[grid <= limit + 1e-9] if limit >= step else np.array([step])
     best = None  # (euler, -changed, radius, operation, mask)
+    reached: set[str] = set()
+    cap = MAX_CHANGE * solid.sum()
     for radius in radii:
-        element = ball(float(radius), spacing)
-        pad = np.array(element.shape) // 2 + 1
-        padded = np.pad(solid, [(p, p) for p in pad])
-        for operation, op in (("closing", ndimage.binary_closing),
-                              ("opening", ndimage.binary_opening)):
-            out = op(padded, element)
-            crop = tuple(slice(p, p + n) for p, n in zip(pad, solid.shape, strict=True))
-            candidate = _largest(out[crop])
-            if not candidate.any():
+        for operation in ("closing", "opening"):
+            if operation in reached:  # a larger radius only changes more
+                continue
+            candidate = _largest(morphology(solid, spacing, float(radius), operation))
+            changed = int((candidate ^ solid).sum())
+            if not candidate.any() or changed > cap:
                 continue
             euler = euler_of(candidate)
-            changed = int((candidate ^ solid).sum())
+            if euler >= 2:
+                reached.add(operation)
             key = (euler, -changed)
             if best is None or key > best[:2]:
                 best = (euler, -changed, float(radius), operation, candidate)
-        if best is not None and best[0] >= 2:
+        if len(reached) == 2:
             break
-    if best is None or best[0] <= before:
+    if best is None or best[0] <= before or (mode == "sphere" and best[0] < 2):
         if mode == "sphere":
             raise BadInput(f"cannot make the mask a sphere topologically (Euler "
                            f"characteristic {before}) by closing or opening up to "
-                           f"{limit:.1f} mm; set mesh.topology = \"keep\" to mesh it as it is")
+                           f"{limit:.1f} mm with at most {MAX_CHANGE:.0%} of its voxels "
+                           "changed; clean the segmentation, or set mesh.topology = \"keep\" "
+                           "to mesh it as it is")
         return solid, record
     euler, changed, radius, operation, repaired = best
     moved = repaired ^ solid
