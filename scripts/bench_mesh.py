@@ -17,6 +17,7 @@ import nibabel as nib
 import numpy as np
 
 from bladder4d import config, phantom
+from bladder4d.errors import BadInput
 from bladder4d.mesh import mask_surface, quad_remesh
 from bladder4d.mesh.surface import bounding_box
 from bladder4d.pipeline import mesh_from
@@ -82,7 +83,12 @@ def main() -> None:
                 path = Path(tmp) / "organ.nii.gz"
                 nib.save(nib.Nifti1Image(m.astype(np.uint8), a), str(path))
                 start = time.perf_counter()
-                mesh, record, seq = mesh_from(path, cfg)
+                try:
+                    mesh, record, seq = mesh_from(path, cfg)
+                except BadInput as exc:
+                    print(f"{organ:16s} {grid:18s} refused after "
+                          f"{time.perf_counter() - start:.2f} s: {str(exc)[-160:]}", flush=True)
+                    continue
                 seconds = time.perf_counter() - start
                 repair = record["topology_repair"]
                 print(f"{organ:16s} {grid:18s} seconds={seconds:.2f}  vertices="

@@ -99,23 +99,24 @@ def repair_topology(
                                               step * 3.0 * 1.25 ** np.arange(1, 30)]), 6))
     radii = grid[grid <= limit + 1e-9] if limit >= step else np.array([step])
     best = None  # (euler, -changed, radius, operation, mask)
-    reached: set[str] = set()
+    done: set[str] = set()  # operations that reached genus 0 or the change cap
     cap = MAX_CHANGE * solid.sum()
     for radius in radii:
         for operation in ("closing", "opening"):
-            if operation in reached:  # a larger radius only changes more
+            if operation in done:  # a larger radius only changes more
                 continue
             candidate = _largest(morphology(solid, spacing, float(radius), operation))
             changed = int((candidate ^ solid).sum())
             if not candidate.any() or changed > cap:
+                done.add(operation)
                 continue
             euler = euler_of(candidate)
             if euler >= 2:
-                reached.add(operation)
+                done.add(operation)
             key = (euler, -changed)
             if best is None or key > best[:2]:
                 best = (euler, -changed, float(radius), operation, candidate)
-        if len(reached) == 2:
+        if len(done) == 2:
             break
     if best is None or best[0] <= before or (mode == "sphere" and best[0] < 2):
         if mode == "sphere":
