@@ -7,7 +7,7 @@ Prints seconds per frame (the mean over the tracked frames after the first, whos
 warm-up of ~1 s a long run amortises; the mean with it beside it), the time of a 400-frame
 subject (first frame + 399 of the others), the mean/max vertex error against the phantom's
 truth (frames 0..10 reach the peak of the breathing cycle) and the inverted quads.
-`--config configs/fast.toml` times the fast preset (4 time points).
+`--config configs/fast.toml` times the fast preset (a coarser attachment, fewer iterations).
 
 Deformetrica (not a dependency; the authors' settings: Registration, PointCloud attachment,
 kernel width 8, 15 time points, GradientAscent, frame to frame on the boundary voxel centres;

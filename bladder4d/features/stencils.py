@@ -29,7 +29,7 @@ def laplacian(h: torch.Tensor, spacing) -> torch.Tensor:
 
 
 def neighbour_sum_conv3d(h: torch.Tensor, spacing) -> torch.Tensor:
-    """The same neighbour sum as :func:`neighbour_sum`, written as a conv3d (design card form)."""
+    """The same neighbour sum as :func:`neighbour_sum`, written as a conv3d."""
     wx, wy, wz = weights(spacing)
     k = torch.zeros((1, 1, 3, 3, 3), dtype=h.dtype, device=h.device)
     k[0, 0, 0, 1, 1] = k[0, 0, 2, 1, 1] = wx

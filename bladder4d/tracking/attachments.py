@@ -78,14 +78,12 @@ def transported(tensors: torch.Tensor, normals: torch.Tensor, jacobians: torch.T
 
 @dataclass
 class Target:
-    """A frame's contour: marching-cubes vertices ``points`` (P, 3) mm and triangles ``tris``
-    (K, 3), summed per cell of the absolute grid (:func:`cell_summary`): ``cell_centres``
-    (C, 3), ``cell_tensors`` (C, 6), ``cell_normals`` (C, 3). The reference frame's summary is
-    the source that registrations carry; its self-products are cached per kernel width.
+    """A frame's contour (marching-cubes triangles) summed per cell of the absolute grid
+    (:func:`cell_summary`): ``cell_centres`` (C, 3) mm, ``cell_tensors`` (C, 6),
+    ``cell_normals`` (C, 3). The reference frame's summary is the source that registrations
+    carry; its self-products are cached per kernel width.
     """
 
-    points: torch.Tensor
-    tris: torch.Tensor
     cell_centres: torch.Tensor
     cell_tensors: torch.Tensor
     cell_normals: torch.Tensor
@@ -99,7 +97,7 @@ class Target:
         kernel, and many fewer kernel entries against a fine contour."""
         points = torch.as_tensor(np.ascontiguousarray(verts), dtype=dtype, device=device)
         faces = torch.as_tensor(np.ascontiguousarray(tris), dtype=torch.int64, device=device)
-        return cls(points, faces, *cell_summary(points, faces, cell))
+        return cls(*cell_summary(points, faces, cell))
 
     def self_product(self, kind: str, width: float) -> float:
         """<T, T> of the ``kind`` ("varifold" or "points") measure at kernel ``width`` mm."""
