@@ -1,0 +1,43 @@
+"""Bias and spread of the geodesic feature of a ball on thick slices.
+
+    python scripts/bench_feature_slices.py
+A ball of radius 20 mm rasterised on 1 x 1 x s mm voxels (s = 1, 1.5, 2.5, 3); f sampled at
+400 random points 0.5 mm inside its surface against the analytic f = R / (R - (a - e)) of
+the digital ball (a from its volume, e the 1 mm erosion, R the field's own radius). Prints
+the bias of the mean and the spread (standard deviation / mean) per slice thickness.
+"""
+
+import time
+
+import numpy as np
+
+from bladder4d import config
+from bladder4d.features import geodesic_field
+
+
+def main() -> None:
+    params = config.load()["feature"]
+    a = 20.0
+    rng = np.random.default_rng(0)
+    for thickness in (1.0, 1.5, 2.5, 3.0):
+        spacing = np.array([1.0, 1.0, thickness])
+        n = np.ceil(2 * 1.7 * a / spacing).astype(int) + 4
+        centre = (n - 1) / 2
+        offsets = [(np.indices(tuple(n))[d] - centre[d]) * spacing[d] for d in range(3)]
+        mask = sum(o**2 for o in offsets) <= a**2
+        affine = np.diag([*spacing, 1.0])
+        affine[:3, 3] = -centre * spacing
+        started = time.perf_counter()
+        field = geodesic_field(mask, affine, params)
+        u = rng.normal(size=(400, 3))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        f = field.sample(u * (a - 0.5))["geodesic"]
+        a_digital = np.cbrt(mask.sum() * spacing.prod() * 3 / (4 * np.pi))
+        expected = field.radius / (field.radius - a_digital + params["erosion_depth"])
+        print(f"1 x 1 x {thickness} mm: bias {100 * (f.mean() / expected - 1):+.2f} %  "
+              f"spread {100 * f.std() / f.mean():.2f} %  "
+              f"({time.perf_counter() - started:.1f} s)")
+
+
+if __name__ == "__main__":
+    main()
