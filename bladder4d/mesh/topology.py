@@ -116,8 +116,8 @@ def repair_topology(
             key = (euler, -changed)
             if best is None or key > best[:2]:
                 best = (euler, -changed, float(radius), operation, candidate)
-        if len(done) == 2:
-            break
+        if len(done) == 2 or (best is not None and best[0] >= 2):
+            break  # the smallest radius that reaches genus 0: larger ones change more
     if best is None or best[0] <= before or (mode == "sphere" and best[0] < 2):
         if mode == "sphere":
             raise BadInput(f"cannot make the mask a sphere topologically (Euler "
