@@ -18,7 +18,7 @@ from bladder4d.io import atomic_path, open_sequence, read_stage, write_stage
 from bladder4d.mesh import QuadMesh, load_mesh_file, quad_remesh
 from bladder4d.mesh.remesh import quality
 from bladder4d.mesh.surface import largest_component, solid_surface
-from bladder4d.mesh.topology import describe_repair, organ_solid, organ_surface
+from bladder4d.mesh.topology import describe_repair, organ_surface
 
 log = logging.getLogger("bladder4d")
 
@@ -47,12 +47,7 @@ def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = 
         if motion not in phantom_mod.MOTIONS:
             raise BadInput(f"--motion {motion}: choose from {', '.join(phantom_mod.MOTIONS)}")
         seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
-        m = config["mesh"]
-        solid, repair = organ_solid(seq.frame(0), seq.affine, smoothing_mm=m["smoothing"],
-                                    topology=m["topology"], vertices=m["vertices"],
-                                    edge_length_mm=m["edge_length"], name=f"{source} frame 0")
-        if repair["voxels_changed"]:
-            log.warning("%s frame 0: %s", source, describe_repair(repair))
+        solid, _, _ = _organ(seq, config, 0, source)
         known = phantom_mod.organ_motion(solid, seq.affine, motion, p["frames"], p["period"])
         frames, affine = phantom_mod.moving_frames(solid, seq.affine, known)
         sources = [source, output]
@@ -77,6 +72,20 @@ def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = 
 
 
 # ----------------------------------------------------------------------------- mesh
+def _organ(seq, config: dict, frame: int, source: Path, topology: str | None = None):
+    """Frame ``frame`` of ``seq`` as the organ's solid, its smoothed surface and the topology
+    repair's record (:func:`organ_surface` with the [mesh] parameters; ``topology`` overrides
+    mesh.topology), the repair told in one warning line."""
+    m = config["mesh"]
+    solid, surface, repair = organ_surface(
+        seq.frame(frame), seq.affine, smoothing_mm=m["smoothing"],
+        topology=topology or m["topology"], vertices=m["vertices"],
+        edge_length_mm=m["edge_length"], name=f"{source} frame {frame}")
+    if repair["voxels_changed"]:
+        log.warning("%s frame %d: %s", source, frame, describe_repair(repair))
+    return solid, surface, repair
+
+
 def surface_of(source: Path, config: dict, frame: int = 0, label: int | None = None,
                topology: str | None = None):
     """The organ's triangle surface in world mm, from a mask frame or a mesh file, plus
@@ -87,14 +96,9 @@ def surface_of(source: Path, config: dict, frame: int = 0, label: int | None = N
         verts, tris = load_mesh_file(source)
         return verts, tris, (verts, tris), None, {}
     seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
-    m = config["mesh"]
-    solid, (verts, tris), repair = organ_surface(
-        seq.frame(frame), seq.affine, smoothing_mm=m["smoothing"],
-        topology=topology or m["topology"], vertices=m["vertices"],
-        edge_length_mm=m["edge_length"], name=f"{source} frame {frame}")
-    if repair["voxels_changed"]:
-        log.warning("%s frame %d: %s", source, frame, describe_repair(repair))
-    raw = solid_surface(solid, seq.affine) if m["smoothing"] > 0 else (verts, tris)
+    solid, (verts, tris), repair = _organ(seq, config, frame, source, topology)
+    raw = (solid_surface(solid, seq.affine) if config["mesh"]["smoothing"] > 0
+           else (verts, tris))
     return verts, tris, raw, seq, repair
 
 

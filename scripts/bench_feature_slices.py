@@ -15,18 +15,25 @@ from bladder4d import config
 from bladder4d.features import geodesic_field
 
 
+def ball_on_grid(radius_mm: float, spacing) -> tuple[np.ndarray, np.ndarray]:
+    """A ball of ``radius_mm`` centred at the world origin, rasterised (voxel centres inside)
+    on voxels of ``spacing`` (3,) mm with room for the feature's sphere: (mask, affine)."""
+    spacing = np.asarray(spacing, dtype=np.float64)
+    n = np.ceil(2 * 1.7 * radius_mm / spacing).astype(int) + 4
+    centre = (n - 1) / 2
+    offsets = [(np.indices(tuple(n))[d] - centre[d]) * spacing[d] for d in range(3)]
+    affine = np.diag([*spacing, 1.0])
+    affine[:3, 3] = -centre * spacing
+    return sum(o**2 for o in offsets) <= radius_mm**2, affine
+
+
 def main() -> None:
     params = config.load()["feature"]
     a = 20.0
     rng = np.random.default_rng(0)
     for thickness in (1.0, 1.5, 2.5, 3.0):
         spacing = np.array([1.0, 1.0, thickness])
-        n = np.ceil(2 * 1.7 * a / spacing).astype(int) + 4
-        centre = (n - 1) / 2
-        offsets = [(np.indices(tuple(n))[d] - centre[d]) * spacing[d] for d in range(3)]
-        mask = sum(o**2 for o in offsets) <= a**2
-        affine = np.diag([*spacing, 1.0])
-        affine[:3, 3] = -centre * spacing
+        mask, affine = ball_on_grid(a, spacing)
         started = time.perf_counter()
         field = geodesic_field(mask, affine, params)
         u = rng.normal(size=(400, 3))

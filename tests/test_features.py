@@ -119,13 +119,14 @@ def test_ball_feature_on_thick_slices_is_unbiased():
     # 1 x 1 x 1.5 mm: the erosion depth is measured from the surface half a voxel beyond the
     # last inside centre along the direction to it (half a slice along z); measured -0.03 %
     # bias and 1.1 % spread (with half the smallest step everywhere: +0.65 %)
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    from bench_feature_slices import ball_on_grid
+
     a, spacing = 20.0, np.array([1.0, 1.0, 1.5])
-    n = np.ceil(2 * 1.7 * a / spacing).astype(int) + 4
-    centre = (n - 1) / 2
-    offsets = [(np.indices(tuple(n))[d] - centre[d]) * spacing[d] for d in range(3)]
-    mask = sum(o**2 for o in offsets) <= a**2
-    affine = np.diag([*spacing, 1.0])
-    affine[:3, 3] = -centre * spacing
+    mask, affine = ball_on_grid(a, spacing)
     field = geodesic_field(mask, affine, P)
     f = field.sample(_sphere_points(400, a - 0.5, 0.0))["geodesic"]
     a_digital = np.cbrt(mask.sum() * spacing.prod() * 3 / (4 * np.pi))

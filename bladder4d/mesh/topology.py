@@ -15,6 +15,7 @@ from scipy import ndimage
 
 from bladder4d.errors import BadInput
 from bladder4d.io.nifti import voxel_sizes
+from bladder4d.mesh.surface import bounding_box, largest_component, solid_surface
 
 log = logging.getLogger("bladder4d")
 
@@ -156,8 +157,6 @@ def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, 
     ``vertices`` quads over that surface's area. Works on the organ's box. Returns (solid,
     (verts, tris), repair record).
     """
-    from bladder4d.mesh.surface import bounding_box, largest_component, solid_surface
-
     solid = largest_component(mask, name)
     spacing = voxel_sizes(affine)
     pad = int(np.ceil(max(edge_length_mm, 12.0) / spacing.min())) + 3
