@@ -150,25 +150,6 @@ def default_output(source: str | Path, suffix: str) -> Path:
     return path.parent / f"{stem}{suffix}"
 
 
-def parse_frames(text: str | None, n_frames: int) -> range:
-    """``A:B`` (Python slice semantics, B exclusive; either side may be empty) -> frame range."""
-    if text is None:
-        return range(n_frames)
-    try:
-        parts = text.split(":")
-        if len(parts) == 1:
-            start, stop = int(parts[0]), int(parts[0]) + 1
-        else:
-            start = int(parts[0]) if parts[0] else 0
-            stop = int(parts[1]) if parts[1] else n_frames
-    except ValueError:
-        raise click.BadParameter(f"{text!r} is not A:B", param_hint="--frames") from None
-    start, stop, _ = slice(start, stop).indices(n_frames)
-    if stop <= start:
-        raise BadInput(f"--frames {text}: no frames selected (sequence has {n_frames})")
-    return range(start, stop)
-
-
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="bladder4d")
 def main() -> None:

@@ -73,7 +73,8 @@ def mesh(source, frame, label, vertices, edge_length, export, output, config_pat
 @click.argument("source", type=existing)
 @click.option("-m", "--mesh", "mesh_path", type=click.Path(path_type=Path), default=None,
               help="mesh.h5 of frame 0 (default: built from the first frame).")
-@click.option("--frames", "frames_text", default=None, help="Frames A:B (B exclusive).")
+@click.option("--frames", "frames_text", default=None,
+              help="Frames K, A:B or A:B:S (B exclusive, S the step).")
 @click.option("--label", type=int, default=None, help="Organ label of a label map.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted run from its checkpoint.")
 @click.option("--mode", type=click.Choice(["anchored", "sequential"]), default=None)
@@ -116,7 +117,7 @@ def score(track_path, truth_path, output, **_):
               help="mesh.h5: features of one shape at its vertices.")
 @click.option("--points", "points_path", type=click.Path(path_type=Path), default=None,
               help="Text/CSV file of x y z world points (mm) instead of a mesh.")
-@click.option("--frames", "frames_text", default=None, help="Frames A:B of the track.")
+@click.option("--frames", "frames_text", default=None, help="Frames K, A:B or A:B:S of the track.")
 @click.option("--label", type=int, default=None, help="Organ label of a label map.")
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu")
 @common

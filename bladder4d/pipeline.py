@@ -15,6 +15,9 @@ from bladder4d import phantom as phantom_mod
 from bladder4d.errors import BadInput
 from bladder4d.geometry import TriangleSurface
 from bladder4d.io import atomic_path, open_sequence, read_stage, write_stage
+from bladder4d.io.atomic import refuse_input_as_output, writable_target
+from bladder4d.io.nifti import frame_files, frame_range
+from bladder4d.io.stagefile import sha256
 from bladder4d.mesh import QuadMesh, load_mesh_file, quad_remesh
 from bladder4d.mesh.remesh import quality
 from bladder4d.mesh.surface import largest_component, solid_surface
@@ -23,6 +26,19 @@ from bladder4d.mesh.topology import describe_repair, organ_surface
 log = logging.getLogger("bladder4d")
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".vtk", ".vtu", ".off")
+
+
+def check_outputs(outputs, inputs) -> None:
+    """Before any work: every output is a new path or a regular file (a symlink is written
+    through), and none is one of the inputs or inside an input folder of frames."""
+    for out in outputs:
+        if out is not None:
+            writable_target(out)
+    expanded = []
+    for source in inputs:
+        files = frame_files(source) if source is not None else None
+        expanded += [source] + (files or [])
+    refuse_input_as_output(outputs, expanded)
 
 
 # ----------------------------------------------------------------------------- phantom
@@ -36,8 +52,9 @@ def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = 
     organ's reach), for ``[phantom]`` frames and period.
     """
     p = config["phantom"]
-    if p["frames"] < 1:
-        raise BadInput("phantom: need at least 1 frame")
+    check_outputs([output, truth], [source])
+    if Path(output).resolve() == Path(truth).resolve():
+        raise BadInput(f"{truth}: the truth file would overwrite the sequence; give --truth")
     if source is None:
         if min(p["shape"]) < 16:
             raise BadInput("phantom: need a grid of at least 16 voxels a side")
@@ -152,7 +169,12 @@ def read_mesh(path: Path) -> QuadMesh:
 
 def mesh_stage(source: Path, output: Path, config: dict, frame: int, label: int | None,
                export: Path | None) -> dict:
+    from bladder4d.io.export import EXPORT_FORMATS
+
     started = time.perf_counter()
+    if export is not None and Path(export).suffix.lower() not in EXPORT_FORMATS:
+        raise BadInput(f"{export}: unknown export format (use {', '.join(EXPORT_FORMATS)})")
+    check_outputs([output, export], [source])
     mesh, record, seq = mesh_from(source, config, frame, label)
     write_mesh(output, mesh, record, config, [source], seq)
     if export is not None:
@@ -175,13 +197,18 @@ def _progress(total: int, desc: str, enabled: bool):
 
 def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None,
                 frames_text: str | None, label: int | None, resume: bool,
-                progress: bool = True, device: str = "cpu") -> dict:
-    from bladder4d.cli import parse_frames
+                progress: bool = True, device: str = "cpu", strict_resume: bool = True) -> dict:
+    """Track ``source`` into ``output``. ``resume`` continues the checkpoint
+    ``output.partial`` when it was made from the same inputs (content hashes), parameters
+    and frames; another checkpoint is refused (``strict_resume``) or replaced with a warning.
+    """
     from bladder4d.tracking.sequence import TrackState, track
 
     started = time.perf_counter()
+    checkpoint = output.with_name(output.name + ".partial")
+    check_outputs([output, checkpoint], [source, mesh_path])
     seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
-    frames = parse_frames(frames_text, seq.n_frames)
+    frames = frame_range(frames_text, seq.n_frames)
     if len(frames) < 2:
         raise BadInput(f"{source}: {len(frames)} frame(s) selected; tracking needs at least 2")
     if mesh_path is not None:
@@ -190,20 +217,22 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
     else:
         mesh, mesh_record, _ = mesh_from(source, config, frames[0], label)
     sources = [source] + ([mesh_path] if mesh_path else [])
-    checkpoint = output.with_name(output.name + ".partial")
     state = None
-    if resume and checkpoint.exists():
-        ck = read_stage(checkpoint, "track")
-        if ck.attrs.get("config") != json.dumps(config, sort_keys=True):
-            raise BadInput(f"{checkpoint}: a checkpoint made with other parameters; delete it "
-                           "(or rerun without --resume) to start afresh")
+    ck = read_stage(checkpoint, "track") if resume and checkpoint.exists() else None
+    foreign = ck is not None and _foreign_checkpoint(ck, config, sources, frames)
+    if foreign and strict_resume:
+        raise BadInput(f"{checkpoint}: a checkpoint of {foreign}; delete it (or rerun "
+                       "without --resume) to start afresh")
+    if foreign:
+        log.warning("%s: a checkpoint of %s; starting afresh", checkpoint, foreign)
+    elif ck is not None:
         state = TrackState(list(ck["frames"].astype(int)), list(ck["trajectories"]),
                            {k.split("/", 1)[1]: list(v) for k, v in ck.data.items()
                             if k.startswith("diagnostics/")}, ck.data.get("momenta"),
                            list(ck["affine_start"]))
         mesh = QuadMesh(ck["trajectories"][0], ck["faces"])
         log.info("resuming from frame %d (%s)", state.frames[-1] + 1, checkpoint)
-    elif checkpoint.exists():
+    elif checkpoint.exists() and not resume:
         log.warning("%s: an unfinished run exists; --resume continues it", checkpoint)
 
     bar = _progress(len(frames), "track", progress)
@@ -230,6 +259,19 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
             "seconds": time.perf_counter() - started}
 
 
+def _foreign_checkpoint(ck, config: dict, sources: list[Path], frames: range) -> str | None:
+    """Why checkpoint ``ck`` cannot be continued here (None when it can): it must come from
+    the same input files (content hashes), parameters and first frames."""
+    if ck.attrs.get("config") != json.dumps(config, sort_keys=True):
+        return "a run with other parameters"
+    if ck.attrs.get("source_sha256") != json.dumps([sha256(s) for s in sources]):
+        return "another input (sequence or mesh: their content differs)"
+    done = [int(t) for t in ck["frames"]]
+    if done != list(frames[: len(done)]):
+        return f"other frames ({done[0]}..{done[-1]})"
+    return None
+
+
 def _write_track(path, state, mesh, seq, config, sources, mesh_record):
     data = {"trajectories": np.stack(state.trajectories), "faces": mesh.faces,
             "frames": np.array(state.frames, dtype=np.int64), "affine": seq.affine,
@@ -252,8 +294,13 @@ def _times(seq, frames) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- score
 def score_stage(track_path: Path, truth_path: Path, output: Path | None) -> dict:
+    check_outputs([output], [track_path, truth_path])
     tr = read_stage(track_path, "track")
     truth = read_stage(truth_path, "phantom_truth")
+    tracked = json.loads(tr.attrs.get("source_sha256", "[]"))[:1]
+    if tracked and tracked[0] not in json.loads(truth.attrs.get("source_sha256", "[]")):
+        raise BadInput(f"{truth_path}: the truth of another sequence (the track was made from "
+                       f"{json.loads(tr.attrs['source'])[0]}, whose content differs)")
     motion = phantom_mod.Motion.from_arrays(truth.data)
     traj, frames = tr["trajectories"], tr["frames"].astype(int)
     if frames.max() >= motion.n_frames:
@@ -275,10 +322,10 @@ def score_stage(track_path: Path, truth_path: Path, output: Path | None) -> dict
 def feature_stage(source: Path, output: Path, config: dict, track_path: Path | None,
                   mesh_path: Path | None, points_path: Path | None, frames_text: str | None,
                   label: int | None, device: str = "cpu", progress: bool = True) -> dict:
-    from bladder4d.cli import parse_frames
     from bladder4d.features import covariance_features, geodesic_field, strain
 
     started = time.perf_counter()
+    check_outputs([output], [source, track_path, mesh_path, points_path])
     seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
     faces = None
     if track_path is not None:
@@ -303,7 +350,7 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
         traj, frame_ids = pts[None], np.array([0])
     else:
         raise BadInput("give -t track.h5, or -m mesh.h5 / --points FILE for a single shape")
-    selected = parse_frames(frames_text, len(frame_ids))
+    selected = frame_range(frames_text, len(frame_ids))
     traj, frame_ids = traj[list(selected)], frame_ids[list(selected)]
     reference = QuadMesh(traj[0], faces) if faces is not None else None
     out: dict[str, list] = {}
@@ -361,8 +408,14 @@ def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: 
     from bladder4d.analysis.report import correlate_stage
     from bladder4d.io.stagefile import same_inputs
 
-    outdir.mkdir(parents=True, exist_ok=True)
     mesh_h5, track_h5, feat_h5 = outdir / "mesh.h5", outdir / "track.h5", outdir / "features.h5"
+    check_outputs([mesh_h5, track_h5, feat_h5], [source])
+    open_sequence(source, label=label, threshold=config["input"]["threshold"])  # before mkdir
+    writable_target(outdir, kind="folder")
+    try:
+        outdir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BadInput(f"{outdir}: cannot create the output folder ({exc.strerror})") from None
     done: dict[str, str] = {}
 
     def fresh(path, stage, sources):
@@ -373,7 +426,9 @@ def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: 
     if not fresh(mesh_h5, "mesh", [source]):
         mesh_stage(source, mesh_h5, config, 0, label, None)
     if not fresh(track_h5, "track", [source, mesh_h5]):
-        track_stage(source, track_h5, config, mesh_h5, None, label, False, progress)
+        # a run killed mid-track continues its checkpoint when it is of these inputs
+        track_stage(source, track_h5, config, mesh_h5, None, label, True, progress,
+                    strict_resume=False)
     if not fresh(feat_h5, "features", [source, track_h5]):
         feature_stage(source, feat_h5, config, track_h5, None, None, None, label, "cpu", progress)
     summary = correlate_stage([feat_h5], outdir / "correlate", "geodesic",

@@ -6,6 +6,7 @@ import base64
 import csv
 import html
 import json
+import os
 import time
 from pathlib import Path
 
@@ -21,7 +22,7 @@ from bladder4d.analysis.correlation import (
 )
 from bladder4d.errors import BadInput
 from bladder4d.geometry import signed_volume
-from bladder4d.io.atomic import atomic_path
+from bladder4d.io.atomic import atomic_folder, atomic_path
 from bladder4d.io.stagefile import StageFile, read_stage, write_stage
 from bladder4d.mesh.quadmesh import QuadMesh
 
@@ -53,16 +54,28 @@ def resolve_vertices(mesh_vertices: np.ndarray, ids: tuple[int, ...],
     return chosen
 
 
-def correlate_subject(path: Path, outdir: Path, feature: str, reference: int, ring: int,
-                      vertex_ids=(), points=()) -> dict:
-    started = time.perf_counter()
+def read_features(path: Path, feature: str, reference: int, vertex_ids=(), points=()
+                  ) -> StageFile:
+    """A features file checked for what correlating it needs (BadInput naming the file)."""
     stage = read_stage(path, "features")
     maps = feature_maps(stage)
     if feature not in maps:
         raise BadInput(f"{path}: no feature '{feature}' (has {', '.join(sorted(maps))})")
     n_frames = len(stage["frames"])
     if not 0 <= reference < n_frames:
-        raise BadInput(f"--reference {reference}: file has {n_frames} frames")
+        raise BadInput(f"{path}: --reference {reference}, but the file has {n_frames} frames")
+    resolve_vertices(stage["vertices"][0], vertex_ids, points, path)
+    return stage
+
+
+def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: int, ring: int,
+                      vertex_ids=(), points=()) -> dict:
+    """Curves, regional evolution, pictures, VTU series and report of one features file,
+    written into ``outdir`` (an existing folder)."""
+    started = time.perf_counter()
+    path = stage.path
+    maps = feature_maps(stage)
+    n_frames = len(stage["frames"])
     time_s = stage["time"]
     vertices = stage["vertices"]
     faces = stage.data.get("faces")
@@ -81,7 +94,6 @@ def correlate_subject(path: Path, outdir: Path, feature: str, reference: int, ri
                     f"most deforming (vertex {deforming})": deforming})
     regional = {name: regional_curve(maps[feature], mesh.ring(v, ring) if mesh else
                                      np.array([v])) for name, v in regions.items()}
-    outdir.mkdir(parents=True, exist_ok=True)
     data = {f"correlation/{k}": v for k, v in curves.items()}
     data.update({f"regional/{k}": v for k, v in regional.items()})
     data.update({"frames": stage["frames"], "time": time_s})
@@ -172,20 +184,48 @@ def compare_subjects(summaries: list[dict], curves: list[np.ndarray], names: lis
     return outdir / "subjects.csv"
 
 
+# files of a correlate output folder: one of them marks a folder this stage may replace
+OWN_FILES = ("correlation.h5", "correlation.csv", "report.html", "subjects.csv",
+             "subjects.png")
+
+
+def _check_outdir(outdir: Path, paths: list[Path]) -> None:
+    """The output folder is replaced as a whole: it must be new, empty or an earlier
+    correlate output, and hold none of the inputs."""
+    real = os.path.realpath(outdir)
+    for p in paths:
+        if os.path.realpath(p).startswith(real + os.sep) or os.path.realpath(p) == real:
+            raise BadInput(f"{outdir}: holds the input {p}, and the output folder is replaced "
+                           "as a whole; choose another folder with -o")
+    if outdir.is_dir() and any(outdir.iterdir()) and not any(
+            (outdir / name).exists() for name in OWN_FILES):
+        raise BadInput(f"{outdir}: a folder that is not an earlier correlate output (it would "
+                       "be replaced as a whole); choose a new folder with -o")
+
+
 def correlate_stage(paths: list[Path], outdir: Path, feature: str, reference: int, ring: int,
                     vertex_ids=(), points=()) -> dict:
-    if len(paths) == 1:
-        return correlate_subject(paths[0], outdir, feature, reference, ring, vertex_ids, points)
-    names = [p.parent.name if p.stem in ("features",) else p.stem for p in paths]
-    if len(set(names)) != len(names):
-        names = [f"{i}_{n}" for i, n in enumerate(names)]
-    summaries, curves = [], []
-    for name, p in zip(names, paths, strict=True):
-        summaries.append(correlate_subject(p, outdir / name, feature, reference, ring,
-                                           vertex_ids, points))
-        curves.append(read_stage(outdir / name / "correlation.h5", "correlation")
-                      [f"correlation/{feature}"])
-    compare_subjects(summaries, curves, names, outdir)
+    """Correlate one features file, or several (one subfolder each and a comparison), into
+    ``outdir``. Every input is checked before anything is written, and the folder is
+    written whole: a temporary folder beside it, renamed onto it when complete."""
+    stages = [read_features(p, feature, reference, vertex_ids, points) for p in paths]
+    _check_outdir(outdir, paths)
+    with atomic_folder(outdir) as folder:
+        if len(paths) == 1:
+            summary = correlate_subject(stages[0], folder, feature, reference, ring,
+                                        vertex_ids, points)
+            return {**summary, "output": str(outdir)}
+        names = [p.parent.name if p.stem in ("features",) else p.stem for p in paths]
+        if len(set(names)) != len(names):
+            names = [f"{i}_{n}" for i, n in enumerate(names)]
+        summaries, curves = [], []
+        for name, stage in zip(names, stages, strict=True):
+            (folder / name).mkdir()
+            summaries.append(correlate_subject(stage, folder / name, feature, reference, ring,
+                                               vertex_ids, points))
+            curves.append(read_stage(folder / name / "correlation.h5", "correlation")
+                          [f"correlation/{feature}"])
+        compare_subjects(summaries, curves, names, folder)
     return {"output": str(outdir), "subjects": names,
             "min_correlation": {n: s["min_correlation"] for n, s in zip(names, summaries,
                                                                          strict=True)}}

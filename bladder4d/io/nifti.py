@@ -6,7 +6,9 @@ Everything downstream of this module speaks world millimetres (the NIfTI affine'
 from __future__ import annotations
 
 import glob as globmod
+import gzip
 import re
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -45,6 +47,36 @@ def check_affine(affine: np.ndarray, name: str) -> np.ndarray:
         raise BadInput(f"{name}: the affine is sheared (its voxel axes are not orthogonal); "
                        "resample the image onto an orthogonal grid first")
     return affine
+
+
+def frame_range(text: str | None, n_frames: int) -> range:
+    """Frames of a sequence of ``n_frames`` chosen by ``text``: ``K``, ``A:B`` or ``A:B:S``
+    (Python slice semantics: B exclusive, either side may be empty, S the step > 0);
+    ``None`` means every frame.
+
+    >>> list(frame_range("0:12:4", 20))
+    [0, 4, 8]
+    """
+    if text is None:
+        return range(n_frames)
+    parts = text.strip().split(":")
+    try:
+        if len(parts) > 3:
+            raise ValueError
+        values = [int(p) if p.strip() else None for p in parts]
+    except ValueError:
+        raise BadInput(f"--frames {text!r}: not K, A:B or A:B:S (whole numbers)") from None
+    if len(values) == 1:
+        if values[0] is None:
+            raise BadInput(f"--frames {text!r}: not K, A:B or A:B:S (whole numbers)")
+        values = [values[0], values[0] + 1 if values[0] != -1 else None]
+    step = values[2] if len(values) == 3 and values[2] is not None else 1
+    if step < 1:
+        raise BadInput(f"--frames {text}: the step must be 1 or more")
+    selected = range(*slice(values[0], values[1], step).indices(n_frames))
+    if not selected:
+        raise BadInput(f"--frames {text}: no frames selected (sequence has {n_frames})")
+    return selected
 
 
 def natural_key(text: str) -> list:
@@ -118,6 +150,10 @@ class Sequence:
             )
         mask = data > (0 if len(values) <= 2 else self.threshold)
         if not mask.any():
+            if values.min() < 0:
+                raise BadInput(f"{self.name}: frame {t} has no positive voxel (values "
+                               f"{values.min():g} to {values.max():g}); the organ must be "
+                               "marked by values above 0")
             raise BadInput(f"{self.name}: frame {t} is empty (no voxel inside the mask)")
         return mask
 
@@ -136,9 +172,39 @@ def _load(path: Path):
     if path.is_dir():
         raise BadInput(f"{path}: is a folder with no NIfTI frames")
     try:
-        return nib.load(str(path))
+        img = nib.load(str(path))
     except Exception as exc:
         raise BadInput(f"{path}: not a readable NIfTI image ({exc})") from None
+    check_complete(path, img)
+    return img
+
+
+def check_complete(path: Path, img) -> None:
+    """Refuse a truncated or corrupt image file before any work starts.
+
+    One streaming pass: a ``.gz`` file is decompressed block by block (gzip checks its CRC and
+    length at the end); the data must then be as long as the header says
+    (offset + voxels x bytes per voxel). An uncompressed file is checked by its size.
+    """
+    proxy = img.dataobj  # nibabel's array proxy knows where the voxels start in the file
+    header = img.header
+    offset = getattr(proxy, "offset", header.get_data_offset())
+    dtype = np.dtype(getattr(proxy, "dtype", header.get_data_dtype()))
+    expected = int(offset) + int(np.prod(img.shape, dtype=np.int64)) * dtype.itemsize
+    try:
+        if str(path).lower().endswith(".gz"):
+            size = 0
+            with gzip.open(path, "rb") as fh:
+                while block := fh.read(1 << 24):
+                    size += len(block)
+        else:
+            size = path.stat().st_size
+    except (OSError, EOFError, zlib.error) as exc:
+        raise BadInput(f"{path}: truncated or corrupt file ({type(exc).__name__}: {exc})"
+                       ) from None
+    if size < expected:
+        raise BadInput(f"{path}: truncated file: {size} bytes of image data, the header "
+                       f"needs {expected}")
 
 
 def _time_interval(img) -> float | None:
@@ -152,6 +218,21 @@ def _time_interval(img) -> float | None:
     return None
 
 
+def frame_files(source: str | Path) -> list[Path] | None:
+    """The 3D frame files of a folder (``*.nii``, ``*.nii.gz`` in it) or a glob pattern
+    (``"frames/f*.nii.gz"``), in natural order; ``None`` when ``source`` is one file."""
+    text = str(source)
+    path = Path(text)
+    if path.is_dir():
+        pattern = str(path / "*.nii*")
+    elif not path.exists() and any(ch in text for ch in "*?["):
+        pattern = text
+    else:
+        return None
+    return sorted((Path(p) for p in globmod.glob(pattern) if Path(p).is_file()),
+                  key=lambda p: natural_key(p.name))
+
+
 def open_sequence(
     source: str | Path, label: int | None = None, threshold: float = 0.5
 ) -> Sequence:
@@ -159,11 +240,12 @@ def open_sequence(
 
     Only headers are read here; frames are read on demand by :meth:`Sequence.frame`.
     """
-    text = str(source)
-    path = Path(text)
-    if path.is_dir() or any(ch in text for ch in "*?["):
-        pattern = str(path / "*.nii*") if path.is_dir() else text
-        files = sorted((Path(p) for p in globmod.glob(pattern)), key=lambda p: natural_key(p.name))
+    if label is not None and label <= 0:
+        raise BadInput(f"--label {label}: 0 and below are a label map's background; give the "
+                       "organ's label (1 or more)")
+    files = frame_files(source)
+    path = Path(source)
+    if files is not None:
         if not files:
             raise BadInput(f"{source}: no NIfTI frames (*.nii, *.nii.gz) found")
         images = [_load(p) for p in files]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import datetime as dt
 import hashlib
+import io
 import json
 import sys
 from dataclasses import dataclass
@@ -21,16 +22,16 @@ import numpy as np
 from bladder4d import FORMAT_VERSION, __version__
 from bladder4d.errors import BadInput
 from bladder4d.io.atomic import atomic_path
+from bladder4d.io.nifti import frame_files
 
 STAGES = ("phantom_truth", "mesh", "track", "features", "correlation", "score")
 
 
 def sha256(path: str | Path) -> str:
-    """Hex SHA-256 of a file's bytes (folders: of their sorted file list and contents)."""
+    """Hex SHA-256 of a file's bytes (a folder or glob of frames: of its frames in order)."""
     digest = hashlib.sha256()
-    path = Path(path)
-    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
-    for file in files:
+    files = frame_files(path)
+    for file in [Path(path)] if files is None else files:
         with open(file, "rb") as fh:
             for block in iter(lambda: fh.read(1 << 20), b""):
                 digest.update(block)
@@ -69,7 +70,11 @@ def write_stage(
     """Write ``data`` (dataset path -> array) and provenance to ``path`` atomically."""
     assert stage in STAGES, stage
     path = Path(path)
-    with atomic_path(path) as tmp, h5py.File(tmp, "w") as fh:
+    digests = json.dumps([sha256(s) for s in sources])  # inputs read before the output opens
+    # built in memory, then written with plain file writes: a full disk then fails as one
+    # clean OSError (HDF5's own failing writes print tracebacks from its finalisers)
+    image = io.BytesIO()
+    with h5py.File(image, "w") as fh:
         for key, value in data.items():
             value = np.asarray(value)
             fh.create_dataset(key, data=value, compression="gzip" if value.size > 4096 else None)
@@ -79,10 +84,12 @@ def write_stage(
         fh.attrs["command"] = " ".join(["bladder4d", *sys.argv[1:]])
         fh.attrs["config"] = json.dumps(config or {}, sort_keys=True)
         fh.attrs["source"] = json.dumps([str(Path(s).resolve()) for s in sources])
-        fh.attrs["source_sha256"] = json.dumps([sha256(s) for s in sources])
+        fh.attrs["source_sha256"] = digests
         fh.attrs["created"] = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
         for key, value in (attrs or {}).items():
             fh.attrs[key] = json.dumps(value) if isinstance(value, (dict, list)) else value
+    with atomic_path(path) as tmp, open(tmp, "wb") as out:
+        out.write(image.getbuffer())
     return path
 
 

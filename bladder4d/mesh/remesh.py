@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 
+from bladder4d.config import MAX_VERTICES
 from bladder4d.errors import BadInput
 from bladder4d.geometry import TriangleSurface
 from bladder4d.mesh.quadmesh import QuadMesh, vertex_normals
@@ -140,6 +141,13 @@ def quad_remesh(
         area = np.linalg.norm(np.cross(verts[tris[:, 1]] - verts[tris[:, 0]],
                                        verts[tris[:, 2]] - verts[tris[:, 0]]), axis=1).sum() / 2
         vertices = max(8, int(round(area / edge_length**2)))
+        if vertices > MAX_VERTICES:
+            raise BadInput(f"{name}: an edge of {edge_length:g} mm asks for about {vertices:,} "
+                           f"vertices on this {area:,.0f} mm^2 surface; the most is "
+                           f"{MAX_VERTICES:,}: give a longer edge")
+    if vertices > 20_000:
+        log.warning("%s: remeshing to about %s vertices (Instant Meshes; a large mesh takes "
+                    "a minute or more)", name, f"{vertices:,}")
     request = max(4, vertices // 4)
     reached: set[int] = set()
 

@@ -1,0 +1,264 @@
+"""Misuse through the CLI: one line on stderr, a non-zero exit, the inputs untouched and
+nothing written; and the guarantees of resumes, symlinked outputs and failing writes."""
+
+import os
+import shutil
+import stat
+import subprocess
+import sys
+
+import h5py
+import nibabel as nib
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from bladder4d import pipeline
+from bladder4d.cli import main
+from bladder4d.io import read_stage
+
+
+def invoke(*args, env=None):
+    return CliRunner().invoke(main, [str(a) for a in args], env=env)
+
+
+def snapshot(folder):
+    """Every file below ``folder`` with its size, content digest and inode kind."""
+    found = {}
+    for root, dirs, files in os.walk(folder):
+        for name in dirs + files:
+            path = os.path.join(root, name)
+            info = os.lstat(path)
+            digest = (open(path, "rb").read() if stat.S_ISREG(info.st_mode) else
+                      os.readlink(path) if stat.S_ISLNK(info.st_mode) else None)
+            found[os.path.relpath(path, folder)] = (stat.S_IFMT(info.st_mode), digest)
+    return found
+
+
+def refused(result, *needles, code=1):
+    """One line naming the problem, no traceback, exit ``code``."""
+    assert result.exit_code == code, result.output
+    lines = [line for line in result.output.strip().splitlines() if line]
+    assert len(lines) == 1 and "error" in lines[0], result.output
+    assert "Traceback" not in result.output and ".tmp" not in result.output
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+
+
+def check_refused(folder, *args, needles=(), code=1, env=None):
+    """Run ``args``; it must be refused and leave ``folder`` exactly as it was."""
+    before = snapshot(folder)
+    refused(invoke(*args, env=env), *needles, code=code)
+    assert snapshot(folder) == before
+
+
+def cube_sequence(folder, name="cube.nii.gz", frames=3, value=1):
+    data = np.zeros((24, 24, 24, frames), np.int16)
+    data[5:19, 6:18, 7:17] = value
+    path = folder / name
+    nib.save(nib.Nifti1Image(data, np.eye(4)), str(path))
+    return path
+
+
+@pytest.fixture
+def work(tracked, tmp_path):
+    """A folder with a copy of the tracked phantom's files: seq, truth, mesh, track, features."""
+    out, _, seq, truth, _ = tracked
+    for name in ("mesh.h5", "track.h5", "features.h5"):
+        shutil.copy(out / name, tmp_path / name)
+    shutil.copy(seq, tmp_path / "seq.nii.gz")
+    shutil.copy(truth, tmp_path / "truth.h5")
+    return tmp_path
+
+
+def test_an_output_that_is_an_input_is_refused(work):
+    check_refused(work, "mesh", work / "seq.nii.gz", "-o", work / "seq.nii.gz",
+                  needles=("overwrite the input",))
+    check_refused(work, "score", work / "track.h5", work / "truth.h5", "-o", work / "track.h5",
+                  needles=("overwrite the input",))
+    os.link(work / "track.h5", work / "hard.h5")  # the same inode under another name
+    check_refused(work, "score", work / "track.h5", work / "truth.h5", "-o", work / "hard.h5",
+                  needles=("overwrite the input",))
+    check_refused(work, "feature", work / "seq.nii.gz", "-t", work / "track.h5", "-o",
+                  work / "track.h5", needles=("overwrite the input",))
+    check_refused(work, "phantom", work / "new.nii.gz", "--from", work / "seq.nii.gz",
+                  "--truth", work / "seq.nii.gz", needles=("overwrite the input",))
+    frames = work / "frames"
+    frames.mkdir()
+    cube_sequence(frames, "f0.nii.gz", frames=1)
+    check_refused(work, "mesh", frames, "-o", frames / "mesh.h5", needles=("input",))
+
+
+def test_devices_are_refused_and_symlinks_written_through(work, tmp_path):
+    null = os.stat("/dev/null")
+    check_refused(work, "score", work / "track.h5", work / "truth.h5", "-o", "/dev/null",
+                  needles=("a device",))
+    assert os.stat("/dev/null").st_rdev == null.st_rdev and stat.S_ISCHR(
+        os.stat("/dev/null").st_mode)
+    real = tmp_path / "real" / "score.h5"
+    real.parent.mkdir()
+    link = tmp_path / "link.h5"
+    link.symlink_to(real)
+    result = invoke("score", work / "track.h5", work / "truth.h5", "-o", link, "-q")
+    assert result.exit_code == 0, result.output
+    assert link.is_symlink() and read_stage(real, "score").stage == "score"
+
+
+def test_resume_refuses_a_checkpoint_of_another_sequence(phantom_files, tmp_path):
+    seq_a, _, cfg = phantom_files
+    cfg = {k: dict(v) for k, v in cfg.items()}
+    seq_b = tmp_path / "b.nii.gz"
+    cfg_b = {k: dict(v) for k, v in cfg.items()}
+    cfg_b["phantom"]["noise"] = 0.05
+    pipeline.make_phantom(seq_b, tmp_path / "b_truth.h5", cfg_b)
+    mesh = tmp_path / "mesh.h5"
+    pipeline.mesh_stage(seq_a, mesh, cfg, 0, None, None)
+    pipeline.track_stage(seq_a, tmp_path / "a.h5", cfg, mesh, "0:2", None, False, False)
+    (tmp_path / "a.h5").rename(tmp_path / "b_track.h5.partial")  # A's checkpoint, B's name
+    quick = ("--config", "configs/quick.toml")
+    check_refused(tmp_path, "track", seq_b, "-m", mesh, "--frames", "0:4", "--resume",
+                  "-o", tmp_path / "b_track.h5", *quick, needles=("another input",))
+    # the frames must continue too: a checkpoint of 0..1 cannot start frames 1..3
+    (tmp_path / "b_track.h5.partial").rename(tmp_path / "a_track.h5.partial")
+    check_refused(tmp_path, "track", seq_a, "-m", mesh, "--frames", "1:4", "--resume",
+                  "-o", tmp_path / "a_track.h5", *quick, needles=("other frames",))
+
+
+def test_correlate_checks_every_input_before_writing(work):
+    (work / "junk.h5").write_text("not hdf5")
+    check_refused(work, "correlate", work / "features.h5", work / "junk.h5", "-o",
+                  work / "both", needles=("junk.h5",))
+    # an earlier output survives a failing rerun, and is replaced whole by a good one
+    assert invoke("correlate", work / "features.h5", "-o", work / "one", "-q").exit_code == 0
+    (work / "one" / "stale.txt").write_text("from before")
+    check_refused(work, "correlate", work / "features.h5", work / "junk.h5", "-o",
+                  work / "one")
+    assert invoke("correlate", work / "features.h5", "-o", work / "one", "-q").exit_code == 0
+    assert not (work / "one" / "stale.txt").exists() and (work / "one" / "report.html").exists()
+    # a folder of other things is not replaced
+    check_refused(work, "correlate", work / "features.h5", "-o", work,
+                  needles=("holds the input",))
+
+
+@pytest.mark.parametrize("text, needles", [
+    ('[track]\nattachment = "magic"', ("track.attachment", "'varifold'")),
+    ('[track]\nattachment = "varifolds"', ("did you mean 'varifold'",)),
+    ("[track]\ntime_points = 0", ("track.time_points", ">= 2")),
+    ("[track]\ncheckpoint_every = 0", ("track.checkpoint_every", ">= 1")),
+    ("[feature]\nknn = 0", ("feature.knn", ">= 3")),
+    ("[track]\nkernel_width = -5", ("track.kernel_width", ">= 0")),
+    ("[track]\nkernal_width = 5.0", ("did you mean 'kernel_width'",)),
+    ("[fetaure]\nknn = 4", ("did you mean 'feature'",)),
+    ("[mesh]\nvertices = 10000000", ("mesh.vertices", "200000")),
+])
+def test_every_config_value_is_checked_against_its_domain(tmp_path, text, needles):
+    seq = cube_sequence(tmp_path)
+    (tmp_path / "bad.toml").write_text(text)
+    check_refused(tmp_path, "mesh", seq, "--config", tmp_path / "bad.toml", needles=needles)
+
+
+def test_huge_meshes_are_refused_up_front(tmp_path):
+    seq = cube_sequence(tmp_path)
+    check_refused(tmp_path, "mesh", seq, "--vertices", 10_000_000, needles=("200000",))
+    check_refused(tmp_path, "mesh", seq, "--edge-length", 0.01, needles=("200,000",))
+
+
+@pytest.mark.parametrize("value", ["abc", "0"])
+def test_a_bad_slurm_cpu_count_is_one_line(tmp_path, value):
+    seq = cube_sequence(tmp_path)
+    check_refused(tmp_path, "mesh", seq, env={"SLURM_CPUS_PER_TASK": value},
+                  needles=("SLURM_CPUS_PER_TASK",), code=2)
+
+
+def test_score_refuses_the_truth_of_another_sequence(work, tmp_path_factory):
+    other = tmp_path_factory.mktemp("other")
+    invoke("phantom", other / "seq.nii.gz", "--config", "configs/quick.toml", "--noise", 0.05,
+           "-q")
+    shutil.copy(other / "seq_truth.h5", work / "other_truth.h5")
+    check_refused(work, "score", work / "track.h5", work / "other_truth.h5",
+                  needles=("another sequence",))
+
+
+def test_glob_inputs_frame_steps_and_export_checks(tmp_path):
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    data = np.asarray(nib.load(cube_sequence(tmp_path, frames=4)).dataobj)
+    for t in range(4):
+        nib.save(nib.Nifti1Image(data[..., t], np.eye(4)), str(frames / f"f{t}.nii.gz"))
+    pattern = str(frames / "f*.nii.gz")
+    result = invoke("mesh", pattern, "--vertices", 100, "-o", tmp_path / "m.h5", "-q")
+    assert result.exit_code == 0, result.output
+    result = invoke("track", pattern, "-m", tmp_path / "m.h5", "--frames", "0:4:2",
+                    "-o", tmp_path / "t.h5", "-q")
+    assert result.exit_code == 0, result.output
+    assert list(read_stage(tmp_path / "t.h5", "track")["frames"]) == [0, 2]
+    check_refused(tmp_path, "mesh", pattern, "--export", tmp_path / "x.stl",
+                  needles=("x.stl", "export format"))
+    check_refused(tmp_path, "track", pattern, "--frames", "0:4:0", needles=("step",))
+    check_refused(tmp_path, "run", tmp_path / "missing.nii.gz", "-o", tmp_path / "out",
+                  needles=("not found",))
+
+
+def test_run_continues_a_killed_track_without_a_hint(tracked, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(tracked[0], out)
+    _, _, seq, _, cfg = tracked
+    done = read_stage(out / "track.h5", "track")
+    (out / "track.h5").rename(out / "track.h5.partial")  # killed after its last checkpoint
+    result = invoke("run", seq, "-o", out, "--config", "configs/quick.toml")
+    assert result.exit_code == 0, result.output
+    assert "--resume" not in result.output
+    again = read_stage(out / "track.h5", "track")
+    assert np.array_equal(again["diagnostics/seconds"], done["diagnostics/seconds"])
+    assert not (out / "track.h5.partial").exists()
+
+
+def test_unwritable_outputs_name_the_output(work):
+    (work / "plain").write_text("a file, not a folder")
+    check_refused(work, "score", work / "track.h5", work / "truth.h5", "-o",
+                  work / "plain" / "score.h5", needles=("plain/score.h5", "cannot write"))
+
+
+def test_a_failing_write_keeps_the_previous_output(work):
+    """A write that fails half way (the file size limit stands in for a full disk) leaves the
+    earlier output as it was and no temporary file."""
+    target = work / "again.h5"
+    shutil.copy(work / "mesh.h5", target)
+    before = snapshot(work)
+    script = (
+        "import resource, signal, sys\n"
+        "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
+        "resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000))\n"
+        "from bladder4d.cli import main\n"
+        "sys.argv = ['bladder4d'] + sys.argv[1:]\n"
+        "main()\n")
+    result = subprocess.run([sys.executable, "-c", script, "feature", str(work / "seq.nii.gz"),
+                             "-t", str(work / "track.h5"), "--frames", "0:2", "-o",
+                             str(target), "--config", "configs/quick.toml", "-q"],
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 1, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "again.h5" in lines[0] and "cannot write" in lines[0], lines
+    assert "Traceback" not in result.stderr and ".tmp" not in result.stderr
+    assert snapshot(work) == before
+    with h5py.File(target) as fh:
+        assert fh.attrs["stage"] == "mesh"
+
+
+def test_label_zero_and_negative_masks_are_explained(tmp_path):
+    seq = cube_sequence(tmp_path)
+    check_refused(tmp_path, "mesh", seq, "--label", 0, needles=("background",))
+    negative = cube_sequence(tmp_path, "negative.nii.gz", value=-1)
+    check_refused(tmp_path, "mesh", negative, needles=("no positive voxel",))
+
+
+def test_truncated_files_are_found_before_any_work(tmp_path):
+    good = cube_sequence(tmp_path, frames=6)
+    cut = tmp_path / "cut.nii.gz"
+    cut.write_bytes(good.read_bytes()[: len(good.read_bytes()) * 2 // 3])
+    check_refused(tmp_path, "mesh", cut, needles=("cut.nii.gz", "truncated"))  # frame 0 only
+    raw = tmp_path / "raw.nii"
+    nib.save(nib.load(good), str(raw))
+    short = tmp_path / "short.nii"
+    short.write_bytes(raw.read_bytes()[:-100])
+    check_refused(tmp_path, "track", short, needles=("short.nii", "truncated"))
