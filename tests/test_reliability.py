@@ -135,6 +135,11 @@ def test_correlate_checks_every_input_before_writing(work):
                   work / "one")
     assert invoke("correlate", work / "features.h5", "-o", work / "one", "-q").exit_code == 0
     assert not (work / "one" / "stale.txt").exists() and (work / "one" / "report.html").exists()
+    check_refused(work, "correlate", work / "features.h5", "-o", work / "features.h5",
+                  needles=("overwrite the input",))
+    (work / "plain.txt").write_text("a file")
+    check_refused(work, "correlate", work / "features.h5", "-o", work / "plain.txt",
+                  needles=("is a file",))
     # a folder of other things is not replaced
     check_refused(work, "correlate", work / "features.h5", "-o", work,
                   needles=("holds the input",))

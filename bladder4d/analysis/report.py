@@ -22,7 +22,12 @@ from bladder4d.analysis.correlation import (
 )
 from bladder4d.errors import BadInput
 from bladder4d.geometry import signed_volume
-from bladder4d.io.atomic import atomic_folder, atomic_path
+from bladder4d.io.atomic import (
+    atomic_folder,
+    atomic_path,
+    refuse_input_as_output,
+    writable_target,
+)
 from bladder4d.io.stagefile import StageFile, read_stage, write_stage
 from bladder4d.mesh.quadmesh import QuadMesh
 
@@ -192,9 +197,11 @@ OWN_FILES = ("correlation.h5", "correlation.csv", "report.html", "subjects.csv",
 def _check_outdir(outdir: Path, paths: list[Path]) -> None:
     """The output folder is replaced as a whole: it must be new, empty or an earlier
     correlate output, and hold none of the inputs."""
+    refuse_input_as_output([outdir], paths)
+    writable_target(outdir, kind="folder")
     real = os.path.realpath(outdir)
     for p in paths:
-        if os.path.realpath(p).startswith(real + os.sep) or os.path.realpath(p) == real:
+        if os.path.realpath(p).startswith(real + os.sep):
             raise BadInput(f"{outdir}: holds the input {p}, and the output folder is replaced "
                            "as a whole; choose another folder with -o")
     if outdir.is_dir() and any(outdir.iterdir()) and not any(

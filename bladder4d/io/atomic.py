@@ -31,9 +31,9 @@ def writable_target(target: str | Path, kind: str = "file") -> Path:
         mode = os.stat(real).st_mode if real.exists() else 0
         wanted = stat.S_ISDIR(mode) if kind == "folder" else stat.S_ISREG(mode)
         if not wanted:
-            what = ("a folder" if stat.S_ISDIR(mode) else "a device" if stat.S_ISCHR(mode)
-                    or stat.S_ISBLK(mode) else "a broken link" if not mode else
-                    "not a regular file")
+            what = ("a folder" if stat.S_ISDIR(mode) else "a file" if stat.S_ISREG(mode)
+                    else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode)
+                    else "a broken link" if not mode else "a FIFO or socket")
             raise BadInput(f"{target}: the output is {what}; give a {kind} path")
     return real
 
