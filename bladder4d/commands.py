@@ -156,7 +156,7 @@ def _point(text: str) -> tuple[float, float, float]:
 @common
 def correlate(features, feature, reference, vertex_ids, points, output, config_path, **_):
     """Correlation curves, regional evolution, plots, VTU series and report -> OUTDIR."""
-    from bladder4d.analysis.report import correlate_stage
+    from bladder4d.pipeline import correlate_stage
 
     cfg = config_mod.load(config_path, {"correlate": {"reference": reference}})
     outdir = Path(output) if output else default_output(features[0], "_correlate")

@@ -100,6 +100,7 @@ SCHEMA: dict[str, dict[str, Domain]] = {
     },
     "feature": {
         "erosion": _choice("euclidean", "cross"), "erosion_depth": _positive(),
+        "erosion_iterations": _range(0, 100),
         "erosion_fraction": _range(0, 0.5, open_high=True), "radius_factor": _positive(),
         "outer_value": _positive(), "laplace_solver": _choice("multigrid", "cg", "jacobi"),
         "laplace_tolerance": _positive(1), "length_solver": _choice("ordered", "relaxation"),
@@ -126,6 +127,37 @@ SCHEMA: dict[str, dict[str, Domain]] = {
 def _did_you_mean(word: str, options) -> str:
     close = difflib.get_close_matches(word, list(options), n=1, cutoff=0.6)
     return f"; did you mean {close[0]!r}?" if close else ""
+
+
+def feature_options(config: dict) -> dict[str, Any]:
+    """The keyword arguments of :func:`bladder4d.features.geodesic_field` from ``[feature]``
+    (the one place where TOML keys meet the function's parameter names)."""
+    f = config["feature"]
+    return {"erosion": f["erosion"], "erosion_depth_mm": f["erosion_depth"],
+            "erosion_iterations": f["erosion_iterations"],
+            "erosion_fraction": f["erosion_fraction"], "radius_factor": f["radius_factor"],
+            "outer_value": f["outer_value"], "laplace_solver": f["laplace_solver"],
+            "laplace_tolerance": f["laplace_tolerance"], "length_solver": f["length_solver"],
+            "length_tolerance_mm": f["length_tolerance"],
+            "max_iterations": f["max_iterations"], "margin_voxels": f["margin"],
+            "dtype": f["dtype"]}
+
+
+def track_options(config: dict) -> dict[str, Any]:
+    """The keyword arguments of :func:`bladder4d.tracking.track_sequence` from ``[track]``
+    and the ``[mesh]`` values the frames are cleaned with."""
+    t, m = config["track"], config["mesh"]
+    return {"kernel_width_mm": t["kernel_width"], "time_points": t["time_points"],
+            "method": t["method"], "attachment": t["attachment"],
+            "attachment_width_mm": t["attachment_width"], "coarse_to_fine": t["coarse_to_fine"],
+            "attachment_cell_mm": t["attachment_cell"],
+            "attachment_max_cells": t["attachment_max_cells"],
+            "affine_start": t["affine_start"], "affine_regularity": t["affine_regularity"],
+            "regularity": t["regularity"], "controls": t["controls"],
+            "control_spacing_mm": t["control_spacing"], "mode": t["mode"],
+            "contour_step_voxels": t["contour_step"], "max_iterations": t["max_iterations"],
+            "tolerance": t["tolerance"], "dtype": t["dtype"], "smoothing_mm": m["smoothing"],
+            "topology": m["topology"], "edge_length_mm": m["edge_length"]}
 
 
 def defaults() -> dict[str, dict[str, Any]]:

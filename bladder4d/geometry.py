@@ -3,51 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
+import trimesh
 from scipy.spatial import cKDTree
-
-
-def closest_points_on_triangles(
-    points: np.ndarray, tri_vertices: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Closest point of each triangle to each point (Ericson, Real-Time Collision Detection 5.1.5).
-
-    points (N, 3) paired with tri_vertices (N, 3, 3); returns closest points (N, 3), distances (N,).
-    """
-    p = points
-    a, b, c = tri_vertices[:, 0], tri_vertices[:, 1], tri_vertices[:, 2]
-    ab, ac, ap = b - a, c - a, p - a
-    d1, d2 = (ab * ap).sum(-1), (ac * ap).sum(-1)
-    bp = p - b
-    d3, d4 = (ab * bp).sum(-1), (ac * bp).sum(-1)
-    cp = p - c
-    d5, d6 = (ab * cp).sum(-1), (ac * cp).sum(-1)
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
-    denom = va + vb + vc
-    denom = np.where(np.abs(denom) < 1e-30, 1e-30, denom)
-    v = vb / denom
-    w = vc / denom
-    result = a + ab * v[:, None] + ac * w[:, None]  # interior by default
-
-    def put(cond, value):
-        result[cond] = value[cond]
-
-    with np.errstate(divide="ignore", invalid="ignore"):
-        # edge regions (checked before vertices so that vertices win where both apply)
-        cond_bc = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
-        wbc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        put(cond_bc, b + (c - b) * np.nan_to_num(wbc)[:, None])
-        cond_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
-        wac = d2 / (d2 - d6)
-        put(cond_ac, a + ac * np.nan_to_num(wac)[:, None])
-        cond_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
-        vab = d1 / (d1 - d3)
-        put(cond_ab, a + ab * np.nan_to_num(vab)[:, None])
-    put((d6 >= 0) & (d5 <= d6), c)
-    put((d3 >= 0) & (d4 <= d3), b)
-    put((d1 <= 0) & (d2 <= 0), a)
-    return result, np.linalg.norm(p - result, axis=-1)
 
 
 class TriangleSurface:
@@ -70,8 +27,9 @@ class TriangleSurface:
         _, idx = self.tree.query(points, k=self.k)
         idx = idx.reshape(len(points), -1)
         rep = np.repeat(points, idx.shape[1], axis=0)
-        cp, dist = closest_points_on_triangles(rep, self.corners[idx.ravel()])
-        dist = dist.reshape(idx.shape)
+        # trimesh's vectorised closest point of paired triangles
+        cp = trimesh.triangles.closest_point(self.corners[idx.ravel()], rep)
+        dist = np.linalg.norm(rep - cp, axis=1).reshape(idx.shape)
         best = dist.argmin(axis=1)
         rows = np.arange(len(points))
         return cp.reshape(*idx.shape, 3)[rows, best], dist[rows, best]

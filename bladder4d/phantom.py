@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from bladder4d.io.nifti import apply_affine
+from bladder4d.io.nifti import apply_affine, voxel_sizes
 
 
 @dataclass(frozen=True)
@@ -241,7 +241,7 @@ def moving_frames(mask: np.ndarray, affine: np.ndarray, motion: Motion, *,
     frames and their (4, 4) affine.
     """
     lattice = np.asarray(affine if grid_affine is None else grid_affine, dtype=np.float64)
-    spacing = np.sqrt((affine[:3, :3] ** 2).sum(0))
+    spacing = voxel_sizes(affine)
     field = ndimage.gaussian_filter(mask.astype(np.float32), smoothing_mm / spacing)
     inside = apply_affine(affine, np.argwhere(mask).astype(np.float64))
     lo, hi = inside.min(0), inside.max(0)

@@ -31,7 +31,7 @@ from bladder4d.features.laplace import solve_laplace
 
 def ball_radius(grid: int, params: dict) -> float:
     """The radius a (voxels) whose sphere of R = 1.6 a, plus the margins, fills ``grid``."""
-    return (grid / 2 - params["margin"] - 2) / 1.6
+    return (grid / 2 - params["margin_voxels"] - 2) / 1.6
 
 
 def organ(grid: int, params: dict, kind: str) -> np.ndarray:
@@ -63,7 +63,7 @@ def timed_sequence(masks: list[np.ndarray], params: dict) -> tuple[float, list[i
     field, seconds, iterations = None, [], []
     for mask in masks:
         start = time.perf_counter()
-        field = geodesic_field(mask, np.eye(4), params, previous=field)
+        field = geodesic_field(mask, np.eye(4), **params, previous=field)
         seconds.append(time.perf_counter() - start)
         iterations.append(field.diagnostics["laplace_iterations"])
     return statistics.median(seconds[1:]), iterations
@@ -71,12 +71,12 @@ def timed_sequence(masks: list[np.ndarray], params: dict) -> tuple[float, list[i
 
 def timed(mask: np.ndarray, params: dict) -> tuple[float, float, dict]:
     start = time.perf_counter()
-    field = geodesic_field(mask, np.eye(4), params)
+    field = geodesic_field(mask, np.eye(4), **params)
     first = time.perf_counter() - start
     warm = []
     for _ in range(3):
         start = time.perf_counter()
-        field = geodesic_field(mask, np.eye(4), params)
+        field = geodesic_field(mask, np.eye(4), **params)
         warm.append(time.perf_counter() - start)
     return first, statistics.median(warm), field.diagnostics
 
@@ -87,8 +87,8 @@ def peak_memory(grid: int, threads: int) -> float:
             f"torch.set_num_threads({threads});"
             "from bench_feature import organ; from bladder4d import config;"
             "from bladder4d.features.geodesic import geodesic_field;"
-            "p = config.defaults()['feature'];"
-            f"f = geodesic_field(organ({grid}, p, 'ball'), np.eye(4), p);"
+            "p = config.feature_options(config.defaults());"
+            f"f = geodesic_field(organ({grid}, p, 'ball'), np.eye(4), **p);"
             "print(f.diagnostics['grid'][0], resource.getrusage(resource.RUSAGE_SELF)"
             ".ru_maxrss / 1024)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
@@ -104,7 +104,7 @@ def main() -> None:
     ap.add_argument("--memory-grid", type=int, default=256)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    p = config.defaults()["feature"]
+    p = config.feature_options(config.defaults())
     results = {}
     for kind in ("ball", "ellipsoid"):
         first, warm, d = timed(organ(args.grid, p, kind), p)

@@ -28,19 +28,19 @@ def ball_on_grid(radius_mm: float, spacing) -> tuple[np.ndarray, np.ndarray]:
 
 
 def main() -> None:
-    params = config.load()["feature"]
+    params = config.feature_options(config.load())
     a = 20.0
     rng = np.random.default_rng(0)
     for thickness in (1.0, 1.5, 2.5, 3.0):
         spacing = np.array([1.0, 1.0, thickness])
         mask, affine = ball_on_grid(a, spacing)
         started = time.perf_counter()
-        field = geodesic_field(mask, affine, params)
+        field = geodesic_field(mask, affine, **params)
         u = rng.normal(size=(400, 3))
         u /= np.linalg.norm(u, axis=1, keepdims=True)
         f = field.sample(u * (a - 0.5))["geodesic"]
         a_digital = np.cbrt(mask.sum() * spacing.prod() * 3 / (4 * np.pi))
-        expected = field.radius / (field.radius - a_digital + params["erosion_depth"])
+        expected = field.radius / (field.radius - a_digital + params["erosion_depth_mm"])
         print(f"1 x 1 x {thickness} mm: bias {100 * (f.mean() / expected - 1):+.2f} %  "
               f"spread {100 * f.std() / f.mean():.2f} %  "
               f"({time.perf_counter() - started:.1f} s)")

@@ -43,12 +43,12 @@ def main() -> None:
     ap.add_argument("--k", type=int, default=4)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    params = config.defaults()["feature"]
+    params = config.feature_options(config.defaults())
     results = {}
     for size in args.sizes:
         mask, affine = shape_mask(size)
         points = boundary_voxel_centres(mask, affine)
-        geodesic = geodesic_field(mask, affine, params).sample(points)["geodesic"]
+        geodesic = geodesic_field(mask, affine, **params).sample(points)["geodesic"]
         curvature = covariance_features(points, args.k)["curvature"]
         results[size] = (points, {"geodesic": geodesic, "curvature": curvature})
     ref_size = min(args.sizes)

@@ -3,9 +3,9 @@ import pytest
 from PIL import Image
 
 from bladder4d.analysis import pearson_over_time
-from bladder4d.analysis.report import correlate_stage
 from bladder4d.errors import BadInput
 from bladder4d.io import read_stage
+from bladder4d.pipeline import correlate_stage
 
 
 def test_pearson_identity_rescaling_and_constant_maps():

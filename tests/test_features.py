@@ -12,7 +12,7 @@ from bladder4d.features.stencils import neighbour_sum, neighbour_sum_conv3d
 from bladder4d.mesh import QuadMesh, mask_surface, quad_remesh
 from tests.conftest import ball, shared_file
 
-P = config.defaults()["feature"]
+P = config.feature_options(config.defaults())
 
 
 def test_slice_and_conv3d_stencils_agree():
@@ -60,7 +60,7 @@ def test_working_grids_are_padded_to_sizes_that_coarsen_fully():
     assert [level.free.shape[0] for level in Multigrid(free, (1, 1, 1)).levels] == [129, 65, 33,
                                                                                  17, 9]
     # (unpadded, a 127 grid stops coarsening at 64^3.) The feature's grids are padded:
-    field = geodesic_field(ball(60, 15.0), np.eye(4), P)
+    field = geodesic_field(ball(60, 15.0), np.eye(4), **P)
     assert all(multigrid_size(n) == n for n in field.diagnostics["grid"])
 
 
@@ -72,9 +72,10 @@ def test_axis_aligned_slab_thickness_is_exact():
     fixed = inner | outside
     fixed[:, [0, -1]] = fixed[:, :, [0, -1]] = True
     exact_h = np.clip((x - x_in) / (x_out - x_in), 0, 1) * 1e4  # the linear solution
-    p = dict(P, dtype="float64", laplace_tolerance=1e-12, length_tolerance=1e-10)
-    g, l0, l1, diag = thickness_between(inner, fixed, exact_h, exact_h * 0.5, x - x_in,
-                                        x_out - x, (1.0, 1.0, 1.0), p)
+    g, l0, l1, diag = thickness_between(
+        inner, fixed, exact_h, guess=exact_h * 0.5, l0_start=x - x_in, l1_start=x_out - x,
+        spacing_mm=(1.0, 1.0, 1.0), dtype="float64", laplace_tolerance=1e-12,
+        length_tolerance_mm=1e-10)
     shell = ~fixed
     assert np.abs(g[shell] - (x_out - x_in)).max() < 1e-6
     assert np.abs(l0[shell] - (x - x_in)[shell]).max() < 1e-6
@@ -91,8 +92,8 @@ def test_concentric_spheres_thickness_within_0_3_voxel(n):
     fixed[[0, -1]] = fixed[:, [0, -1]] = fixed[:, :, [0, -1]] = True
     values = np.where(inner, 0.0, 1e4)
     guess = np.clip((dist - r1) / (r2 - r1), 0, 1) * 1e4
-    gth, _, _, _ = thickness_between(inner, fixed, values, guess, dist - r1, r2 - dist,
-                                     (1.0, 1.0, 1.0), P)
+    gth, _, _, _ = thickness_between(inner, fixed, values, guess=guess, l0_start=dist - r1,
+                                     l1_start=r2 - dist, spacing_mm=(1.0, 1.0, 1.0))
     err = np.abs(gth[~fixed] - (r2 - r1))
     assert err.mean() <= 0.3
 
@@ -105,10 +106,10 @@ def _sphere_points(n: int, radius: float, centre: float, seed: int = 0) -> np.nd
 def test_ball_feature_matches_the_analytic_value():
     a, n = 20.0, 80
     mask = ball(n, a)
-    field = geodesic_field(mask, np.eye(4), P)  # Euclidean erosion by e = 1 mm
+    field = geodesic_field(mask, np.eye(4), **P)  # Euclidean erosion by e = 1 mm
     f = field.sample(_sphere_points(400, a - 0.5, (n - 1) / 2))["geodesic"]
     a_digital = np.cbrt(mask.sum() * 3 / (4 * np.pi))  # the digital ball's radius
-    e = P["erosion_depth"]
+    e = P["erosion_depth_mm"]
     assert field.radius == pytest.approx(1.6 * a, rel=0.02)
     # f = R / (R - (a - e)) = 1.6a / (0.6a + e); measured 0.17 % off
     assert f.mean() == pytest.approx(field.radius / (field.radius - a_digital + e), rel=0.01)
@@ -127,10 +128,10 @@ def test_ball_feature_on_thick_slices_is_unbiased():
 
     a, spacing = 20.0, np.array([1.0, 1.0, 1.5])
     mask, affine = ball_on_grid(a, spacing)
-    field = geodesic_field(mask, affine, P)
+    field = geodesic_field(mask, affine, **P)
     f = field.sample(_sphere_points(400, a - 0.5, 0.0))["geodesic"]
     a_digital = np.cbrt(mask.sum() * spacing.prod() * 3 / (4 * np.pi))
-    expected = field.radius / (field.radius - a_digital + P["erosion_depth"])
+    expected = field.radius / (field.radius - a_digital + P["erosion_depth_mm"])
     assert f.mean() == pytest.approx(expected, rel=0.005)
     assert f.std() / f.mean() <= 0.015
 
@@ -138,7 +139,7 @@ def test_ball_feature_on_thick_slices_is_unbiased():
 def test_ball_feature_with_the_papers_cross_erosion():
     a, n = 20.0, 80
     mask = ball(n, a)
-    field = geodesic_field(mask, np.eye(4), dict(P, erosion="cross", erosion_depth=1))
+    field = geodesic_field(mask, np.eye(4), **dict(P, erosion="cross", erosion_iterations=1))
     f = field.sample(_sphere_points(400, a - 0.5, (n - 1) / 2))["geodesic"]
     r_in = np.cbrt(_eroded(mask).sum() * 3 / (4 * np.pi))  # the eroded ball's radius
     # measured 1.2 % above: the staircase of the eroded set, smoothed (README "Accuracy")
@@ -186,10 +187,10 @@ def test_the_compiled_passes_work_without_a_writable_cache(monkeypatch):
 
 def test_ordered_solve_equals_relaxation():
     mask = _ellipsoid_mask(40, (13.0, 9.0, 7.0))
-    ordered = geodesic_field(mask, np.eye(4), dict(P, dtype="float64"))
-    relaxed = geodesic_field(mask, np.eye(4), dict(P, dtype="float64",
+    ordered = geodesic_field(mask, np.eye(4), **dict(P, dtype="float64"))
+    relaxed = geodesic_field(mask, np.eye(4), **dict(P, dtype="float64",
                                                    length_solver="relaxation",
-                                                   length_tolerance=1e-9))
+                                                   length_tolerance_mm=1e-9))
     defined = np.isfinite(ordered.thickness)
     assert relaxed.diagnostics["l0_sweeps"] > 10  # relaxation really iterated
     assert np.abs(ordered.thickness[defined] - relaxed.thickness[defined]).max() < 1e-6
@@ -207,12 +208,12 @@ def test_dynpelvis_sphere_feature_is_uniform():
 
     seq = open_sequence(shared_file("dynpelvis/sphere_example.nii.gz"))
     mask = seq.frame(0)
-    field = geodesic_field(mask, seq.affine, P)
+    field = geodesic_field(mask, seq.affine, **P)
     v, t = mask_surface(mask, seq.affine, 0.5)
     mesh, _ = quad_remesh(v, t, vertices=342)
     f = field.sample(mesh.vertices)["geodesic"]
     assert f.std() / f.mean() <= 0.005  # measured 0.40 %
-    cross = geodesic_field(mask, seq.affine, dict(P, erosion="cross", erosion_depth=1))
+    cross = geodesic_field(mask, seq.affine, **dict(P, erosion="cross", erosion_iterations=1))
     fc = cross.sample(mesh.vertices)["geodesic"]
     assert fc.std() / fc.mean() <= 0.008  # the paper's cross: measured 0.64 %
 
@@ -235,22 +236,22 @@ def test_rotation_and_scale_invariance():
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     pts = u * np.asarray(axes) * 0.97  # surface points in the shape frame
     centre = (n - 1) / 2
-    f0 = geodesic_field(base, np.eye(4), P).sample(pts + centre)["geodesic"]
-    f1 = geodesic_field(turned, np.eye(4), P).sample(rot.apply(pts) + centre)["geodesic"]
+    f0 = geodesic_field(base, np.eye(4), **P).sample(pts + centre)["geodesic"]
+    f1 = geodesic_field(turned, np.eye(4), **P).sample(rot.apply(pts) + centre)["geodesic"]
     assert np.corrcoef(f0, f1)[0, 1] >= 0.99
     # x2 at the same voxel size: with an erosion proportional to l the feature is scale-free
     relative = dict(P, erosion_fraction=0.05)
     small = _ellipsoid_mask(48, axes, scale=0.5)
     big = _ellipsoid_mask(96, axes)
-    fs = geodesic_field(small, np.eye(4), relative).sample(pts * 0.5 + 23.5)["geodesic"]
-    fb = geodesic_field(big, np.eye(4), relative).sample(pts + centre)["geodesic"]
+    fs = geodesic_field(small, np.eye(4), **relative).sample(pts * 0.5 + 23.5)["geodesic"]
+    fb = geodesic_field(big, np.eye(4), **relative).sample(pts + centre)["geodesic"]
     # pointwise: measured 0.99 % (the small one has semi-axes of 5 to 11 voxels)
     assert np.abs(fb - fs).mean() / fb.mean() <= 0.015
     assert abs(fb.mean() - fs.mean()) / fb.mean() <= 0.005  # measured 0.08 %
     # x2 through the affine (2 mm voxels, same grid): f is the same shape feature
-    scaled = geodesic_field(small, np.diag([2.0, 2.0, 2.0, 1.0]), dict(P, erosion_depth=2.0))
+    scaled = geodesic_field(small, np.diag([2.0, 2.0, 2.0, 1.0]), **dict(P, erosion_depth_mm=2.0))
     fa = scaled.sample(pts + 47.0)["geodesic"]
-    f_small = geodesic_field(small, np.eye(4), P).sample(pts * 0.5 + 23.5)["geodesic"]
+    f_small = geodesic_field(small, np.eye(4), **P).sample(pts * 0.5 + 23.5)["geodesic"]
     assert np.abs(fa - f_small).max() / f_small.mean() <= 1e-6
 
 
@@ -260,7 +261,7 @@ def test_convex_parts_score_higher_than_concave_parts():
     mask = ball(n, a)
     mask |= ball(n, 6.0, (c, c, c + a))          # a bump on top
     mask &= ~ball(n, 6.0, (c, c, c - a))         # a dent at the bottom
-    field = geodesic_field(mask, np.eye(4), P)
+    field = geodesic_field(mask, np.eye(4), **P)
     top = field.sample(np.array([[c, c, c + a + 5.5]]))["geodesic"][0]
     bottom = field.sample(np.array([[c, c, c - a + 5.5]]))["geodesic"][0]
     assert top > bottom
@@ -295,9 +296,9 @@ def test_strain_of_a_uniform_stretch():
 def test_previous_frame_warm_start_saves_iterations_not_accuracy():
     first = _ellipsoid_mask(56, (18.0, 12.0, 9.0))
     moved = np.roll(_ellipsoid_mask(56, (18.3, 12.1, 9.0)), 1, axis=0)
-    previous = geodesic_field(first, np.eye(4), P)
-    warm = geodesic_field(moved, np.eye(4), P, previous=previous)
-    cold = geodesic_field(moved, np.eye(4), P)
+    previous = geodesic_field(first, np.eye(4), **P)
+    warm = geodesic_field(moved, np.eye(4), **P, previous=previous)
+    cold = geodesic_field(moved, np.eye(4), **P)
     assert warm.diagnostics["laplace_iterations"] < cold.diagnostics["laplace_iterations"]
     assert warm.diagnostics["laplace_residual"] < P["laplace_tolerance"]
     defined = np.isfinite(cold.thickness) & np.isfinite(warm.thickness)
@@ -312,9 +313,9 @@ def test_a_second_component_is_dropped_with_a_warning(caplog):
     pair = single | ball(n, 4.0, (55, 31.5, 31.5))
     pts = _sphere_points(100, a - 0.5, np.array([30, 31.5, 31.5]))
     with caplog.at_level("WARNING", logger="bladder4d"):
-        f_pair = geodesic_field(pair, np.eye(4), P, "pair").sample(pts)["geodesic"]
+        f_pair = geodesic_field(pair, np.eye(4), **P, name="pair").sample(pts)["geodesic"]
     assert "largest of 2 components" in caplog.text
-    f_single = geodesic_field(single, np.eye(4), P).sample(pts)["geodesic"]
+    f_single = geodesic_field(single, np.eye(4), **P).sample(pts)["geodesic"]
     assert np.allclose(f_pair, f_single)
 
 

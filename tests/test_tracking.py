@@ -20,13 +20,13 @@ def test_closed_form_hamiltonian_gradient_equals_autograd():
 
 def test_closed_form_backward_of_the_geodesic_equals_autograd():
     from bladder4d.tracking.kernels import gaussian
-    from bladder4d.tracking.shooting import GeodesicRHS
+    from bladder4d.tracking.shooting import ShootingRHS
 
     gen = torch.Generator().manual_seed(2)
     q = (torch.randn(30, 3, generator=gen, dtype=torch.float64) * 5).requires_grad_()
     mu = torch.randn(30, 3, generator=gen, dtype=torch.float64).requires_grad_()
     x = (torch.randn(20, 3, generator=gen, dtype=torch.float64) * 5).requires_grad_()
-    ours = GeodesicRHS.apply(q, mu, x, 6.0)
+    ours = ShootingRHS.apply(q, mu, x, 6.0)
     plain = (*hamiltonian_rhs(q, mu, 6.0), gaussian(x, q, 6.0) @ mu)
     cotangents = [torch.randn(o.shape, generator=gen, dtype=torch.float64) for o in ours]
     grads = [torch.autograd.grad(sum((o * c).sum() for o, c in zip(outs, cotangents,

@@ -30,14 +30,14 @@ from scipy.spatial import cKDTree
 from bladder4d.errors import BadInput
 from bladder4d.features.laplace import multigrid_size, solve_laplace
 from bladder4d.features.lengths import ordered_solve, relax, upwind_table
-from bladder4d.io.nifti import voxel_sizes
+from bladder4d.io.nifti import subgrid_affine, voxel_sizes, world_to_voxel
 from bladder4d.mesh.surface import bounding_box, largest_component
 
 log = logging.getLogger("bladder4d")
 
 
 @dataclass
-class GeodesicField:
+class ThicknessField:
     """Fields on the working grid (X, Y, Z) in mm and how to map world points onto it."""
 
     thickness: np.ndarray    # G = L0 + L1, mm; NaN where undefined (off the shell and rim)
@@ -99,26 +99,60 @@ def principal_axis_length(mask: np.ndarray, affine: np.ndarray) -> tuple[float, 
     return 2.0 * np.sqrt(5.0 * np.linalg.eigvalsh(world_cov)[-1]), centroid
 
 
-def thickness_between(inner, fixed, values, guess, l0_start, l1_start, spacing, params,
-                      device="cpu", near=None):
+def thickness_between(
+    inner: np.ndarray,
+    fixed: np.ndarray,
+    values: np.ndarray,
+    *,
+    guess: np.ndarray,
+    l0_start: np.ndarray,
+    l1_start: np.ndarray,
+    spacing_mm,
+    laplace_solver: str = "multigrid",
+    laplace_tolerance: float = 1e-4,
+    length_solver: str = "ordered",
+    length_tolerance_mm: float = 1e-4,
+    max_iterations: int = 20000,
+    dtype: str = "float32",
+    device: str = "cpu",
+    near: np.ndarray | None = None,
+):
     """G = L0 + L1 (mm) on a grid (X, Y, Z) between the inner set and the other fixed voxels.
 
-    inner (bool): S_in, h = 0; fixed (bool): S_in, the outer region and the grid's faces, with
-    Dirichlet ``values``; ``guess``: initial h. L0 starts from ``l0_start`` on S_in, L1 from
-    ``l1_start`` on the fixed voxels outside S_in (exact signed distances there remove the
-    staircase bias). ``near`` (bool, optional): the voxels where G will be read; L0 is then
-    solved only up to the highest h among them, which is exact there (L0 at a voxel depends
-    on lower h only) and skips most of the shell. Returns (G, L0, L1, diagnostics); G is NaN
-    where it is not computed (off the shell and its rim inside S_in, beyond ``near``'s level).
-    ``diagnostics["h"]`` is the Laplace solution (popped by :func:`geodesic_field`).
+    Parameters
+    ----------
+    inner : (X, Y, Z) bool
+        S_in, where h = 0.
+    fixed : (X, Y, Z) bool
+        S_in, the outer region and the grid's faces: Dirichlet voxels with ``values``.
+    guess : (X, Y, Z)
+        Initial h.
+    l0_start, l1_start : (X, Y, Z) mm
+        L0's values on S_in and L1's on the fixed voxels outside S_in (exact signed
+        distances there remove the staircase bias).
+    spacing_mm : (3,)
+        Voxel sizes.
+    laplace_solver, laplace_tolerance
+        ``multigrid`` | ``cg`` | ``jacobi`` and the relative residual it stops at.
+    length_solver, length_tolerance_mm
+        ``ordered`` (exact, one pass) | ``relaxation`` and the largest change it stops at.
+    near : (X, Y, Z) bool, optional
+        The voxels where G will be read; L0 is then solved only up to the highest h among
+        them, which is exact there (L0 at a voxel depends on lower h only) and skips most of
+        the shell.
+
+    Returns
+    -------
+    (G, L0, L1, diagnostics): G is NaN where it is not computed (off the shell and its rim
+    inside S_in, beyond ``near``'s level); ``diagnostics["h"]`` is the Laplace solution.
     """
-    dtype = torch.float64 if params["dtype"] == "float64" else torch.float32
-    t = lambda a: torch.as_tensor(a, dtype=dtype, device=device)  # noqa: E731
+    spacing = spacing_mm
+    torch_dtype = torch.float64 if dtype == "float64" else torch.float32
+    t = lambda a: torch.as_tensor(a, dtype=torch_dtype, device=device)  # noqa: E731
     started = time.perf_counter()
     lap = solve_laplace(torch.as_tensor(fixed, device=device), t(values), spacing, t(guess),
-                        params["laplace_tolerance"], params["max_iterations"],
-                        params["laplace_solver"])
-    real = np.float64 if params["dtype"] == "float64" else np.float32
+                        laplace_tolerance, max_iterations, laplace_solver)
+    real = np.float64 if dtype == "float64" else np.float32
     h = lap.h.cpu().numpy()
     laplace_seconds = time.perf_counter() - started
     cross = ndimage.generate_binary_structure(3, 1)
@@ -136,8 +170,8 @@ def thickness_between(inner, fixed, values, guess, l0_start, l1_start, spacing, 
     diagnostics = {"laplace_iterations": lap.iterations, "laplace_residual": lap.residual,
                    "laplace_seconds": laplace_seconds, "h": h.astype(np.float32, copy=False)}
     del lap
-    iterate = params["length_solver"] == "relaxation"
-    tol, cap = params["length_tolerance"], params["max_iterations"]
+    iterate = length_solver == "relaxation"
+    tol, cap = length_tolerance_mm, max_iterations
     lengths, sweeps, change = [], [], 0.0
     # one table at a time: L0 on the shell up to the surface level, L1 on the shell and rim
     for start, region, lower in ((l0, l0_region, True), (l1, shell | rim, False)):
@@ -184,21 +218,21 @@ def depth_below_surface(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
     return out
 
 
-def _inner_boundary(work: np.ndarray, spacing: np.ndarray, length: float, params: dict,
+def _inner_boundary(work: np.ndarray, spacing: np.ndarray, length: float, *, erosion: str,
+                    depth_mm: float, iterations: int, fraction: float,
                     name: str) -> tuple[np.ndarray, np.ndarray, float]:
     """S_in and the L0 start values on it (<= 0 mm: minus the depth below the inner surface).
 
-    ``erosion = "euclidean"``: the voxels deeper than ``erosion_depth`` mm (or
-    ``erosion_fraction`` * l when that is > 0: scale-invariant) below the mask surface, with
-    sub-voxel start values. ``erosion = "cross"``: ``erosion_depth`` iterations of the
-    6-connected cross (the paper), shrunk with a warning if it would leave nothing. Returns
-    (inner, l0_start, depth: mm for euclidean, iterations for cross).
+    ``erosion = "euclidean"``: the voxels deeper than ``depth_mm`` (or ``fraction`` * l when
+    that is > 0: scale-invariant) below the mask surface, with sub-voxel start values.
+    ``erosion = "cross"``: ``iterations`` of the 6-connected cross (the paper), shrunk with a
+    warning if it would leave nothing. Returns (inner, l0_start, the depth in mm for
+    euclidean or the iterations for cross).
     """
-    if params["erosion"] not in ("euclidean", "cross"):
-        raise BadInput(f"feature.erosion must be euclidean or cross, got {params['erosion']!r}")
-    if params["erosion"] == "euclidean":
-        depth = (params["erosion_fraction"] * length if params["erosion_fraction"] > 0
-                 else params["erosion_depth"])
+    if erosion not in ("euclidean", "cross"):
+        raise BadInput(f"feature.erosion must be euclidean or cross, got {erosion!r}")
+    if erosion == "euclidean":
+        depth = fraction * length if fraction > 0 else depth_mm
         below = depth_below_surface(work, spacing)
         box = bounding_box(work)
         below = below[box]
@@ -211,7 +245,7 @@ def _inner_boundary(work: np.ndarray, spacing: np.ndarray, length: float, params
         start[box] = np.where(inner[box], depth - below, 0.0)
         return inner, start, float(depth)
     cross = ndimage.generate_binary_structure(3, 1)
-    erosion = int(round(params["erosion_depth"]))
+    erosion = int(iterations)
     inner = ndimage.binary_erosion(work, cross, iterations=erosion) if erosion else work.copy()
     while not inner.any() and erosion > 1:
         erosion -= 1
@@ -225,14 +259,46 @@ def _inner_boundary(work: np.ndarray, spacing: np.ndarray, length: float, params
     return inner, -np.clip((smooth - 0.5) / gsm, 0.0, None), float(erosion)
 
 
-def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
-                   name: str = "mask", device: str = "cpu",
-                   previous: GeodesicField | None = None) -> GeodesicField:
-    """Compute G, L0, L1 for a boolean mask (X, Y, Z) with a (4, 4) voxel -> world affine.
+def geodesic_field(
+    mask: np.ndarray,
+    affine: np.ndarray,
+    *,
+    erosion: str = "euclidean",
+    erosion_depth_mm: float = 1.0,
+    erosion_iterations: int = 1,
+    erosion_fraction: float = 0.0,
+    radius_factor: float = 0.8,
+    outer_value: float = 1e4,
+    laplace_solver: str = "multigrid",
+    laplace_tolerance: float = 1e-4,
+    length_solver: str = "ordered",
+    length_tolerance_mm: float = 1e-4,
+    max_iterations: int = 20000,
+    margin_voxels: int = 2,
+    dtype: str = "float32",
+    device: str = "cpu",
+    previous: ThicknessField | None = None,
+    name: str = "mask",
+) -> ThicknessField:
+    """G, L0, L1 and f = R / G of a boolean mask (X, Y, Z) with a (4, 4) voxel -> world mm
+    affine (orthogonal axes; any voxel sizes, rotation and flips).
 
-    ``previous``: the field of the previous frame of the same image grid; its Laplace solution
-    is the initial guess where the working grids overlap (consecutive frames differ little,
-    so CG needs fewer iterations; the converged result does not depend on it).
+    Parameters (defaults: the packaged ``[feature]`` values; TOML keys in parentheses)
+    ----------
+    erosion : ``euclidean`` (the voxels deeper than ``erosion_depth_mm`` below the surface,
+        or ``erosion_fraction`` * l when that is > 0) | ``cross`` (``erosion_iterations`` of
+        the 6-connected cross, the paper).
+    radius_factor : R = radius_factor * l, l the principal-axis length (mm).
+    outer_value : h outside the sphere (h = 0 on S_in).
+    laplace_solver, laplace_tolerance : ``multigrid`` | ``cg`` | ``jacobi``; relative residual.
+    length_solver, length_tolerance_mm : ``ordered`` | ``relaxation``; its stopping change.
+    max_iterations : cap of every iterative solve.
+    margin_voxels : (margin) padding of the working grid around the sphere.
+    dtype : ``float32`` | ``float64``. device : torch device of the Laplace solve.
+    previous : the field of the previous frame of the same image grid; its Laplace solution
+        is the initial guess where the working grids overlap (consecutive frames differ
+        little, so CG needs fewer iterations; the converged result does not depend on it).
+    name : how messages name the mask.
     """
     started = time.perf_counter()
     spacing = voxel_sizes(affine)
@@ -242,26 +308,26 @@ def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
     box = bounding_box(mask, pad=1)
     offset = np.array([b.start for b in box])
     solid = largest_component(mask[box], name)  # warns when it drops other components
-    to_image = np.eye(4)
-    to_image[:3, 3] = offset
-    length, centre = principal_axis_length(solid, affine @ to_image)
-    radius = params["radius_factor"] * length
+    length, centre = principal_axis_length(solid, subgrid_affine(affine, offset))
+    radius = radius_factor * length
     # working grid: the sphere's bounding box plus a margin, in the image's index space
-    centre_idx = np.linalg.solve(affine[:3, :3], centre - affine[:3, 3])
-    half = np.ceil(radius / spacing).astype(int) + params["margin"] + 1
+    centre_idx = world_to_voxel(affine, centre)
+    half = np.ceil(radius / spacing).astype(int) + margin_voxels + 1
     lo = np.floor(centre_idx).astype(int) - half
     shape = 2 * half + 1
-    if params["laplace_solver"] == "multigrid":  # padded at the far side (outside the sphere)
+    if laplace_solver == "multigrid":  # padded at the far side (outside the sphere)
         shape = np.array([multigrid_size(int(n)) for n in shape])
     work = np.zeros(shape, dtype=bool)
     src_lo, src_hi = np.maximum(lo, offset), np.minimum(lo + shape, offset + solid.shape)
     work[tuple(slice(a - o, b - o) for a, b, o in zip(src_lo, src_hi, lo, strict=True))] = \
         solid[tuple(slice(a - o, b - o) for a, b, o in zip(src_lo, src_hi, offset, strict=True))]
 
-    inner, l0_start, erosion = _inner_boundary(work, spacing, length, params, name)
+    inner, l0_start, erosion_done = _inner_boundary(
+        work, spacing, length, erosion=erosion, depth_mm=erosion_depth_mm,
+        iterations=erosion_iterations, fraction=erosion_fraction, name=name)
 
     # mm from the sphere's centre on the working grid (orthogonal axes), by broadcasting
-    real = np.float64 if params["dtype"] == "float64" else np.float32
+    real = np.float64 if dtype == "float64" else np.float32
     axes = [((np.arange(n) + lo[d] - centre_idx[d]) * spacing[d]).astype(real)
             for d, n in enumerate(shape)]
     dist = np.sqrt(axes[0][:, None, None] ** 2 + axes[1][None, :, None] ** 2
@@ -272,7 +338,7 @@ def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
     fixed = inner | outside
     fixed[[0, -1], :, :] = fixed[:, [0, -1], :] = fixed[:, :, [0, -1]] = True
 
-    outer = float(params["outer_value"])
+    outer = float(outer_value)
     values = np.where(inner, 0, outer).astype(real)
     # initial h: the harmonic profile between concentric spheres of the same volumes
     r_in = max(0.5, float(np.cbrt(inner.sum() * np.prod(spacing) * 3 / (4 * np.pi))))
@@ -296,10 +362,12 @@ def geodesic_field(mask: np.ndarray, affine: np.ndarray, params: dict,
     near[box] = ndimage.binary_dilation(work[box], cross) & ~ndimage.binary_erosion(work[box],
                                                                                   cross)
     thickness, l0, l1, diagnostics = thickness_between(
-        inner, fixed, values, guess, l0_start, l1_start, spacing, params, device, near)
-    diagnostics.update({"grid": list(map(int, shape)), "erosion": erosion,
+        inner, fixed, values, guess=guess, l0_start=l0_start, l1_start=l1_start,
+        spacing_mm=spacing, laplace_solver=laplace_solver, laplace_tolerance=laplace_tolerance,
+        length_solver=length_solver, length_tolerance_mm=length_tolerance_mm,
+        max_iterations=max_iterations, dtype=dtype, device=device, near=near)
+    diagnostics.update({"grid": list(map(int, shape)), "erosion": erosion_done,
                         "seconds": time.perf_counter() - started})
-    to_grid = np.linalg.inv(affine)
-    to_grid[:3, 3] -= lo
+    to_grid = np.linalg.inv(subgrid_affine(affine, lo))
     h = diagnostics.pop("h")
-    return GeodesicField(thickness, l0, l1, radius, centre, to_grid, diagnostics, h, lo)
+    return ThicknessField(thickness, l0, l1, radius, centre, to_grid, diagnostics, h, lo)

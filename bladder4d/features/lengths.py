@@ -37,12 +37,13 @@ def upwind_table(h: np.ndarray, region: np.ndarray, spacing, lower: bool, real=n
     Indices are int32 where the grid allows.
     """
     index = np.int32 if h.size < 2**31 else np.int64
-    flat = np.flatnonzero(region).astype(index, copy=False)
+    flat = np.flatnonzero(region).astype(index, copy=False)  # raster (C) order of the grid
     nbrs = np.empty((3, len(flat)), dtype=index)
     wts = np.empty((3, len(flat)), dtype=real)
-    strides = (np.array(h.strides) // h.itemsize).astype(index)
-    _fill_table(h.ravel(), flat, strides, np.asarray(spacing, dtype=np.float64), lower,
-                nbrs, wts)
+    # steps of the C-ordered flat index, whatever the memory layout of h
+    strides = np.array([h.shape[1] * h.shape[2], h.shape[2], 1], dtype=index)
+    _fill_table(np.ascontiguousarray(h).ravel(), flat, strides,
+                np.asarray(spacing, dtype=np.float64), lower, nbrs, wts)
     return flat, nbrs, wts
 
 

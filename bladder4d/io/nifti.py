@@ -14,25 +14,24 @@ from pathlib import Path
 
 import nibabel as nib
 import numpy as np
+from nibabel.affines import apply_affine, voxel_sizes
 
 from bladder4d.errors import BadInput
 
 _TIME_UNITS_S = {"sec": 1.0, "msec": 1e-3, "usec": 1e-6}
 
 
-def apply_affine(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Map (..., 3) points through a 4x4 affine: ``A[:3,:3] @ p + A[:3,3]``.
-
-    >>> apply_affine(np.diag([2.0, 1.0, 1.0, 1.0]), np.array([[1.0, 1.0, 1.0]]))
-    array([[2., 1., 1.]])
-    """
-    points = np.asarray(points, dtype=np.float64)
-    return points @ affine[:3, :3].T + affine[:3, 3]
+def subgrid_affine(affine: np.ndarray, start) -> np.ndarray:
+    """The (4, 4) voxel -> world affine of a sub-grid (a crop, or a padding where ``start``
+    is negative) whose voxel 0 is voxel ``start`` (3,) of the grid of ``affine``."""
+    out = np.array(affine, dtype=np.float64)
+    out[:3, 3] = apply_affine(affine, np.asarray(start, dtype=np.float64))
+    return out
 
 
-def voxel_sizes(affine: np.ndarray) -> np.ndarray:
-    """(3,) lengths of the affine's columns: the voxel edge lengths in mm."""
-    return np.sqrt((np.asarray(affine)[:3, :3] ** 2).sum(axis=0))
+def world_to_voxel(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """World mm (..., 3) -> continuous voxel indices (..., 3) of the grid of ``affine``."""
+    return apply_affine(np.linalg.inv(affine), points)
 
 
 def check_affine(affine: np.ndarray, name: str) -> np.ndarray:
@@ -163,7 +162,7 @@ class Sequence:
 
     def to_voxel(self, xyz: np.ndarray) -> np.ndarray:
         """World mm (..., 3) -> continuous voxel indices (..., 3)."""
-        return apply_affine(np.linalg.inv(self.affine), xyz)
+        return world_to_voxel(self.affine, xyz)
 
 
 def _load(path: Path):

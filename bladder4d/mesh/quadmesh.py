@@ -6,6 +6,8 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from bladder4d.geometry import quads_to_triangles, signed_volume
 
@@ -46,14 +48,31 @@ class QuadMesh:
     @cached_property
     def is_closed_manifold(self) -> bool:
         """Every edge in exactly two faces, every half-edge once (consistent orientation),
-        and every vertex's faces form a single fan (checked through the Euler count of its link)."""
-        if len(self.faces) == 0 or (self.edge_face_counts != 2).any():
+        every vertex used, and the faces around every vertex one single fan (two surfaces
+        touching at a vertex are not a manifold).
+
+        The fans are counted as connected components of the face corners: the corner of a
+        face at vertex a is joined to the corner at a of the face across each edge from a;
+        a manifold has exactly one component per vertex.
+        """
+        n_faces, n_vertices = len(self.faces), len(self.vertices)
+        if n_faces == 0 or (self.edge_face_counts != 2).any():
             return False
-        if len(np.unique(self.directed_edges, axis=0)) != len(self.directed_edges):
+        half = self.directed_edges  # row k * F + f: the edge from corner k of face f
+        keys = half[:, 0] * n_vertices + half[:, 1]
+        if len(np.unique(keys)) != len(keys):
             return False
-        # a vertex is a manifold point when its number of incident faces equals its valence
-        incident = np.bincount(self.faces.ravel(), minlength=len(self.vertices))
-        return bool((incident == self.valence).all() and (incident > 0).all())
+        if (np.bincount(self.faces.ravel(), minlength=n_vertices) == 0).any():
+            return False
+        order = np.argsort(keys)
+        twin = order[np.searchsorted(keys[order], half[:, 1] * n_vertices + half[:, 0])]
+        # the twin (b -> a) leaves corner j of face g; its corner at a is corner j + 1
+        corner_k, face = np.divmod(twin, n_faces)
+        across = ((corner_k + 1) % 4) * n_faces + face
+        graph = coo_matrix((np.ones(len(half)), (np.arange(len(half)), across)),
+                           shape=(len(half), len(half)))
+        fans = connected_components(graph, directed=False, return_labels=False)
+        return bool(fans == n_vertices)
 
     @cached_property
     def neighbours(self) -> list[np.ndarray]:

@@ -14,7 +14,7 @@ import numpy as np
 from scipy import ndimage
 
 from bladder4d.errors import BadInput
-from bladder4d.io.nifti import voxel_sizes
+from bladder4d.io.nifti import subgrid_affine, voxel_sizes
 from bladder4d.mesh.surface import bounding_box, largest_component, solid_surface
 
 log = logging.getLogger("bladder4d")
@@ -162,8 +162,7 @@ def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, 
     pad = int(np.ceil(max(edge_length_mm, 12.0) / spacing.min())) + 3
     box = bounding_box(solid, pad=pad)
     part = solid[box]
-    box_affine = affine.copy()  # the box's own voxel -> world map
-    box_affine[:3, 3] = affine[:3, :3] @ np.array([b.start for b in box]) + affine[:3, 3]
+    box_affine = subgrid_affine(affine, [b.start for b in box])  # the box's own affine
 
     def euler_of(m):
         return euler_characteristic(*solid_surface(m, box_affine, smoothing_mm))

@@ -79,11 +79,32 @@ def contour_tolerance(spacing: np.ndarray) -> float:
     return 0.5 * float(np.mean(spacing))
 
 
-def track(
+def track_sequence(
     seq: Sequence,
     mesh: QuadMesh,
     frames: range,
-    config: dict,
+    *,
+    kernel_width_mm: float = 0.0,
+    time_points: int = 3,
+    method: str = "midpoint",
+    attachment: str = "varifold",
+    attachment_width_mm: float = 4.0,
+    coarse_to_fine: int = 2,
+    attachment_cell_mm: float = 3.0,
+    attachment_max_cells: int = 1500,
+    affine_start: bool = True,
+    affine_regularity: float = 0.1,
+    regularity: float = 3e-2,
+    controls: str = "vertices",
+    control_spacing_mm: float = 8.0,
+    mode: str = "anchored",
+    contour_step_voxels: int = 1,
+    max_iterations: int = 10,
+    tolerance: float = 1e-3,
+    dtype: str = "float32",
+    smoothing_mm: float = 0.5,
+    topology: str = "auto",
+    edge_length_mm: float = 0.0,
     state: TrackState | None = None,
     on_frame: Callable[[TrackState], None] | None = None,
     device: str = "cpu",
@@ -91,48 +112,65 @@ def track(
     """Track ``mesh`` (on frame ``frames[0]``) through ``frames`` of ``seq``.
 
     The reference frame's smoothed marching-cubes contour is registered onto every frame's
-    contour, built the same way (``anchored``, warm-started from the previous frame's affine
-    and momenta when they fit better than the identity), or frame t-1's contour onto frame
-    t's (``sequential``, the paper); the mesh vertices are the control points and ride on
-    the flow. ``on_frame`` is called after each frame (checkpointing, progress). Returns the
-    state with (T, N, 3) world-mm trajectories.
+    contour, built the same way (``mode="anchored"``, warm-started from the previous frame's
+    affine and momenta when they fit better than the identity), or frame t-1's contour onto
+    frame t's (``"sequential"``, the paper); the mesh vertices (or a grid of
+    ``control_spacing_mm``, ``controls="grid"``) are the control points and the vertices ride
+    on the flow.
+
+    Parameters (defaults: the packaged ``[track]`` values, README for why)
+    ----------
+    kernel_width_mm : Gaussian deformation kernel sigma; 0 = 2.5 mean mesh edges.
+    time_points, method : the shooting's fixed time grid and torchdiffeq solver.
+    attachment, attachment_width_mm, coarse_to_fine, attachment_cell_mm,
+    attachment_max_cells : the data term (varifold | pointcloud | chamfer), its finest
+        width, the number of levels (widths x 2 per coarser level), the cell size the
+        contours are summed over, and the cell count above which width and cell grow
+        (:func:`tracking_scales`).
+    affine_start, affine_regularity : fit an affine first, with this prior weight.
+    regularity : weight of the deformation energy.
+    contour_step_voxels : marching-cubes step of the contours.
+    max_iterations, tolerance : per stage and level; relative loss decrease over 5 steps.
+    dtype : float32 | float64.
+    smoothing_mm, topology, edge_length_mm : how each frame is cleaned, as the mesh was
+        (:func:`bladder4d.mesh.topology.organ_surface`).
+    state : a checkpoint to continue. on_frame : called after each frame (checkpointing,
+        progress). device : torch device.
+
+    Returns the state with (T, N, 3) world-mm trajectories.
     """
-    p = config["track"]
-    smoothing = config["mesh"]["smoothing"]
-    dtype = torch.float64 if p["dtype"] == "float64" else torch.float32
+    torch_dtype = torch.float64 if dtype == "float64" else torch.float32
     centre = mesh.vertices.mean(0)  # registration runs in centred coordinates (float32 safety)
     state = state or TrackState()
     done = set(state.frames)
-    scales = tracking_scales(mesh, kernel_width=p["kernel_width"],
-                             attachment_width=p["attachment_width"], cell=p["attachment_cell"],
-                             max_cells=p["attachment_max_cells"])
-    levels = [2.0**k for k in reversed(range(p["coarse_to_fine"]))]
+    scales = tracking_scales(mesh, kernel_width=kernel_width_mm,
+                             attachment_width=attachment_width_mm, cell=attachment_cell_mm,
+                             max_cells=attachment_max_cells)
+    levels = [2.0**k for k in reversed(range(coarse_to_fine))]
     widths = [scales["attachment_width_mm"] * f for f in levels]
-    options = {"kernel_width_mm": scales["kernel_width_mm"], "regularity": p["regularity"],
-               "time_points": p["time_points"], "method": p["method"],
-               "attachment": p["attachment"], "attachment_widths_mm": widths,
-               "affine_start": p["affine_start"],
-               "affine_regularity": p["affine_regularity"], "max_iterations": p["max_iterations"],
-               "tolerance": p["tolerance"]}
+    options = {"kernel_width_mm": scales["kernel_width_mm"], "regularity": regularity,
+               "time_points": time_points, "method": method, "attachment": attachment,
+               "attachment_widths_mm": widths, "affine_start": affine_start,
+               "affine_regularity": affine_regularity, "max_iterations": max_iterations,
+               "tolerance": tolerance}
 
     def contour(solid, surface):  # each frame's targets (one per level), and the reference
-        verts, tris = (surface if p["contour_step"] == 1 else
-                       solid_surface(solid, seq.affine, smoothing, p["contour_step"]))
-        return [Target.from_surface(verts - centre, tris, dtype, device,
+        verts, tris = (surface if contour_step_voxels == 1 else
+                       solid_surface(solid, seq.affine, smoothing_mm, contour_step_voxels))
+        return [Target.from_surface(verts - centre, tris, torch_dtype, device,
                                     scales["attachment_cell_mm"] * f) for f in levels]
 
-    m = config["mesh"]
     repaired: list[int] = []
     # the frames get the topology of the mesh: genus 0 when the mesh was made a sphere
-    topology = ("sphere" if m["topology"] != "keep" and mesh.euler_characteristic == 2
-                else m["topology"])
+    frame_topology = ("sphere" if topology != "keep" and mesh.euler_characteristic == 2
+                      else topology)
 
     def clean(t):  # the frame as the mesh was made: one component, the same topology repair
-        options = {"smoothing_mm": smoothing, "vertices": len(mesh.vertices),
-                   "edge_length_mm": m["edge_length"], "name": f"{seq.name} frame {t}"}
+        options = {"smoothing_mm": smoothing_mm, "vertices": len(mesh.vertices),
+                   "edge_length_mm": edge_length_mm, "name": f"{seq.name} frame {t}"}
         try:
             solid, surface, record = organ_surface(seq.frame(t), seq.affine,
-                                                   topology=topology, **options)
+                                                   topology=frame_topology, **options)
         except BadInput:  # a frame that cannot be made genus 0: the attachment does not need it
             solid, surface, record = organ_surface(seq.frame(t), seq.affine, topology="auto",
                                                    **options)
@@ -163,22 +201,23 @@ def track(
                 on_frame(state)
             continue
         target = contour(solid, surface)
-        anchored = p["mode"] == "anchored"
+        anchored = mode == "anchored"
         if reference is None:  # resumed: rebuild the reference contour
             ref_frame = state.frames[0] if anchored else state.frames[-1]
             reference = contour(*clean(ref_frame))
         start = mesh.vertices if anchored else state.trajectories[-1]
-        as_t = lambda a: torch.as_tensor(a, dtype=dtype, device=device)  # noqa: E731
+        as_t = lambda a: torch.as_tensor(a, dtype=torch_dtype, device=device)  # noqa: E731
         vertices_t = as_t(start - centre)
-        controls = vertices_t
-        if p["controls"] == "grid":
-            controls = as_t(grid_control_points(start - centre, p["control_spacing"],
-                                                scales["kernel_width_mm"] / 2))
-        warm = anchored and state.momenta is not None and len(state.momenta) == len(controls)
+        control_points = vertices_t
+        if controls == "grid":
+            control_points = as_t(grid_control_points(start - centre, control_spacing_mm,
+                                                      scales["kernel_width_mm"] / 2))
+        warm = (anchored and state.momenta is not None
+                and len(state.momenta) == len(control_points))
         try:
             result = register(
-                reference, target, controls=controls,
-                points=None if p["controls"] == "vertices" else vertices_t,
+                reference, target, controls=control_points,
+                points=None if controls == "vertices" else vertices_t,
                 momenta=as_t(state.momenta) if warm else None,
                 affine=as_t(_shifted(state.affines[-1], -centre)) if anchored else None,
                 **options)

@@ -7,7 +7,7 @@ K = exp(-|q_i - q_j|^2 / sigma^2):
     dmu_i/dt = -dH/dq_i  = (2 / sigma^2) sum_j (mu_i . mu_j) K_ij (q_i - q_j)
 
 Points x are carried by the velocity v(x, t) = sum_i K(x, q_i(t)) mu_i(t). The right-hand
-side is the hot loop: :class:`GeodesicRHS` computes it and its vector-Jacobian product in
+side is the hot loop: :class:`ShootingRHS` computes it and its vector-Jacobian product in
 closed form (one autograd node per step instead of ~20, ~1.3x faster shooting with gradients);
 tests check both against autograd of the plain expressions.
 """
@@ -41,7 +41,7 @@ def _rhs_terms(q: torch.Tensor, mu: torch.Tensor, sigma: float):
     return k, w, k @ mu, dmu
 
 
-class GeodesicRHS(torch.autograd.Function):
+class ShootingRHS(torch.autograd.Function):
     """(dq/dt, dmu/dt, dx/dt) of the geodesic for q, mu (N, 3) and carried points x (M, 3),
     with the backward pass written out for the Gaussian kernel (s = 1 / sigma^2):
 
@@ -90,7 +90,7 @@ class _Geodesic(torch.nn.Module):
 
     def forward(self, t, state):
         n = self.n
-        dq, dmu, dx = GeodesicRHS.apply(state[:n], state[n : 2 * n], state[2 * n :],
+        dq, dmu, dx = ShootingRHS.apply(state[:n], state[n : 2 * n], state[2 * n :],
                                         self.sigma)
         return torch.cat([dq, dmu, dx])
 
@@ -130,7 +130,7 @@ class _GeodesicWithJacobians(torch.nn.Module):
         n, m = self.n, self.m
         q, mu, x = state[:n], state[n : 2 * n], state[2 * n : 2 * n + m]
         jac = state[2 * n + m :].view(m, 3, 3)
-        dq, dmu, dx = GeodesicRHS.apply(q, mu, x, self.sigma)
+        dq, dmu, dx = ShootingRHS.apply(q, mu, x, self.sigma)
         g = gaussian(x, q, self.sigma)
         moments = g @ (mu[:, :, None] * q[:, None, :]).reshape(n, 9)      # sum K mu q^T
         grad_v = (-2.0 / self.sigma**2) * (dx[:, :, None] * x[:, None, :] - moments.view(m, 3, 3))

@@ -1,0 +1,59 @@
+"""The phantom stage: a known-motion sequence and its truth file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import nibabel as nib
+
+from bladder4d import phantom as phantom_mod
+from bladder4d.errors import BadInput
+from bladder4d.io import atomic_path, open_sequence, write_stage
+from bladder4d.pipeline.common import check_outputs
+from bladder4d.pipeline.mesh import organ_of_frame
+
+
+def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = None,
+                 motion: str = "breathing", label: int | None = None) -> dict:
+    """Write a phantom 4D NIfTI and its ground-truth motion file.
+
+    Without ``source``: the analytic bladder-like phantom of ``[phantom]``. With ``source`` (a
+    mask, frame 0 of it, or ``label`` of a label map): that organ moved by the ``motion``
+    preset of :data:`bladder4d.phantom.MOTIONS`, on the source's own grid (cropped to the
+    organ's reach), for ``[phantom]`` frames and period.
+    """
+    p = config["phantom"]
+    check_outputs([output, truth], [source])
+    if Path(output).resolve() == Path(truth).resolve():
+        raise BadInput(f"{truth}: the truth file would overwrite the sequence; give --truth")
+    if source is None:
+        if min(p["shape"]) < 16:
+            raise BadInput("phantom: need a grid of at least 16 voxels a side")
+        frames, affine, known = phantom_mod.make_frames(p)
+        sources = [output]
+    else:
+        if motion not in phantom_mod.MOTIONS:
+            raise BadInput(f"--motion {motion}: choose from {', '.join(phantom_mod.MOTIONS)}")
+        seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
+        solid, _, _ = organ_of_frame(seq, config, 0, source)
+        known = phantom_mod.organ_motion(solid, seq.affine, motion, p["frames"], p["period"])
+        frames, affine = phantom_mod.moving_frames(solid, seq.affine, known)
+        sources = [source, output]
+    img = nib.Nifti1Image(frames, affine)
+    img.header.set_xyzt_units("mm", "sec")
+    img.header["pixdim"][4] = p["frame_interval"]
+    img.header.set_qform(affine, code=1)
+    img.header.set_sform(affine, code=1)
+    suffix = ".nii.gz" if str(output).endswith(".gz") else ".nii"
+    with atomic_path(output) as tmp:
+        staged = tmp.with_name(tmp.name + suffix)
+        try:
+            nib.save(img, str(staged))
+            staged.replace(tmp)
+        finally:
+            staged.unlink(missing_ok=True)
+    write_stage(truth, "phantom_truth", {**known.to_arrays(), "affine": affine},
+                config={"phantom": p}, sources=sources,
+                attrs={"motion": motion if source is not None else "phantom"})
+    return {"output": str(output), "truth": str(truth), "frames": int(p["frames"]),
+            "shape": list(frames.shape[:3]), "voxels_frame0": int(frames[..., 0].sum())}

@@ -1,0 +1,57 @@
+"""The whole pipeline into one folder, skipping stages that are up to date."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from bladder4d.errors import BadInput
+from bladder4d.io import open_sequence, read_stage
+from bladder4d.io.atomic import (
+    writable_target,
+)
+from bladder4d.pipeline.common import check_outputs
+from bladder4d.pipeline.correlate import correlate_stage
+from bladder4d.pipeline.feature import feature_stage
+from bladder4d.pipeline.mesh import mesh_stage
+from bladder4d.pipeline.track import track_stage
+
+
+def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: bool,
+            progress: bool = True) -> dict:
+    """mesh -> track -> feature -> correlate into ``outdir``; a stage whose output exists and
+    was made from the same inputs and parameters is skipped (``force`` redoes it)."""
+    from bladder4d.io.stagefile import same_inputs
+
+    mesh_h5, track_h5, feat_h5 = outdir / "mesh.h5", outdir / "track.h5", outdir / "features.h5"
+    check_outputs([mesh_h5, track_h5, feat_h5], [source])
+    open_sequence(source, label=label, threshold=config["input"]["threshold"])  # before mkdir
+    writable_target(outdir, kind="folder")
+    try:
+        outdir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BadInput(f"{outdir}: cannot create the output folder ({exc.strerror})") from None
+    done: dict[str, str] = {}
+
+    def fresh(path, stage, sources):
+        ok = not force and same_inputs(path, stage, config, sources)
+        done[stage] = "skipped (up to date)" if ok else "computed"
+        return ok
+
+    if not fresh(mesh_h5, "mesh", [source]):
+        mesh_stage(source, mesh_h5, config, 0, label, None)
+    if not fresh(track_h5, "track", [source, mesh_h5]):
+        # a run killed mid-track continues its checkpoint when it is of these inputs
+        track_stage(source, track_h5, config, mesh_h5, None, label, True, progress,
+                    strict_resume=False)
+    if not fresh(feat_h5, "features", [source, track_h5]):
+        feature_stage(source, feat_h5, config, track_h5, None, None, None, label, "cpu", progress)
+    summary = correlate_stage([feat_h5], outdir / "correlate", "geodesic",
+                              config["correlate"]["reference"], config["correlate"]["ring"])
+    done["correlation"] = "computed"
+    tr = read_stage(track_h5, "track")
+    return {"output": str(outdir), "stages": done, "frames": int(len(tr["frames"])),
+            "tracking_error_mean_mm": float(np.mean(tr["error"][1:])),
+            "min_correlation": summary["min_correlation"],
+            "report": str(outdir / "correlate" / "report.html")}

@@ -1,0 +1,113 @@
+"""The track stage: a sequence and its frame-0 mesh -> track.h5, with checkpoints."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bladder4d.errors import BadInput
+from bladder4d.io import open_sequence, read_stage, write_stage
+from bladder4d.io.nifti import frame_range
+from bladder4d.io.stagefile import sha256
+from bladder4d.mesh import QuadMesh
+from bladder4d.pipeline.common import check_outputs, frame_times, progress_bar
+from bladder4d.pipeline.mesh import mesh_from, read_mesh
+
+log = logging.getLogger("bladder4d")
+
+
+def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None,
+                frames_text: str | None, label: int | None, resume: bool,
+                progress: bool = True, device: str = "cpu", strict_resume: bool = True) -> dict:
+    """Track ``source`` into ``output``. ``resume`` continues the checkpoint
+    ``output.partial`` when it was made from the same inputs (content hashes), parameters
+    and frames; another checkpoint is refused (``strict_resume``) or replaced with a warning.
+    """
+    from bladder4d.config import track_options
+    from bladder4d.tracking.sequence import TrackState, track_sequence
+
+    started = time.perf_counter()
+    checkpoint = output.with_name(output.name + ".partial")
+    check_outputs([output, checkpoint], [source, mesh_path])
+    seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
+    frames = frame_range(frames_text, seq.n_frames)
+    if len(frames) < 2:
+        raise BadInput(f"{source}: {len(frames)} frame(s) selected; tracking needs at least 2")
+    if mesh_path is not None:
+        mesh = read_mesh(mesh_path)
+        mesh_record = {}
+    else:
+        mesh, mesh_record, _ = mesh_from(source, config, frames[0], label)
+    sources = [source] + ([mesh_path] if mesh_path else [])
+    state = None
+    ck = read_stage(checkpoint, "track") if resume and checkpoint.exists() else None
+    foreign = ck is not None and _foreign_checkpoint(ck, config, sources, frames)
+    if foreign and strict_resume:
+        raise BadInput(f"{checkpoint}: a checkpoint of {foreign}; delete it (or rerun "
+                       "without --resume) to start afresh")
+    if foreign:
+        log.warning("%s: a checkpoint of %s; starting afresh", checkpoint, foreign)
+    elif ck is not None:
+        state = TrackState(list(ck["frames"].astype(int)), list(ck["trajectories"]),
+                           {k.split("/", 1)[1]: list(v) for k, v in ck.data.items()
+                            if k.startswith("diagnostics/")}, ck.data.get("momenta"),
+                           list(ck["affine_start"]))
+        mesh = QuadMesh(ck["trajectories"][0], ck["faces"])
+        log.info("resuming from frame %d (%s)", state.frames[-1] + 1, checkpoint)
+    elif checkpoint.exists() and not resume:
+        log.warning("%s: an unfinished run exists; --resume continues it", checkpoint)
+
+    bar = progress_bar(len(frames), "track", progress)
+    bar.update(len(state.frames) if state else 0)
+
+    def on_frame(st: TrackState) -> None:
+        bar.update(1)
+        bar.set_postfix(frame=st.frames[-1], error_mm=f"{st.diagnostics['error'][-1]:.3f}")
+        if len(st.frames) % config["track"]["checkpoint_every"] == 0:
+            _write_track(checkpoint, st, mesh, seq, config, sources, mesh_record)
+
+    try:
+        state = track_sequence(seq, mesh, frames, **track_options(config), state=state,
+                               on_frame=on_frame, device=device)
+    finally:
+        bar.close()
+    _write_track(output, state, mesh, seq, config, sources, mesh_record)
+    checkpoint.unlink(missing_ok=True)
+    err = np.array(state.diagnostics["error"])
+    return {"output": str(output), "frames": len(state.frames), "vertices": len(mesh.vertices),
+            "error_mean_mm": float(err[1:].mean()), "error_last_mm": float(err[-1]),
+            "error_max_mm": float(np.max(state.diagnostics["error_max"])),
+            "inverted_quads": int(np.sum(state.diagnostics["inverted_quads"])),
+            "seconds_per_frame": float(np.mean(state.diagnostics["seconds"][1:])),
+            "seconds": time.perf_counter() - started}
+
+
+def _foreign_checkpoint(ck, config: dict, sources: list[Path], frames: range) -> str | None:
+    """Why checkpoint ``ck`` cannot be continued here (None when it can): it must come from
+    the same input files (content hashes), parameters and first frames."""
+    if ck.attrs.get("config") != json.dumps(config, sort_keys=True):
+        return "a run with other parameters"
+    if ck.attrs.get("source_sha256") != json.dumps([sha256(s) for s in sources]):
+        return "another input (sequence or mesh: their content differs)"
+    done = [int(t) for t in ck["frames"]]
+    if done != list(frames[: len(done)]):
+        return f"other frames ({done[0]}..{done[-1]})"
+    return None
+
+
+def _write_track(path, state, mesh, seq, config, sources, mesh_record):
+    data = {"trajectories": np.stack(state.trajectories), "faces": mesh.faces,
+            "frames": np.array(state.frames, dtype=np.int64), "affine": seq.affine,
+            "grid_shape": np.array(seq.shape), "time": frame_times(seq, state.frames)}
+    for key, values in state.diagnostics.items():
+        data[f"diagnostics/{key}"] = np.array(values)
+    data["error"] = data["diagnostics/error"]  # the contract's /error: mean contour distance
+    data["affine_start"] = np.stack(state.affines)
+    if state.momenta is not None:
+        data["momenta"] = state.momenta
+    write_stage(path, "track", data, config=config, sources=sources,
+                attrs={"mesh_quality": mesh_record, "n_frames_sequence": seq.n_frames})
