@@ -19,6 +19,7 @@ import numpy as np
 from bladder4d import config, phantom
 from bladder4d.errors import BadInput
 from bladder4d.mesh import mask_surface, quad_remesh
+from bladder4d.io.nifti import subgrid_affine
 from bladder4d.mesh.surface import bounding_box
 from bladder4d.pipeline import mesh_from
 
@@ -42,8 +43,7 @@ def organ_images(labels: np.ndarray, affine: np.ndarray, label: int):
     (the smoothed mask interpolated at the new voxel centres): two (mask, affine) pairs."""
     mask = labels == label
     box = bounding_box(mask, pad=3)
-    crop = affine.copy()
-    crop[:3, 3] = affine[:3, :3] @ np.array([b.start for b in box]) + affine[:3, 3]
+    crop = subgrid_affine(affine, [b.start for b in box])
     mask = mask[box]
     still = phantom.organ_motion(mask, crop, "still", 1, 2)
     frames, oblique = phantom.moving_frames(mask, crop, still, grid_affine=oblique_grid(),

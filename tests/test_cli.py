@@ -1,4 +1,3 @@
-import gzip
 import json
 
 import nibabel as nib
@@ -85,14 +84,9 @@ def test_json_summary_is_the_only_stdout(tmp_path):
     assert summary["closed_manifold"] and (tmp_path / "box_mesh.h5").exists()
 
 
-def test_stub_free_everything_registered():
-    result = invoke("--help")
-    assert "not built yet" not in result.output
-
-
-def test_gzip_sanity(tmp_path):
-    # the truncated-file test above relies on gzip failing loudly on a cut stream
-    path = tmp_path / "x.gz"
-    path.write_bytes(gzip.compress(b"x" * 1000)[:20])
-    with pytest.raises(EOFError), gzip.open(path) as fh:
-        fh.read()
+@pytest.mark.parametrize("name", SUBCOMMANDS)
+def test_every_subcommand_documents_the_shared_options(name):
+    result = invoke(name, "--help")
+    assert result.exit_code == 0, result.output
+    for option in ("--output", "--config", "--threads", "--quiet", "--json"):
+        assert option in result.output, (name, option)

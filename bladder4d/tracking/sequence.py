@@ -35,6 +35,11 @@ class TrackState:
     momenta: np.ndarray | None = None
     affines: list[np.ndarray] = field(default_factory=list)
 
+    @property
+    def positions(self) -> np.ndarray:
+        """(T, N, 3) world mm: the tracked vertices at every finished frame."""
+        return np.stack(self.trajectories)
+
     def add(self, t: int, vertices: np.ndarray, affine: np.ndarray, **diag: float) -> None:
         self.frames.append(t)
         self.trajectories.append(vertices)

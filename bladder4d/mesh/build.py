@@ -1,0 +1,80 @@
+"""A mask in, the organ's regular pure-quad mesh out: cleaning, topology repair, marching
+cubes, Instant Meshes and relaxation, with the mesh's quality record."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from bladder4d.errors import BadInput
+from bladder4d.geometry import TriangleSurface
+from bladder4d.io.nifti import voxel_sizes
+from bladder4d.mesh.quadmesh import QuadMesh
+from bladder4d.mesh.remesh import quad_remesh, quality
+from bladder4d.mesh.surface import solid_surface
+from bladder4d.mesh.topology import describe_repair, organ_surface
+
+log = logging.getLogger("bladder4d")
+
+
+def mesh_mask(
+    mask: np.ndarray,
+    affine: np.ndarray,
+    *,
+    vertices: int = 342,
+    edge_length_mm: float = 0.0,
+    smoothing_mm: float = 0.5,
+    topology: str = "auto",
+    relax_iterations: int = 10,
+    name: str = "mask",
+) -> tuple[QuadMesh, dict]:
+    """The closed, outward, pure-quad mesh (world mm) of the organ in a boolean ``mask``
+    (X, Y, Z) with its (4, 4) voxel -> world mm ``affine``.
+
+    Parameters
+    ----------
+    vertices : target vertex count (+-20 %), unless ``edge_length_mm`` > 0 sets the edge.
+    smoothing_mm : Gaussian smoothing of the mask before marching cubes (0 = none).
+    topology : ``auto`` (handles smaller than about one edge are closed or cut, larger ones
+        kept), ``sphere`` (genus 0) or ``keep`` (the mask's own topology, or an error).
+    relax_iterations : tangential relaxation sweeps, the vertices kept on the surface.
+    name : how messages name the mask.
+
+    Returns
+    -------
+    (mesh, record): the record holds the mesh quality (vertices, quads, valences, distance
+    to the unsmoothed marching-cubes surface in mm, seconds), the voxel size and the
+    topology repair (``topology_repair``: voxels changed, Euler characteristic before and
+    after, largest change in mm). Raises BadInput when no valid mesh can be made.
+    """
+    options = {"smoothing_mm": smoothing_mm, "vertices": vertices,
+               "edge_length_mm": edge_length_mm, "name": name}
+    solid, (verts, tris), repair = organ_surface(mask, affine, topology=topology, **options)
+
+    def remesh(verts, tris, other_goals=True):
+        return quad_remesh(verts, tris, vertices=vertices, edge_length=edge_length_mm,
+                           relax_iterations=relax_iterations, name=name,
+                           other_goals=other_goals)
+
+    # handles kept by `auto` that no quad mesh carries: genus 0 before other vertex goals
+    handles = topology == "auto" and repair["euler_after"] < 2
+    try:
+        mesh, record = remesh(verts, tris, other_goals=not handles)
+    except BadInput:
+        if not handles:
+            raise
+        log.warning("%s: no quad mesh carries this surface's %d handle(s); making it a "
+                    "sphere topologically", name, (2 - repair["euler_after"]) // 2)
+        solid, (verts, tris), repair = organ_surface(mask, affine, topology="sphere",
+                                                     **options)
+        mesh, record = remesh(verts, tris)
+    if repair["voxels_changed"]:
+        log.warning("%s: %s", name, describe_repair(repair))
+    if smoothing_mm > 0:  # measured against the raw marching-cubes surface of the solid
+        raw = TriangleSurface(*solid_surface(solid, affine))
+        record.update({k: v for k, v in quality(mesh, raw).items()
+                       if k.startswith("surface_distance")})
+    record["voxel_size_mm"] = [float(s) for s in voxel_sizes(affine)]
+    record["topology_repair"] = repair
+    return mesh, record
