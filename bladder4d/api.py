@@ -40,7 +40,8 @@ def _sequence(masks, affine: np.ndarray) -> MaskSequence:
         raise BadInput(f"masks: expected (X, Y, Z, T) or a list of (X, Y, Z), got {data.shape}")
     affine = check_affine(affine, "affine")
     image = nib.Nifti1Image(data.astype(np.uint8), affine)
-    return MaskSequence([Path("<masks>")], data.shape[:3], data.shape[3], affine, None, None, 0.5, [image])
+    return MaskSequence([Path("<masks>")], data.shape[:3], data.shape[3], affine, None, None,
+                        0.5, [image])
 
 
 def track(

@@ -1,153 +1,19 @@
-"""The ``bladder4d`` command line: a thin click layer over the stage functions.
-
-Conventions (every subcommand): ``-o/--output``, ``--config``, ``--threads``, ``-v/-q``, ``--json``
-(one-line JSON summary on stdout; logs and progress on stderr). Exit codes: 0 success, 2 usage
-error, 1 bad input or failed run (one-line message; traceback only with ``-v``).
-"""
+"""The ``bladder4d`` command line: a thin click layer over the stage drivers
+(:mod:`bladder4d.pipeline`); the shared options and error handling are in
+:mod:`bladder4d.cli_options`."""
 
 from __future__ import annotations
 
-import functools
-import json
-import logging
-import os
-import sys
-import traceback
 from pathlib import Path
 
 import click
 
-from bladder4d import __version__
-from bladder4d.errors import BadInput, RunFailed
+from bladder4d import __version__, pipeline
+from bladder4d import config as config_mod
+from bladder4d import phantom as phantom_mod
+from bladder4d.cli_options import common, default_output
 
-log = logging.getLogger("bladder4d")
-
-
-def thread_count(threads: int | None) -> int | None:
-    """The thread bound in force: ``--threads``, else ``$SLURM_CPUS_PER_TASK`` (checked)."""
-    if threads:
-        return threads
-    text = os.environ.get("SLURM_CPUS_PER_TASK")
-    if not text:
-        return None
-    if not text.strip().isdigit() or int(text) < 1:
-        raise click.UsageError(f"SLURM_CPUS_PER_TASK={text!r} is not a positive whole number")
-    return int(text)
-
-
-def limit_threads(n: int) -> None:
-    """Bound every thread pool to ``n``: torch's intra-op pool, numba's, and the BLAS/OpenMP
-    pools (through threadpoolctl, which reaches libraries already loaded), and the environment
-    for any started later. Oversubscribed pools on a shared node cost more than they give."""
-    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-                 "NUMBA_NUM_THREADS"):
-        os.environ[name] = str(n)
-    import numba
-    import torch
-    from threadpoolctl import threadpool_limits
-
-    torch.set_num_threads(n)
-    numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
-    threadpool_limits(limits=n)
-
-
-def _setup(threads: int | None, verbose: int, quiet: bool) -> None:
-    level = logging.ERROR if quiet else (logging.DEBUG if verbose > 1 else
-                                         logging.INFO if verbose else logging.WARNING)
-    logging.basicConfig(level=level, stream=sys.stderr, format="bladder4d: %(message)s",
-                        force=True)
-    n = thread_count(threads)
-    if n:
-        limit_threads(n)
-
-
-def common(func):
-    """Add the shared options and the error handling to a subcommand."""
-
-    @click.option("-o", "--output", type=click.Path(), default=None,
-                  help="Output path (default: next to the input).")
-    @click.option("--config", "config_path", type=click.Path(), default=None,
-                  help="TOML parameter file (see configs/paper.toml); flags override it.")
-    @click.option("--threads", type=click.IntRange(1, 1024), default=None,
-                  help="Bound on every thread pool: torch, numba, BLAS (default: "
-                       "$SLURM_CPUS_PER_TASK if set, else all cores).")
-    @click.option("-v", "--verbose", count=True, help="More logging; tracebacks on errors.")
-    @click.option("-q", "--quiet", is_flag=True, help="Only errors on stderr; no progress bar.")
-    @click.option("--json", "as_json", is_flag=True,
-                  help="Print a one-line JSON summary on stdout.")
-    @functools.wraps(func)
-    def wrapper(*args, threads, verbose, quiet, as_json, **kwargs):
-        try:
-            _setup(threads, verbose, quiet)
-        except click.UsageError as exc:
-            click.echo(f"bladder4d: error: {exc.message}", err=True)
-            sys.exit(2)
-        kwargs["progress"] = not quiet
-        name = click.get_current_context().info_name
-        try:
-            summary = func(*args, **kwargs)
-        except (BadInput, RunFailed) as exc:
-            if verbose:
-                traceback.print_exc()
-            click.echo(f"bladder4d {name}: error: {exc}", err=True)
-            sys.exit(1)
-        except KeyboardInterrupt:
-            click.echo(f"bladder4d {name}: interrupted; earlier outputs left intact", err=True)
-            sys.exit(130)
-        except click.exceptions.Exit:
-            raise
-        except click.ClickException:
-            raise
-        except Exception as exc:  # an unexpected failure is still a one-line error
-            if verbose:
-                traceback.print_exc()
-            click.echo(f"bladder4d {name}: error: {type(exc).__name__}: {exc} "
-                       "(run with -v for the traceback)", err=True)
-            sys.exit(1)
-        if summary is not None:
-            if as_json:
-                click.echo(json.dumps(summary, default=_json_default))
-            elif not quiet:
-                click.echo(_human(summary), err=True)
-
-    return wrapper
-
-
-def _json_default(value):
-    import numpy as np
-
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(type(value).__name__)
-
-
-def _human(summary: dict) -> str:
-    lines = []
-    for key, value in summary.items():
-        if isinstance(value, float):
-            value = f"{value:.4g}"
-        elif isinstance(value, dict):
-            value = json.dumps(value, default=_json_default)
-        lines.append(f"  {key}: {value}")
-    return "\n".join(lines)
-
-
-def default_output(source: str | Path, suffix: str) -> Path:
-    """``seq.nii.gz`` + ``_track.h5`` -> ``seq_track.h5`` beside the input."""
-    path = Path(source)
-    stem = path.name
-    for ext in (".nii.gz", ".nii", ".h5", ".ply", ".obj", ".stl", ".vtk", ".vtu", ".off"):
-        if stem.lower().endswith(ext):
-            stem = stem[: -len(ext)]
-            break
-    for stage in ("_mesh", "_track", "_features"):
-        if stem.endswith(stage):
-            stem = stem[: -len(stage)]
-    return path.parent / f"{stem}{suffix}"
+existing = click.Path(exists=False, dir_okay=True, path_type=Path)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -160,4 +26,221 @@ def main() -> None:
     """
 
 
-from bladder4d import commands  # noqa: E402,F401  (registers the subcommands)
+@main.command()
+@click.argument("destination", metavar="OUTPUT", type=click.Path(path_type=Path))
+@click.option("--truth", type=click.Path(path_type=Path), default=None,
+              help="Ground-truth motion file (default: OUTPUT stem + _truth.h5).")
+@click.option("--frames", type=click.IntRange(1), default=None, help="Number of frames.")
+@click.option("--period", type=click.IntRange(2), default=None, help="Frames per breathing cycle.")
+@click.option("--shape", type=(int, int, int), default=None, help="Grid size X Y Z (voxels).")
+@click.option("--voxel-size", type=(float, float, float), default=None, help="Voxel size in mm.")
+@click.option("--noise", type=click.FloatRange(0, 1), default=None,
+              help="Probability of flipping a voxel near the boundary.")
+@click.option("--seed", type=int, default=None, help="Random seed of the noise.")
+@click.option("--from", "source", type=click.Path(path_type=Path), default=None,
+              help="Move this organ mask (frame 0; --label of a label map) instead.")
+@click.option("--motion", type=click.Choice(list(phantom_mod.MOTIONS)), default="breathing",
+              show_default=True, help="Known motion of --from (README: the presets).")
+@click.option("--label", type=int, default=None, help="Organ label of --from's label map.")
+@common
+def phantom(destination, truth, frames, period, shape, voxel_size, noise, seed, source, motion,
+            label, config_path, output, **_):
+    """Write a 4D mask sequence with known motion (OUTPUT.nii.gz) and its truth file.
+
+    By default a synthetic bladder-like organ; with --from, your own organ mask moved by a
+    known motion, so that `run` and `score` show how well tracking works on your anatomy.
+    """
+    cfg = config_mod.load(config_path, {"phantom": {
+        "frames": frames, "period": period, "shape": list(shape) if shape else None,
+        "voxel_size": list(voxel_size) if voxel_size else None, "noise": noise, "seed": seed}})
+    target = Path(output) if output else destination
+    if not str(target).endswith((".nii", ".nii.gz")):
+        raise click.BadParameter("must end in .nii or .nii.gz", param_hint="OUTPUT")
+    truth = truth or default_output(target, "_truth.h5")
+    return pipeline.make_phantom(target, truth, cfg, source, motion, label)
+
+
+@main.command()
+@click.argument("source", type=existing)
+@click.option("--frame", type=click.IntRange(0), default=0, help="Frame of the sequence to mesh.")
+@click.option("--label", type=int, default=None, help="Organ label of a label map.")
+@click.option("--vertices", type=int, default=None, help="Target vertex count (±20 %).")
+@click.option("--edge-length", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Target edge length in mm (instead of --vertices).")
+@click.option("--export", type=click.Path(path_type=Path), default=None,
+              help="Also write .vtk/.vtu/.obj/.ply for ParaView or 3D Slicer.")
+@common
+def mesh(source, frame, label, vertices, edge_length, export, output, config_path, **_):
+    """Regular pure-quad mesh of the organ surface (mask frame or mesh file) -> mesh.h5."""
+    if vertices is not None and edge_length is not None:
+        raise click.UsageError("give --vertices or --edge-length, not both")
+    cfg = config_mod.load(config_path, {"mesh": {"vertices": vertices, "edge_length": edge_length}})
+    output = Path(output) if output else default_output(source, "_mesh.h5")
+    return pipeline.mesh_stage(Path(source), output, cfg, frame, label, export)
+
+
+
+
+@main.command()
+@click.argument("source", type=existing)
+@click.option("-m", "--mesh", "mesh_path", type=click.Path(path_type=Path), default=None,
+              help="mesh.h5 of frame 0 (default: built from the first frame).")
+@click.option("--frames", "frames_text", default=None,
+              help="Frames K, A:B or A:B:S (B exclusive, S the step).")
+@click.option("--label", type=int, default=None, help="Organ label of a label map.")
+@click.option("--resume", is_flag=True, help="Continue an interrupted run from its checkpoint.")
+@click.option("--mode", type=click.Choice(["anchored", "sequential"]), default=None)
+@click.option("--attachment", type=click.Choice(["varifold", "pointcloud", "chamfer"]),
+              default=None)
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu",
+              help="Torch device (the CUDA path is the same code).")
+@common
+def track(source, mesh_path, frames_text, label, resume, mode, attachment, device, output,
+          config_path, progress, **_):
+    """Track the frame-0 mesh vertices through the sequence (LDDMM) -> track.h5."""
+    if device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise click.UsageError("--device cuda: no CUDA device available")
+    cfg = config_mod.load(config_path, {"track": {"mode": mode, "attachment": attachment}})
+    output = Path(output) if output else default_output(source, "_track.h5")
+    return pipeline.track_stage(Path(source), output, cfg, mesh_path, frames_text, label,
+                                resume, progress, device)
+
+
+@main.command()
+@click.argument("track_path", metavar="TRACK", type=click.Path(path_type=Path))
+@click.argument("truth_path", metavar="TRUTH", type=click.Path(path_type=Path))
+@common
+def score(track_path, truth_path, output, **_):
+    """Per-frame vertex error (mm) of a track.h5 against a phantom's truth.h5."""
+    output = Path(output) if output else default_output(track_path, "_score.h5")
+    return pipeline.score_stage(track_path, truth_path, output)
+
+
+
+
+@main.command()
+@click.argument("source", type=existing)
+@click.option("-t", "--track", "track_path", type=click.Path(path_type=Path), default=None,
+              help="track.h5: features at every tracked frame.")
+@click.option("-m", "--mesh", "mesh_path", type=click.Path(path_type=Path), default=None,
+              help="mesh.h5: features of one shape at its vertices.")
+@click.option("--points", "points_path", type=click.Path(path_type=Path), default=None,
+              help="Text/CSV file of x y z world points (mm) instead of a mesh.")
+@click.option("--frames", "frames_text", default=None, help="Frames K, A:B or A:B:S of the track.")
+@click.option("--label", type=int, default=None, help="Organ label of a label map.")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu")
+@common
+def feature(source, track_path, mesh_path, points_path, frames_text, label, device, output,
+            config_path, progress, **_):
+    """Geodesic feature f = R/G, thickness, covariance features and strain -> features.h5."""
+    if sum(p is not None for p in (track_path, mesh_path, points_path)) != 1:
+        raise click.UsageError("give exactly one of -t/--track, -m/--mesh, --points")
+    if device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise click.UsageError("--device cuda: no CUDA device available")
+    cfg = config_mod.load(config_path)
+    output = Path(output) if output else default_output(source, "_features.h5")
+    return pipeline.feature_stage(Path(source), output, cfg, track_path, mesh_path, points_path,
+                                  frames_text, label, device, progress)
+
+
+
+
+def _point(text: str) -> tuple[float, float, float]:
+    try:
+        x, y, z = (float(v) for v in text.split(","))
+    except ValueError:
+        raise click.BadParameter(f"{text!r} is not X,Y,Z", param_hint="--point") from None
+    return x, y, z
+
+
+@main.command()
+@click.argument("features", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--feature", default="geodesic", help="Feature of the regional curves and maps.")
+@click.option("--reference", type=click.IntRange(0), default=None, help="Reference frame index.")
+@click.option("--vertex", "vertex_ids", type=int, multiple=True, help="Vertex id (repeatable).")
+@click.option("--point", "points", multiple=True, help="World point X,Y,Z mm -> nearest vertex.")
+@common
+def correlate(features, feature, reference, vertex_ids, points, output, config_path, **_):
+    """Correlation curves, regional evolution, plots, VTU series and report -> OUTDIR."""
+    from bladder4d.pipeline import correlate_stage
+
+    cfg = config_mod.load(config_path, {"correlate": {"reference": reference}})
+    outdir = Path(output) if output else default_output(features[0], "_correlate")
+    return correlate_stage(list(features), outdir, feature, cfg["correlate"]["reference"],
+                           cfg["correlate"]["ring"], vertex_ids, tuple(_point(p) for p in points))
+
+
+
+
+@main.command()
+@click.argument("source", type=existing, required=False)
+@click.option("--label", type=int, default=None, help="Organ label of a label map.")
+@click.option("--force", is_flag=True, help="Redo every stage even when its output is current.")
+@click.option("--manifest", type=click.Path(path_type=Path), default=None,
+              help="Batch manifest: run one of its rows into OUTDIR/SUBJECT (job arrays).")
+@click.option("--index", type=click.IntRange(0), default=None, envvar="SLURM_ARRAY_TASK_ID",
+              help="0-based row of --manifest (default: $SLURM_ARRAY_TASK_ID).")
+@common
+def run(source, label, force, manifest, index, output, config_path, progress, **_):
+    """The whole pipeline (mesh, track, feature, correlate) with the defaults -> OUTDIR.
+
+    With --manifest and --index, runs that subject of a batch manifest (its own label and
+    config) into OUTDIR/SUBJECT, the same layout as `bladder4d batch`.
+    """
+    if manifest is not None:
+        from bladder4d.workflow import read_manifest
+
+        if source is not None:
+            raise click.UsageError("give SOURCE or --manifest, not both")
+        if index is None:
+            raise click.UsageError("--manifest needs --index (or $SLURM_ARRAY_TASK_ID)")
+        if output is None:
+            raise click.UsageError("--manifest needs -o OUTDIR")
+        subjects = read_manifest(manifest, config_path)
+        if index >= len(subjects):
+            raise click.BadParameter(f"{index}: the manifest has {len(subjects)} subjects "
+                                     f"(0..{len(subjects) - 1})", param_hint="--index")
+        subject = subjects[index]
+        cfg = config_mod.load(subject.config)
+        return pipeline.run_all(subject.sequence, Path(output) / subject.name, cfg,
+                                subject.label if label is None else label, force, progress)
+    if source is None:
+        raise click.UsageError("missing SOURCE (or --manifest with --index)")
+    cfg = config_mod.load(config_path)
+    outdir = Path(output) if output else default_output(source, "_bladder4d")
+    return pipeline.run_all(Path(source), outdir, cfg, label, force, progress)
+
+
+@main.command()
+@click.argument("manifest", type=click.Path(path_type=Path))
+@click.option("--cores", type=click.IntRange(1), default=None,
+              help="Cores of a local run (default: all).")
+@click.option("--jobs", type=click.IntRange(1), default=None,
+              help="Jobs at once (cluster execution).")
+@click.option("--profile", type=click.Path(path_type=Path), default=None,
+              help="Snakemake profile folder (cluster settings).")
+@click.option("--executor", default=None,
+              help="Snakemake executor, e.g. slurm (needs snakemake-executor-plugin-slurm).")
+@click.option("--dry-run", is_flag=True, help="List the jobs that would run; run nothing.")
+@common
+def batch(manifest, cores, jobs, profile, executor, dry_run, output, config_path, progress,
+          **_):
+    """Run many subjects on Snakemake (local, SLURM, profiles) -> OUTDIR/SUBJECT, summary.csv.
+
+    MANIFEST is a TSV/CSV with a header: subject, sequence, optional label and config (paths
+    relative to the manifest). --config is the default config of rows without their own and
+    sets the per-rule threads and memory ([batch]). A rerun redoes only what is missing or
+    out of date; a failing subject does not stop the others (exit 1 at the end).
+    """
+    from bladder4d.workflow.runner import run_batch
+
+    if output is None:
+        raise click.UsageError("batch needs -o OUTDIR")
+    return run_batch(manifest, Path(output), Path(config_path) if config_path else None,
+                     cores, jobs, profile, executor, dry_run, quiet=not progress)

@@ -18,8 +18,8 @@ import numpy as np
 
 from bladder4d import config, phantom
 from bladder4d.errors import BadInput
-from bladder4d.mesh import mask_surface, quad_remesh
 from bladder4d.io.nifti import subgrid_affine
+from bladder4d.mesh import mask_surface, quad_remesh
 from bladder4d.mesh.surface import bounding_box
 from bladder4d.pipeline import mesh_from
 
