@@ -53,18 +53,21 @@ def test_bad_correlate_inputs(tracked, tmp_path):
         correlate_stage([out / "track.h5"], tmp_path / "c", "geodesic", 0, 1)
 
 
-def test_several_subjects_give_a_distance_matrix(tracked, tmp_path):
+def test_several_subjects_give_a_table_curves_and_a_report(tracked, tmp_path):
     import shutil
 
     out = tracked[0]
     for name in ("A", "B"):
-        (tmp_path / name).mkdir()
-        shutil.copy(out / "features.h5", tmp_path / name / "features.h5")
-    summary = correlate_stage([tmp_path / "A" / "features.h5", tmp_path / "B" / "features.h5"],
+        (tmp_path / name / "out").mkdir(parents=True)
+        shutil.copy(out / "features.h5", tmp_path / name / "out" / "features.h5")
+    summary = correlate_stage([tmp_path / n / "out" / "features.h5" for n in ("A", "B")],
                               tmp_path / "cmp", "geodesic", 0, 1)
-    assert summary["subjects"] == ["A", "B"]
+    assert summary["subjects"] == ["A-out", "B-out"]  # distinct names, not "0_out"
     rows = (tmp_path / "cmp" / "subjects.csv").read_text().splitlines()
-    assert rows[0] == "subject,A,B" and rows[1].startswith("A,0")
+    assert rows[0].split(",")[:3] == ["subject", "frames", "min_correlation"]
+    assert rows[1].startswith("A-out,12,") and len(rows) == 3
+    page = (tmp_path / "cmp" / "report.html").read_text()
+    assert 'href="A-out/report.html"' in page and "B-out" in page
     assert (tmp_path / "cmp" / "subjects.png").exists()
 
 

@@ -34,10 +34,48 @@ def stable_and_deforming(maps: np.ndarray) -> tuple[int, int]:
     return int(np.nanargmin(var)), int(np.nanargmax(var))
 
 
-def phases(correlation: np.ndarray, volume: np.ndarray | None = None) -> dict[str, int]:
-    """Frames of maximum inspiration/expiration: extremes of the organ volume when known
-    (smallest volume = strongest compression = inspiration), else the correlation minimum."""
-    if volume is not None and np.ptp(volume) > 0:
-        return {"inspiration": int(np.argmin(volume)), "expiration": int(np.argmax(volume))}
-    finite = np.where(np.isfinite(correlation), correlation, np.inf)
-    return {"inspiration": int(np.argmin(finite)), "expiration": 0}
+def breathing_phases(volume: np.ndarray, reference: int = 0
+                     ) -> tuple[dict[str, int], list[str]]:
+    """Frames of maximum inspiration and maximum expiration from the organ's volume (T,):
+    the smallest volume (the organ most compressed) and the largest. Returns (phases, the
+    names of those that fall on the ``reference`` frame): those are left out of the phases,
+    the reference being the rest (its difference to itself shows nothing). No phases when
+    the volume does not change."""
+    volume = np.asarray(volume, dtype=np.float64)
+    if len(volume) < 2 or np.ptp(volume) <= 1e-9 * max(abs(volume).max(), 1.0):
+        return {}, []
+    found = {"max inspiration": int(np.argmin(volume)), "max expiration": int(np.argmax(volume))}
+    at_reference = [name for name, t in found.items() if t == reference]
+    return {name: t for name, t in found.items() if t != reference}, at_reference
+
+
+def spread_over_vertices(maps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(T,) mean and (T,) standard deviation over the vertices of a (T, N) map."""
+    maps = np.asarray(maps, dtype=np.float64)
+    return np.nanmean(maps, axis=1), np.nanstd(maps, axis=1)
+
+
+def distinct_curves(curves: dict[str, np.ndarray], first: str | None = None
+                    ) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """The curves without the undefined ones (all NaN) and without repeats (a curve equal to
+    an earlier one, e.g. anisotropy = 1 - sphericity has the same Pearson r), ``first``
+    (the feature of interest) kept before any other: (kept, left out with the reason).
+    Curves of fewer than 3 frames are not compared (they agree by chance)."""
+    kept: dict[str, np.ndarray] = {}
+    dropped: dict[str, str] = {}
+    order = sorted(curves, key=lambda name: name != first)
+    for name in order:
+        curve = curves[name]
+        if len(curve) < 3:
+            kept[name] = curve
+            continue
+        if not np.isfinite(curve).any():
+            dropped[name] = "undefined: its reference map is constant"
+            continue
+        same = next((k for k, c in kept.items() if np.allclose(c, curve, equal_nan=True,
+                                                              rtol=0, atol=1e-9)), None)
+        if same is not None:
+            dropped[name] = f"the same curve as {same}"
+            continue
+        kept[name] = curve
+    return kept, dropped

@@ -1,7 +1,9 @@
-"""PNG pictures with matplotlib (Agg backend: no screen needed)."""
+"""PNG pictures with matplotlib (Agg backend: no screen needed). World axes are the NIfTI's
+RAS+ millimetres: x towards the patient's right, y anterior, z superior."""
 
 from __future__ import annotations
 
+from itertools import cycle
 from pathlib import Path
 
 import matplotlib
@@ -13,87 +15,185 @@ from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
 
 from bladder4d.io.atomic import atomic_path  # noqa: E402
 
-SIZE = (8.0, 5.0)
 DPI = 100
+# one style per series: ten colours, then the same colours dashed
+STYLES = [(c, ls) for ls in ("-", "--", ":") for c in plt.get_cmap("tab10").colors]
 
 
 def _save(fig, path: Path) -> Path:
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=DPI)
+        fig.savefig(tmp, format="png", dpi=DPI, bbox_inches="tight")
     plt.close(fig)
     return path
 
 
+def _legend_outside(ax) -> None:
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+
+
 def correlation_plot(path: Path, time: np.ndarray, curves: dict[str, np.ndarray],
-                     time_label: str) -> Path:
-    fig, ax = plt.subplots(figsize=SIZE)
-    for name, curve in curves.items():
-        ax.plot(time, curve, label=name, lw=2 if name == "geodesic" else 1)
-    ax.set_xlabel(time_label)
-    ax.set_ylabel("Pearson r with the reference frame")
-    ax.set_title("Temporal correlation of the feature maps")
-    ax.legend(fontsize=7, ncol=2)
+                     time_label: str, feature: str,
+                     deformation: dict[str, tuple[np.ndarray, np.ndarray]]) -> Path:
+    """Three panels: the ``feature``'s Pearson r on its own scale (it stays near 1); the
+    same against the other features' r; and the strain-type features as their change from
+    rest, mean and spread over the vertices (a correlation with their constant frame-0 map
+    is undefined)."""
+    fig, axes = plt.subplots(3, 1, figsize=(9.5, 10), sharex=True)
+    ours = curves[feature]
+    ax = axes[0]
+    ax.plot(time, ours, color="k", lw=2, marker="o", ms=3, label=feature)
+    low = float(np.nanmin(ours))
+    ax.set_ylim(low - 0.1 * max(1.0 - low, 1e-4), 1.0 + 0.05 * max(1.0 - low, 1e-4))
+    ax.set_ylabel("Pearson r")
+    ax.set_title(f"{feature} feature: correlation of each frame's map with the reference "
+                 "(own scale)", fontsize=10)
     ax.grid(alpha=0.3)
+    _legend_outside(ax)
+    ax = axes[1]
+    styles = cycle(STYLES)
+    for name, curve in curves.items():
+        if name == feature:
+            ax.plot(time, curve, color="k", lw=2.5, label=name)
+        else:
+            colour, line = next(styles)
+            ax.plot(time, curve, color=colour, ls=line, lw=1.3, label=name)
+    ax.set_ylabel("Pearson r")
+    ax.set_title("against the other features (covariance baselines, thickness)", fontsize=10)
+    ax.grid(alpha=0.3)
+    _legend_outside(ax)
+    ax = axes[2]
+    styles = cycle(STYLES)
+    for name, (mean, spread) in deformation.items():
+        colour, line = next(styles)
+        ax.plot(time, mean, color=colour, ls=line, lw=1.5, label=f"{name} (mean)")
+        ax.fill_between(time, mean - spread, mean + spread, color=colour, alpha=0.15)
+    ax.axhline(0.0, color="0.5", lw=0.8)
+    ax.set_ylabel("change from rest (0.1 = 10 %)")
+    ax.set_title("strain-type features: mean +- s.d. over the vertices", fontsize=10)
+    ax.set_xlabel(time_label)
+    ax.grid(alpha=0.3)
+    if deformation:
+        _legend_outside(ax)
     fig.tight_layout()
     return _save(fig, path)
 
 
 def regional_plot(path: Path, time: np.ndarray, curves: dict[str, np.ndarray], feature: str,
                   time_label: str) -> Path:
-    fig, ax = plt.subplots(figsize=SIZE)
-    for name, curve in curves.items():
-        ax.plot(time, curve, label=name)
+    fig, ax = plt.subplots(figsize=(9.5, 5.5))
+    for (name, curve), (colour, line) in zip(curves.items(), cycle(STYLES)):
+        ax.plot(time, curve, color=colour, ls=line, label=name)
     ax.set_xlabel(time_label)
-    ax.set_ylabel(f"{feature} / its value at the reference frame")
-    ax.set_title(f"Regional evolution of the {feature} feature (vertex and its one-ring)")
-    ax.legend(fontsize=8)
+    ax.set_ylabel(f"{feature} / its reference value")
+    ax.set_title(f"Regional evolution of the {feature} feature (vertex and its ring)",
+                 fontsize=10)
     ax.grid(alpha=0.3)
+    _legend_outside(ax)
     fig.tight_layout()
     return _save(fig, path)
+
+
+VIEWS = {"front": 90.0, "back": -90.0}  # seen from anterior (+A) and from posterior
+
+
+def _draw(ax, vertices, faces, values, cmap, norm, title, lo, hi) -> None:
+    colours = matplotlib.colormaps[cmap](norm(values[faces].mean(1)))
+    ax.add_collection3d(Poly3DCollection(vertices[faces], facecolors=colours,
+                                         edgecolors="k", linewidths=0.05))
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(lo[2], hi[2])
+    ax.set_box_aspect(hi - lo, zoom=1.4)
+    # seen along A: the R and S axes in mm give the orientation and the scale
+    ax.set_xlabel("R (mm)", fontsize=7, labelpad=-4)
+    ax.set_zlabel("S (mm)", fontsize=7, labelpad=-4)
+    ax.set_yticks([])
+    ax.tick_params(labelsize=6, pad=-1)
+    ax.set_title(title, fontsize=8, pad=0)
 
 
 def mesh_maps(path: Path, vertices: np.ndarray, faces: np.ndarray, frames: dict[str, int],
               values: np.ndarray, feature: str) -> Path:
-    """The quad mesh coloured by the feature at each named frame and its difference to rest
-    (blue - to red +, like the paper's Fig. 8)."""
+    """The mesh coloured by the feature at each named frame (the first is the rest), seen
+    from the front and from the back, and for the others the difference to the rest (blue -
+    to red +, like the paper's Fig. 8). World mm on the axes (RAS+)."""
     names = list(frames)
-    fig = plt.figure(figsize=(4 * len(names), 7))
-    vmin, vmax = np.nanmin(values), np.nanmax(values)
     rest = values[frames[names[0]]]
-    diff_lim = max(np.nanmax(np.abs(values[list(frames.values())] - rest)), 1e-12)
-    for col, name in enumerate(names):
+    shown = np.concatenate([vertices[t] for t in frames.values()])
+    lo, hi = shown.min(0), shown.max(0)
+    chosen = values[list(frames.values())]
+    feature_norm = matplotlib.colors.Normalize(np.nanmin(chosen), np.nanmax(chosen))
+    diff = max(float(np.nanmax(np.abs(chosen - rest))), 1e-12)
+    diff_norm = matplotlib.colors.Normalize(-diff, diff)
+    columns = 4 if len(names) > 1 else 2
+    height = 3.2 * len(names) * max(0.45, min(1.0, (hi[2] - lo[2]) / (hi[0] - lo[0])))
+    fig = plt.figure(figsize=(3.4 * columns, height + 1.2))
+    for row, name in enumerate(names):
         t = frames[name]
-        for row, (vals, cmap, lims, label) in enumerate((
-            (values[t], "viridis", (vmin, vmax), feature),
-            (values[t] - rest, "coolwarm", (-diff_lim, diff_lim), f"{feature} - rest"),
-        )):
-            ax = fig.add_subplot(2, len(names), row * len(names) + col + 1, projection="3d")
-            face_vals = vals[faces].mean(1)
-            norm = matplotlib.colors.Normalize(*lims)
-            colours = matplotlib.colormaps[cmap](norm(face_vals))
-            poly = Poly3DCollection(vertices[t][faces], facecolors=colours, edgecolors="k",
-                                    linewidths=0.1)
-            ax.add_collection3d(poly)
-            lo, hi = vertices[t].min(0), vertices[t].max(0)
-            ax.set_xlim(lo[0], hi[0])
-            ax.set_ylim(lo[1], hi[1])
-            ax.set_zlim(lo[2], hi[2])
-            ax.set_box_aspect(hi - lo)
-            ax.set_axis_off()
-            ax.set_title(f"{name} (frame {t})" if row == 0 else f"{name}: difference to rest",
-                         fontsize=9)
-            fig.colorbar(matplotlib.cm.ScalarMappable(norm, cmap), ax=ax, shrink=0.6,
-                         label=label)
+        panels = [(values[t], "viridis", feature_norm, feature)]
+        if row:
+            panels.append((values[t] - rest, "coolwarm", diff_norm, "difference to rest"))
+        for p, (vals, cmap, norm, what) in enumerate(panels):
+            for v, (view, azimuth) in enumerate(VIEWS.items()):
+                ax = fig.add_subplot(len(names), columns, row * columns + 2 * p + v + 1,
+                                     projection="3d")
+                _draw(ax, vertices[t], faces, vals, cmap, norm,
+                      f"{name}, frame {t}\n{what}, {view}", lo, hi)
+                ax.view_init(elev=8, azim=azimuth)
+    fig.subplots_adjust(left=0.02, right=0.98, top=0.93, bottom=0.16, wspace=0.02,
+                        hspace=0.15)
+    bars = [(feature_norm, "viridis", feature)]
+    if len(names) > 1:
+        bars.append((diff_norm, "coolwarm", f"{feature} - rest"))
+    for k, (norm, cmap, label) in enumerate(bars):
+        cax = fig.add_axes([0.08 + 0.5 * k, 0.06, 0.36, 0.025])
+        fig.colorbar(matplotlib.cm.ScalarMappable(norm, cmap), cax=cax,
+                     orientation="horizontal", label=label)
+    return _save(fig, path)
+
+
+def quality_plot(path: Path, time: np.ndarray, time_label: str, volumes: dict[str, np.ndarray],
+                 phases: dict[str, int], contour_error: np.ndarray | None,
+                 tolerance_mm: float | None) -> Path:
+    """The organ's volume over time with the phases marked, and the tracking's per-frame
+    contour error against its tolerance (half a voxel)."""
+    rows = 2 if contour_error is not None else 1
+    fig, axes = plt.subplots(rows, 1, figsize=(9.5, 3.4 * rows), sharex=True, squeeze=False)
+    ax = axes[0, 0]
+    for (name, volume), (colour, line) in zip(volumes.items(), cycle(STYLES)):
+        ax.plot(time, volume / 1000.0, color=colour, ls=line, label=name)
+    for (name, t), (colour, _) in zip(phases.items(), cycle(STYLES[3:])):
+        ax.axvline(time[t], color=colour, ls="--", lw=1, label=f"{name} (frame {t})")
+    ax.set_ylabel("volume (mL)")
+    ax.set_title("organ volume; phases from the mask volume", fontsize=10)
+    ax.grid(alpha=0.3)
+    _legend_outside(ax)
+    if contour_error is not None:
+        ax = axes[1, 0]
+        ax.plot(time, contour_error, color="k", marker="o", ms=3, label="mean contour error")
+        if tolerance_mm is not None:
+            ax.axhline(tolerance_mm, color="tab:red", ls="--", lw=1,
+                       label=f"half a voxel ({tolerance_mm:.2f} mm)")
+        ax.set_ylabel("mm")
+        ax.set_title("tracking: mean distance of the vertices to each frame's contour",
+                     fontsize=10)
+        ax.grid(alpha=0.3)
+        _legend_outside(ax)
+    axes[-1, 0].set_xlabel(time_label)
     fig.tight_layout()
     return _save(fig, path)
 
 
-def heatmap(path: Path, matrix: np.ndarray, labels: list[str], title: str) -> Path:
-    fig, ax = plt.subplots(figsize=(6, 5))
-    im = ax.imshow(matrix, cmap="magma")
-    ax.set_xticks(range(len(labels)), labels, rotation=45, ha="right")
-    ax.set_yticks(range(len(labels)), labels)
-    ax.set_title(title)
-    fig.colorbar(im, ax=ax)
+def subjects_plot(path: Path, curves: dict[str, tuple[np.ndarray, np.ndarray]],
+                  time_label: str, feature: str) -> Path:
+    """Every subject's correlation curve of ``feature`` on one axis: {name: (time, r)}."""
+    fig, ax = plt.subplots(figsize=(9.5, 5.5))
+    for (name, (time, r)), (colour, line) in zip(curves.items(), cycle(STYLES)):
+        ax.plot(time, r, color=colour, ls=line, lw=1.5, label=name)
+    ax.set_xlabel(time_label)
+    ax.set_ylabel("Pearson r with the reference frame")
+    ax.set_title(f"{feature} feature: every subject", fontsize=10)
+    ax.grid(alpha=0.3)
+    _legend_outside(ax)
     fig.tight_layout()
     return _save(fig, path)

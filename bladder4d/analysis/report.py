@@ -1,4 +1,4 @@
-"""The one-page HTML report of a correlated subject."""
+"""The one-page HTML reports: one subject (what a clinician reads first), several subjects."""
 
 from __future__ import annotations
 
@@ -9,27 +9,134 @@ from pathlib import Path
 
 import numpy as np
 
+from bladder4d import __version__
 from bladder4d.io import atomic_path
 
+STYLE = """body{font-family:system-ui,sans-serif;max-width:1000px;margin:2em auto;color:#222}
+table{border-collapse:collapse;margin:1em 0}th,td{padding:.25em .8em;text-align:left;
+border-bottom:1px solid #ddd;vertical-align:top}th{font-weight:600}
+figure{margin:1.5em 0}figcaption{font-size:.9em;color:#444}img{max-width:100%}
+.small{font-size:.85em;color:#555}details{margin:1em 0}pre{font-size:.8em}"""
 
-def write_report(path: Path, source: Path, summary: dict, pngs: list[Path], stage) -> Path:
-    def img(p: Path) -> str:
-        return (f'<figure><img src="data:image/png;base64,'
-                f'{base64.b64encode(p.read_bytes()).decode()}" alt="{p.name}"></figure>')
 
-    rows = "".join(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(json.dumps(v))}</td></tr>"
-                   for k, v in summary.items() if k != "output")
-    errors = stage.data.get("diagnostics/seconds")
-    page = f"""<!doctype html><html><head><meta charset="utf-8">
-<title>bladder4d report: {html.escape(source.name)}</title>
-<style>body{{font-family:sans-serif;max-width:960px;margin:2em auto}}
-img{{max-width:100%}} th{{text-align:left;padding-right:1em}}</style></head><body>
-<h1>bladder4d report</h1><p>Features file: <code>{html.escape(str(source))}</code></p>
-<table>{rows}</table>{''.join(img(p) for p in pngs)}
-<h2>Parameters</h2><pre>{html.escape(json.dumps(stage.config, indent=1))}</pre>
-<p>Feature seconds per frame: {html.escape(str(None if errors is None else
-                                                 round(float(np.mean(errors)), 3)))}</p>
-</body></html>"""
+def number(value, unit: str = "", digits: int = 3) -> str:
+    """A value for people: ``None`` as a dash, floats to ``digits`` significant figures."""
+    if value is None or (isinstance(value, float) and not np.isfinite(value)):
+        return "–"
+    if isinstance(value, (float, np.floating)):
+        text = f"{value:.{digits}g}"
+    else:
+        text = str(value)
+    return f"{text} {unit}".strip()
+
+
+def _when(times: np.ndarray, unit: str, frame: int | None) -> str:
+    if frame is None:
+        return "–"
+    return f"frame {frame}" + (f" (t = {times[frame]:.3g} s)" if unit == "s" else "")
+
+
+def _figure(png: Path, caption: str) -> str:
+    data = base64.b64encode(png.read_bytes()).decode()
+    return (f'<figure><img src="data:image/png;base64,{data}" alt="{html.escape(png.name)}">'
+            f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+
+
+def _rows(rows: list[tuple[str, str]]) -> str:
+    return "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>"
+                   for k, v in rows)
+
+
+def _page(title: str, body: str) -> str:
+    return (f'<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(title)}'
+            f"</title><style>{STYLE}</style></head><body>{body}"
+            f'<p class="small">bladder4d {html.escape(__version__)}</p></body></html>')
+
+
+def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str]],
+                 times: np.ndarray, unit: str, correlation: np.ndarray) -> Path:
+    """One subject: the summary with units, tracking and mesh quality, the figures with
+    captions, a per-frame table, links to the data files and the parameters (folded)."""
+    data = stage.data
+    phases = summary["phases"]
+    volume = data.get("mask_volume")
+    error = data.get("track_error")
+    rows = [("Input", str(stage.path)),
+            ("Frames", f"{summary['frames']}" + (f", {times[-1] - times[0]:.3g} s"
+                                                 if unit == "s" and len(times) > 1 else
+                                                 " (the header gives no frame interval)"
+                                                 if unit != "s" else "")),
+            ("Mesh vertices", str(summary["vertices"])),
+            (f"Lowest correlation of the {summary['feature']} feature",
+             f"r = {number(summary['min_correlation'], digits=4)} at "
+             f"{_when(times, unit, summary['min_correlation_frame'])}")]
+    phase_text = "; ".join(f"{name}: {_when(times, unit, t)}" for name, t in phases.items())
+    if summary.get("phases_at_rest"):
+        phase_text += f"; the rest frame is also the {' and '.join(summary['phases_at_rest'])}"
+    rows.append(("Phases", phase_text + (f" (from the {summary['phases_from']})"
+                                         if summary.get("phases_from") else
+                                         " (no volume to find them from)")))
+    if volume is not None:
+        rows.append(("Organ volume (mask)",
+                     f"{number(volume.min() / 1000, 'mL')} to {number(volume.max() / 1000, 'mL')}"
+                     f" ({number(100 * np.ptp(volume) / volume[0], '%')} of frame "
+                     f"{int(stage['frames'][0])}'s)"))
+    if error is not None and len(error) > 1:
+        worst = int(np.argmax(error))
+        rows.append(("Tracking: mean contour error",
+                     f"{number(float(np.mean(error[1:])), 'mm')} over the frames; worst "
+                     f"{number(float(error[worst]), 'mm')} at {_when(times, unit, worst)}"))
+    quality = json.loads(stage.attrs.get("mesh_quality", "{}") or "{}")
+    if quality:
+        repair = quality.get("topology_repair") or {}
+        rows.append(("Mesh quality",
+                     f"{quality.get('vertices')} vertices, {quality.get('quads')} quads, "
+                     f"{number(quality.get('surface_distance_mean_mm'), 'mm')} mean distance "
+                     "to the mask surface"
+                     + (f"; topology repaired: {repair.get('voxels_changed')} voxels changed"
+                        if repair.get("voxels_changed") else "")))
+    rows.append(("Most stable / most deforming vertex",
+                 f"{summary['stable_vertex']} / {summary['deforming_vertex']}"))
+    if summary.get("note"):
+        rows.append(("Note", summary["note"]))
+    per_frame = ["<tr><th>frame</th>" + ("<th>time (s)</th>" if unit == "s" else "")
+                 + "<th>r</th><th>volume (mL)</th><th>contour error (mm)</th></tr>"]
+    for i, t in enumerate(stage["frames"]):
+        per_frame.append(
+            f"<tr><td>{int(t)}</td>" + (f"<td>{times[i]:.3g}</td>" if unit == "s" else "")
+            + f"<td>{number(float(correlation[i]), digits=4)}</td>"
+            f"<td>{number(None if volume is None else float(volume[i]) / 1000)}</td>"
+            f"<td>{number(None if error is None else float(error[i]))}</td></tr>")
+    links = " · ".join(f'<a href="{name}">{label}</a>' for name, label in (
+        ("correlation.csv", "curves (CSV)"), ("correlation.h5", "curves (HDF5)"),
+        ("series/series.pvd", "4D mesh series (ParaView)")))
+    body = (f"<h1>bladder4d: {html.escape(stage.path.parent.name or stage.path.name)}</h1>"
+            f"<table>{_rows(rows)}</table>"
+            + "".join(_figure(p, c) for p, c in figures)
+            + f"<details><summary>Per-frame values</summary><table>{''.join(per_frame)}"
+            "</table></details>"
+            f"<p>Files: {links}</p>"
+            "<details><summary>Parameters</summary><pre>"
+            f"{html.escape(json.dumps(stage.config, indent=1))}</pre></details>")
     with atomic_path(path) as tmp:
-        tmp.write_text(page)
+        tmp.write_text(_page(f"bladder4d report: {stage.path}", body))
+    return path
+
+
+def write_subjects_report(path: Path, rows: list[dict], figure: Path, feature: str) -> Path:
+    """Several subjects: their curves overlaid and one row each, linking to their reports."""
+    head = ("<tr><th>subject</th><th>frames</th><th>lowest r</th><th>at frame</th>"
+            "<th>mean contour error</th><th>volume change</th></tr>")
+    body_rows = "".join(
+        f'<tr><td><a href="{html.escape(r["subject"])}/report.html">{html.escape(r["subject"])}'
+        f"</a></td><td>{r['frames']}</td><td>{number(r['min_correlation'], digits=4)}</td>"
+        f"<td>{number(r['min_correlation_frame'])}</td>"
+        f"<td>{number(r['contour_error_mean_mm'], 'mm')}</td>"
+        f"<td>{number(r['volume_change_percent'], '%')}</td></tr>" for r in rows)
+    body = (f"<h1>bladder4d: {len(rows)} subjects</h1><table>{head}{body_rows}</table>"
+            + _figure(figure, f"Pearson correlation of the {feature} feature map of each "
+                              "frame with the reference frame's, every subject.")
+            + '<p>Files: <a href="subjects.csv">table (CSV)</a></p>')
+    with atomic_path(path) as tmp:
+        tmp.write_text(_page("bladder4d: subjects", body))
     return path

@@ -12,7 +12,7 @@ import hashlib
 import io
 import json
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +25,37 @@ from bladder4d.io.atomic import atomic_path
 from bladder4d.io.nifti import frame_files
 
 STAGES = ("phantom_truth", "mesh", "track", "features", "correlation", "score")
+
+# The unit of every dataset, stored as its ``units`` attribute ("1": dimensionless; "count";
+# "index": indices into another dataset). Looked up by full name, then by the last part.
+UNITS = {
+    "vertices": "mm", "trajectories": "mm", "faces": "index", "frames": "frame",
+    "affine": "mm", "grid_shape": "voxel", "error": "mm", "affine_start": "mm",
+    "momenta": "mm", "geodesic": "1", "thickness": "mm", "l0": "mm", "l1": "mm",
+    "radius": "mm", "strain": "1", "area_ratio": "1", "elongation": "1",
+    "mask_volume": "mm^3", "track_error": "mm", "vertex_error_mean": "mm",
+    "vertex_error_max": "mm", "covariance/omnivariance": "mm^2",
+    "anisotropy": "1", "linearity": "1", "planarity": "1", "sphericity": "1",
+    "curvature": "1", "error_max": "mm", "error_p95": "mm", "loss": "mm^2",
+    "attachment": "mm^2", "iterations": "count", "seconds": "s", "retries": "count",
+    "inverted_quads": "count", "laplace_iterations": "count", "laplace_residual": "1",
+    "laplace_seconds": "s", "l0_sweeps": "count", "l1_sweeps": "count",
+    "length_change": "mm", "erosion": "mm or count (cross erosion)",
+    "motion/centre": "mm", "motion/linear": "1", "motion/amplitude": "1",
+    "motion/push_centre": "mm", "motion/push_direction": "1", "motion/push_width": "mm",
+    "motion/twist": "rad", "motion/twist_axis": "1", "motion/drift": "mm",
+}
+UNIT_PREFIXES = {"correlation/": "1", "regional/": "1", "deformation/": "1"}
+
+
+def unit_of(key: str) -> str:
+    """The unit of dataset ``key`` (see :data:`UNITS`); KeyError for an unknown dataset."""
+    if key in UNITS:
+        return UNITS[key]
+    for prefix, unit in UNIT_PREFIXES.items():
+        if key.startswith(prefix):
+            return unit
+    return UNITS[key.rsplit("/", 1)[-1]]
 
 
 def sha256(path: str | Path) -> str:
@@ -46,6 +77,8 @@ class StageFile:
     stage: str
     data: dict[str, np.ndarray]
     attrs: dict[str, Any]
+    units: dict[str, str] = field(default_factory=dict)
+    descriptions: dict[str, str] = field(default_factory=dict)
 
     @property
     def config(self) -> dict:
@@ -66,8 +99,16 @@ def write_stage(
     config: dict | None = None,
     sources: list[str | Path] = (),
     attrs: dict[str, Any] | None = None,
+    units: dict[str, str] | None = None,
 ) -> Path:
-    """Write ``data`` (dataset path -> array) and provenance to ``path`` atomically."""
+    """Write ``data`` (dataset path -> array) and provenance to ``path`` atomically.
+
+    Every dataset gets a ``units`` attribute: ``units[key]`` when given (e.g. the time axis,
+    "s" or "frame"), else :func:`unit_of`. ``attrs`` are file attributes (dicts and lists as
+    JSON); a dataset's own ``description`` can be given as ``attrs["descriptions"][key]``.
+    """
+    attrs = dict(attrs or {})
+    descriptions = attrs.pop("descriptions", {})
     assert stage in STAGES, stage
     path = Path(path)
     digests = json.dumps([sha256(s) for s in sources])  # inputs read before the output opens
@@ -77,7 +118,11 @@ def write_stage(
     with h5py.File(image, "w") as fh:
         for key, value in data.items():
             value = np.asarray(value)
-            fh.create_dataset(key, data=value, compression="gzip" if value.size > 4096 else None)
+            dataset = fh.create_dataset(key, data=value,
+                                        compression="gzip" if value.size > 4096 else None)
+            dataset.attrs["units"] = (units or {}).get(key) or unit_of(key)
+            if key in descriptions:
+                dataset.attrs["description"] = descriptions[key]
         fh.attrs["bladder4d_version"] = __version__
         fh.attrs["format_version"] = FORMAT_VERSION
         fh.attrs["stage"] = stage
@@ -86,7 +131,7 @@ def write_stage(
         fh.attrs["source"] = json.dumps([str(Path(s).resolve()) for s in sources])
         fh.attrs["source_sha256"] = digests
         fh.attrs["created"] = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
-        for key, value in (attrs or {}).items():
+        for key, value in attrs.items():
             fh.attrs[key] = json.dumps(value) if isinstance(value, (dict, list)) else value
     with atomic_path(path) as tmp, open(tmp, "wb") as out:
         out.write(image.getbuffer())
@@ -113,13 +158,21 @@ def read_stage(path: str | Path, stage: str | tuple[str, ...]) -> StageFile:
                     f"{path}: format version {version}, this bladder4d reads {FORMAT_VERSION}"
                 )
             data: dict[str, np.ndarray] = {}
-            fh.visititems(
-                lambda name, obj: data.__setitem__(name, obj[()])
-                if isinstance(obj, h5py.Dataset) else None
-            )
+            units: dict[str, str] = {}
+            descriptions: dict[str, str] = {}
+
+            def visit(name, obj):
+                if isinstance(obj, h5py.Dataset):
+                    data[name] = obj[()]
+                    for store, key in ((units, "units"), (descriptions, "description")):
+                        if key in obj.attrs:
+                            value = obj.attrs[key]
+                            store[name] = value.decode() if isinstance(value, bytes) else value
+
+            fh.visititems(visit)
     except OSError as exc:
         raise BadInput(f"{path}: not a readable HDF5 file ({exc})") from None
-    return StageFile(path, found, data, attrs)
+    return StageFile(path, found, data, attrs, units, descriptions)
 
 
 def same_inputs(path: str | Path, stage: str, config: dict, sources: list[Path]) -> bool:

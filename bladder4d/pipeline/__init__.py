@@ -1,14 +1,19 @@
 """Stage drivers: files in -> pure functions -> files out. The CLI, ``run`` and the batch
-workflow call these; each module is one stage."""
+workflow call these; each module is one stage. Imported on first use, so that the command
+line starts without loading torch."""
 
-from bladder4d.pipeline.common import check_outputs
-from bladder4d.pipeline.correlate import correlate_stage
-from bladder4d.pipeline.feature import feature_stage
-from bladder4d.pipeline.mesh import mesh_from, mesh_stage, read_mesh
-from bladder4d.pipeline.phantom import make_phantom
-from bladder4d.pipeline.run import run_all
-from bladder4d.pipeline.score import score_stage
-from bladder4d.pipeline.track import track_stage
+import importlib
 
-__all__ = ["check_outputs", "correlate_stage", "feature_stage", "make_phantom", "mesh_from",
-           "mesh_stage", "read_mesh", "run_all", "score_stage", "track_stage"]
+_WHERE = {
+    "check_outputs": "common", "correlate_stage": "correlate", "feature_stage": "feature",
+    "mesh_from": "mesh", "mesh_stage": "mesh", "read_mesh": "mesh",
+    "make_phantom": "phantom", "run_all": "run", "score_stage": "score",
+    "track_stage": "track",
+}
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str):
+    if name in _WHERE:
+        return getattr(importlib.import_module(f"bladder4d.pipeline.{_WHERE[name]}"), name)
+    raise AttributeError(f"module 'bladder4d.pipeline' has no attribute {name!r}")

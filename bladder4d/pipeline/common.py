@@ -1,8 +1,13 @@
-"""What every stage driver shares: output checks, progress bars, frame times."""
+"""What every stage driver shares: output checks, progress, warnings once, frame times."""
 
 from __future__ import annotations
 
+import contextlib
+import logging
+import re
 import sys
+import time
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -11,6 +16,8 @@ from bladder4d.io.atomic import (
     writable_target,
 )
 from bladder4d.io.nifti import frame_files
+
+log = logging.getLogger("bladder4d")
 
 
 def check_outputs(outputs, inputs) -> None:
@@ -26,14 +33,83 @@ def check_outputs(outputs, inputs) -> None:
     refuse_input_as_output(outputs, expanded)
 
 
-def progress_bar(total: int, desc: str, enabled: bool):
-    """A tqdm bar of ``total`` frames on stderr, shown on a terminal only."""
-    from tqdm import tqdm
+class Progress:
+    """Frame progress of a stage on stderr. On a terminal, a tqdm bar; elsewhere (a SLURM
+    log, a pipe) one line every ``every`` frames or ``seconds`` seconds and at the end: frame,
+    the figures given to :meth:`update`, elapsed time and ETA. Nothing when not ``enabled``."""
 
-    # disable=None: tqdm shows the bar only on a terminal (clean logs in pipelines and on clusters)
-    return tqdm(total=total, desc=desc, unit="frame", disable=None if enabled else True,
-                file=sys.stderr,
-                dynamic_ncols=True, leave=False)
+    def __init__(self, total: int, stage: str, enabled: bool, *, done: int = 0,
+                 every: int = 10, seconds: float = 30.0):
+        self.total, self.stage, self.enabled = total, stage, enabled
+        self.done, self.every, self.seconds = done, every, seconds
+        self.started = self.last = time.perf_counter()
+        self.first = done
+        self.bar = None
+        if enabled and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=stage, unit="frame", initial=done,
+                            file=sys.stderr, dynamic_ncols=True, leave=False)
+
+    def update(self, frame: int, **figures: float) -> None:
+        """One more frame (``frame``, its index in the sequence) is done."""
+        self.done += 1
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix(frame=frame, **{k: f"{v:.3f}" for k, v in figures.items()})
+            return
+        now = time.perf_counter()
+        if not self.enabled or not (self.done % self.every == 0 or self.done == self.total
+                                    or now - self.last >= self.seconds):
+            return
+        self.last = now
+        elapsed = now - self.started
+        rate = elapsed / max(self.done - self.first, 1)
+        shown = "".join(f", {k} {v:.3f}" for k, v in figures.items())
+        print(f"bladder4d {self.stage}: frame {frame} ({self.done}/{self.total}, "
+              f"{100 * self.done / self.total:.0f} %){shown}, {_duration(elapsed)} elapsed, "
+              f"ETA {_duration(rate * (self.total - self.done))}", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _duration(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
+
+
+@contextlib.contextmanager
+def warnings_once(stage: str) -> Iterator[None]:
+    """Within a stage, each kind of warning (the same message template, e.g. "kept the
+    largest of N components" on every frame) is shown once; at the end one line says how
+    many times it came."""
+    counts: dict[str, int] = {}
+
+    class Once(logging.Filter):
+        def filter(self, record: logging.LogRecord) -> bool:
+            if record.levelno != logging.WARNING:
+                return True
+            counts[record.msg] = counts.get(record.msg, 0) + 1
+            return counts[record.msg] == 1
+
+    once = Once()
+    log.addFilter(once)
+    try:
+        yield
+    finally:
+        log.removeFilter(once)
+        for template, n in counts.items():
+            if n > 1:
+                shown = re.sub(r"%[-+ #0-9.]*[sdfgrixe]", "...", template)
+                log.warning("%s: the warning \"%s\" came %d times in all (shown once)",
+                            stage, shown, n)
+
+
+def time_unit(seq) -> str:
+    """The unit of :func:`frame_times`: "s" when the header gives the frame interval's unit,
+    else "frame"."""
+    return "s" if seq.frame_interval else "frame"
 
 
 def frame_times(seq, frames) -> np.ndarray:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import os
 import time
 from pathlib import Path
@@ -11,12 +12,14 @@ import numpy as np
 
 from bladder4d.analysis import plots
 from bladder4d.analysis.correlation import (
+    breathing_phases,
+    distinct_curves,
     pearson_over_time,
-    phases,
     regional_curve,
+    spread_over_vertices,
     stable_and_deforming,
 )
-from bladder4d.analysis.report import write_report
+from bladder4d.analysis.report import write_report, write_subjects_report
 from bladder4d.errors import BadInput
 from bladder4d.geometry import signed_volume
 from bladder4d.io import atomic_path, read_stage, write_stage
@@ -29,7 +32,8 @@ from bladder4d.io.series import write_series
 from bladder4d.io.stagefile import StageFile
 from bladder4d.mesh import QuadMesh
 
-PER_VERTEX_SKIP = ("vertices", "faces", "frames", "time", "radius", "l0", "l1")
+PER_VERTEX_SKIP = ("vertices", "faces", "frames", "time", "radius", "l0", "l1",
+                   "mask_volume", "track_error")
 
 
 def feature_maps(stage: StageFile) -> dict[str, np.ndarray]:
@@ -71,76 +75,165 @@ def read_features(path: Path, feature: str, reference: int, vertex_ids=(), point
     return stage
 
 
+STRAIN_TYPE = {"strain": 0.0, "area_ratio": 1.0, "elongation": 1.0}  # and their rest values
+
+
+def time_axis(stage: StageFile) -> tuple[np.ndarray, str]:
+    """(T,) times of a stage file and their unit, "s" or "frame" (from the ``units``
+    attribute; a file without one: frame numbers when the times equal them)."""
+    times = stage["time"]
+    unit = stage.units.get("time") or ("frame" if np.array_equal(times, stage["frames"])
+                                       else "s")
+    return times, unit
+
+
+def subject_names(paths: list[Path]) -> list[str]:
+    """Short distinct names of features files: the folder of ``.../SUBJECT/features.h5``
+    (the file's stem otherwise), with more of the path where two would be the same."""
+    parts = []
+    for p in paths:
+        path = Path(os.path.abspath(p))
+        parts.append([*path.parent.parts[1:]] + ([] if path.stem == "features" else [path.stem]))
+    for depth in range(1, max(len(x) for x in parts) + 1):
+        names = ["-".join(x[-depth:]) for x in parts]
+        if len(set(names)) == len(names):
+            return names
+    return [f"{i}-{name}" for i, name in enumerate(names)]
+
+
 def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: int, ring: int,
                       vertex_ids=(), points=()) -> dict:
-    """Curves, regional evolution, pictures, VTU series and report of one features file,
-    written into ``outdir`` (an existing folder)."""
+    """Curves, regional evolution, phases, pictures, VTU series and report of one features
+    file, written into ``outdir`` (an existing folder)."""
     started = time.perf_counter()
     path = stage.path
     maps = feature_maps(stage)
     n_frames = len(stage["frames"])
-    time_s = stage["time"]
+    times, unit = time_axis(stage)
+    label = "time (s)" if unit == "s" else "frame"
     vertices = stage["vertices"]
     faces = stage.data.get("faces")
-    curves = {name: pearson_over_time(m, reference) for name, m in maps.items()}
-    volume = (np.array([signed_volume(v, np.concatenate([faces[:, [0, 1, 2]],
-                                                        faces[:, [0, 2, 3]]]))
-                        for v in vertices]) if faces is not None else None)
-    phase = phases(curves[feature], volume)
-    phase_frames = {"rest": reference, "max inspiration": phase["inspiration"],
-                    "max expiration": phase["expiration"]}
+    curves = {name: pearson_over_time(m, reference) for name, m in maps.items()
+              if name not in STRAIN_TYPE}
+    shown, left_out = distinct_curves(curves, first=feature)
+    deformation = {name: spread_over_vertices(maps[name] - rest)
+                   for name, rest in STRAIN_TYPE.items() if name in maps}
+    volumes = {}  # the first one gives the phases
+    if "mask_volume" in stage.data:
+        volumes["mask volume (voxel count x voxel volume)"] = stage["mask_volume"]
+    if faces is not None:
+        triangles = np.concatenate([faces[:, [0, 1, 2]], faces[:, [0, 2, 3]]])
+        volumes["tracked mesh volume"] = np.array([signed_volume(v, triangles)
+                                                   for v in vertices])
+    phase_source = next(iter(volumes), None)
+    found, at_rest = (breathing_phases(volumes[phase_source], reference) if phase_source
+                      else ({}, []))
+    phase_frames = {"rest": reference, **found}
     mesh = QuadMesh(vertices[0], faces) if faces is not None else None
     chosen = resolve_vertices(vertices[0], vertex_ids, points, path)
     stable, deforming = stable_and_deforming(maps[feature])
-    regions = {f"vertex {i}": i for i in chosen}
-    regions.update({f"most stable (vertex {stable})": stable,
-                    f"most deforming (vertex {deforming})": deforming})
-    regional = {name: regional_curve(maps[feature], mesh.ring(v, ring) if mesh else
-                                     np.array([v])) for name, v in regions.items()}
+    regions = {f"vertex_{i}": (i, f"vertex {i}") for i in chosen}
+    regions["most_stable"] = (stable, f"most stable (vertex {stable})")
+    regions["most_deforming"] = (deforming, f"most deforming (vertex {deforming})")
+    regional = {key: regional_curve(maps[feature], mesh.ring(v, ring) if mesh else
+                                    np.array([v])) for key, (v, _) in regions.items()}
     data = {f"correlation/{k}": v for k, v in curves.items()}
     data.update({f"regional/{k}": v for k, v in regional.items()})
-    data.update({"frames": stage["frames"], "time": time_s})
+    for name, (mean, spread) in deformation.items():
+        data[f"deformation/{name}_mean"], data[f"deformation/{name}_sd"] = mean, spread
+    if "mask_volume" in stage.data:
+        data["mask_volume"] = stage["mask_volume"]
+    data.update({"frames": stage["frames"], "time": times})
+    descriptions = {f"regional/{k}": f"mean {feature} over {text} and its {ring}-ring, "
+                    "divided by its reference value" for k, (_, text) in regions.items()}
+    descriptions.update({f"deformation/{n}_mean": f"{n} minus its rest value "
+                         f"{STRAIN_TYPE[n]:g}, mean over the vertices" for n in deformation})
+    descriptions.update({f"deformation/{n}_sd": f"{n}: standard deviation over the vertices"
+                         for n in deformation})
     write_stage(outdir / "correlation.h5", "correlation", data, sources=[path],
-                config=stage.config, attrs={"phases": phase_frames, "feature": feature})
+                config=stage.config, units={"time": unit},
+                attrs={"phases": phase_frames, "feature": feature,
+                       "phases_from": phase_source or "none (no volume)",
+                       "descriptions": descriptions})
     with atomic_path(outdir / "correlation.csv") as tmp, open(tmp, "w", newline="") as fh:
         writer = csv.writer(fh)
-        writer.writerow(["frame", "time_s", *curves])
+        writer.writerow(["frame", *(["time_s"] if unit == "s" else []), *curves])
         for i, t in enumerate(stage["frames"]):
-            writer.writerow([int(t), f"{time_s[i]:.6g}", *(f"{curves[k][i]:.8g}" for k in curves)])
-    label = "time (s)" if stage.config.get("phantom") or np.any(time_s != stage["frames"]) \
-        else "frame"
-    pngs = [plots.correlation_plot(outdir / "correlation.png", time_s, curves, label),
-            plots.regional_plot(outdir / "regional.png", time_s, regional, feature, label)]
+            writer.writerow([int(t), *([f"{times[i]:.6g}"] if unit == "s" else []),
+                             *(f"{curves[k][i]:.8g}" for k in curves)])
+    figures = [(plots.correlation_plot(outdir / "correlation.png", times, shown, label,
+                                       feature, deformation),
+                f"Pearson correlation of each frame's feature map with frame {reference}'s. "
+                f"Top: the {feature} feature on its own scale. Middle: against the other "
+                "features" + (f" (not shown: {'; '.join(f'{k}, {v}' for k, v in left_out.items())})"
+                              if left_out else "") + ". Bottom: strain-type features as their "
+                "change from rest, mean and spread over the vertices."),
+               (plots.regional_plot(outdir / "regional.png", times,
+                                    {regions[k][1]: v for k, v in regional.items()}, feature,
+                                    label),
+                f"The {feature} feature around chosen vertices (mean over the vertex and its "
+                f"{ring}-ring), divided by its value at frame {reference}.")]
+    if volumes:
+        error = stage.data.get("track_error")
+        spacing = stage.attrs.get("voxel_size_mm")
+        tolerance = 0.5 * float(np.mean(json.loads(spacing))) if spacing else None
+        figures.append((plots.quality_plot(outdir / "quality.png", times, label, volumes,
+                                           {k: v for k, v in phase_frames.items()
+                                            if k != "rest"}, error, tolerance),
+                        "Top: the organ's volume; the phases are its smallest (max "
+                        "inspiration) and largest (max expiration) mask volume other than the "
+                        "reference frame. Bottom: the tracking's mean distance to each frame's "
+                        "contour, with half a voxel marked."))
     if faces is not None:
-        pngs.append(plots.mesh_maps(outdir / "maps.png", vertices, faces, phase_frames,
-                                    maps[feature], feature))
-        write_series(outdir / "series", vertices, faces, maps, time_s)
+        figures.append((plots.mesh_maps(outdir / "maps.png", vertices, faces, phase_frames,
+                                        maps[feature], feature),
+                        f"The {feature} feature on the tracked mesh at the rest frame and the "
+                        "phases, from the front and the back (world mm, RAS+: R right, A "
+                        "anterior, S superior), and its difference to the rest."))
+        write_series(outdir / "series", vertices, faces, maps, times)
     corr = curves[feature]
     summary = {
         "output": str(outdir), "frames": n_frames, "vertices": int(vertices.shape[1]),
-        "feature": feature, "min_correlation": float(np.nanmin(corr)) if np.isfinite(corr).any()
-        else None, "min_correlation_frame": int(np.nanargmin(corr)) if np.isfinite(corr).any()
-        else None, "phases": phase_frames, "stable_vertex": stable,
+        "feature": feature, "time_unit": unit,
+        "min_correlation": float(np.nanmin(corr)) if np.isfinite(corr).any() else None,
+        "min_correlation_frame": int(np.nanargmin(corr)) if np.isfinite(corr).any() else None,
+        "phases": phase_frames, "phases_from": phase_source, "phases_at_rest": at_rest,
+        "stable_vertex": stable,
         "deforming_vertex": deforming, "seconds": time.perf_counter() - started,
     }
     if n_frames == 1:
         summary["note"] = "one frame: the correlation of a frame with itself is 1 by definition"
-    write_report(outdir / "report.html", path, summary, pngs, stage)
+    write_report(outdir / "report.html", stage, summary, figures, times, unit, corr)
     return summary
 
 
-def compare_subjects(summaries: list[dict], curves: list[np.ndarray], names: list[str],
-                     outdir: Path) -> Path:
-    """Inter-subject distances |min r_a - min r_b| of the correlation curves (CSV + heatmap)."""
-    mins = np.array([np.nanmin(c) if np.isfinite(c).any() else np.nan for c in curves])
-    matrix = np.abs(mins[:, None] - mins[None, :])
+def compare_subjects(stages: list[StageFile], summaries: list[dict], names: list[str],
+                     feature: str, outdir: Path) -> Path:
+    """Several subjects side by side: their correlation curves on one plot, a table (CSV and
+    a top-level report) of frames, minimum correlation, tracking error and volume change."""
+    rows, curves = [], {}
+    for name, stage, summary in zip(names, stages, summaries, strict=True):
+        times, unit = time_axis(stage)
+        r = read_stage(outdir / name / "correlation.h5", "correlation")[f"correlation/{feature}"]
+        curves[name] = (times, r)
+        volume = stage.data.get("mask_volume")
+        error = stage.data.get("track_error")
+        rows.append({"subject": name, "frames": summary["frames"],
+                     "min_correlation": summary["min_correlation"],
+                     "min_correlation_frame": summary["min_correlation_frame"],
+                     "contour_error_mean_mm": float(np.mean(error[1:])) if error is not None
+                     and len(error) > 1 else None,
+                     "volume_change_percent": float(100 * np.ptp(volume) / volume[0])
+                     if volume is not None else None})
+    units = {time_axis(s)[1] for s in stages}
+    label = "time (s)" if units == {"s"} else "frame"
+    figure = plots.subjects_plot(outdir / "subjects.png", curves, label, feature)
     with atomic_path(outdir / "subjects.csv") as tmp, open(tmp, "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(["subject", *names])
-        for name, row in zip(names, matrix, strict=True):
-            writer.writerow([name, *(f"{x:.6g}" for x in row)])
-    plots.heatmap(outdir / "subjects.png", matrix, names,
-                  "Inter-subject distance |min r_a - min r_b|")
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows({k: "" if v is None else f"{v:.6g}" if isinstance(v, float) else v
+                          for k, v in row.items()} for row in rows)
+    write_subjects_report(outdir / "report.html", rows, figure, feature)
     return outdir / "subjects.csv"
 
 
@@ -177,17 +270,13 @@ def correlate_stage(paths: list[Path], outdir: Path, feature: str, reference: in
             summary = correlate_subject(stages[0], folder, feature, reference, ring,
                                         vertex_ids, points)
             return {**summary, "output": str(outdir)}
-        names = [p.parent.name if p.stem in ("features",) else p.stem for p in paths]
-        if len(set(names)) != len(names):
-            names = [f"{i}_{n}" for i, n in enumerate(names)]
-        summaries, curves = [], []
+        names = subject_names(paths)
+        summaries = []
         for name, stage in zip(names, stages, strict=True):
             (folder / name).mkdir()
             summaries.append(correlate_subject(stage, folder / name, feature, reference, ring,
                                                vertex_ids, points))
-            curves.append(read_stage(folder / name / "correlation.h5", "correlation")
-                          [f"correlation/{feature}"])
-        compare_subjects(summaries, curves, names, folder)
+        compare_subjects(stages, summaries, names, feature, folder)
     return {"output": str(outdir), "subjects": names,
             "min_correlation": {n: s["min_correlation"] for n, s in zip(names, summaries,
                                                                          strict=True)}}

@@ -14,7 +14,13 @@ from bladder4d.io import open_sequence, read_stage, write_stage
 from bladder4d.io.nifti import frame_range
 from bladder4d.io.stagefile import sha256
 from bladder4d.mesh import QuadMesh
-from bladder4d.pipeline.common import check_outputs, frame_times, progress_bar
+from bladder4d.pipeline.common import (
+    Progress,
+    check_outputs,
+    frame_times,
+    time_unit,
+    warnings_once,
+)
 from bladder4d.pipeline.mesh import mesh_from, read_mesh
 
 log = logging.getLogger("bladder4d")
@@ -39,7 +45,9 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
         raise BadInput(f"{source}: {len(frames)} frame(s) selected; tracking needs at least 2")
     if mesh_path is not None:
         mesh = read_mesh(mesh_path)
-        mesh_record = {}
+        made = read_stage(mesh_path, ("mesh", "track"))  # its quality goes on to the report
+        mesh_record = json.loads(made.attrs.get("quality" if made.stage == "mesh" else
+                                                "mesh_quality", "{}"))
     else:
         mesh, mesh_record, _ = mesh_from(source, config, frames[0], label)
     sources = [source] + ([mesh_path] if mesh_path else [])
@@ -61,18 +69,17 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
     elif checkpoint.exists() and not resume:
         log.warning("%s: an unfinished run exists; --resume continues it", checkpoint)
 
-    bar = progress_bar(len(frames), "track", progress)
-    bar.update(len(state.frames) if state else 0)
+    bar = Progress(len(frames), "track", progress, done=len(state.frames) if state else 0)
 
     def on_frame(st: TrackState) -> None:
-        bar.update(1)
-        bar.set_postfix(frame=st.frames[-1], error_mm=f"{st.diagnostics['error'][-1]:.3f}")
+        bar.update(st.frames[-1], contour_error_mm=st.diagnostics["error"][-1])
         if len(st.frames) % config["track"]["checkpoint_every"] == 0:
             _write_track(checkpoint, st, mesh, seq, config, sources, mesh_record)
 
     try:
-        state = track_sequence(seq, mesh, frames, **track_options(config), state=state,
-                               on_frame=on_frame, device=device)
+        with warnings_once("track"):
+            state = track_sequence(seq, mesh, frames, **track_options(config), state=state,
+                                   on_frame=on_frame, device=device)
     finally:
         bar.close()
     _write_track(output, state, mesh, seq, config, sources, mesh_record)
@@ -110,4 +117,6 @@ def _write_track(path, state, mesh, seq, config, sources, mesh_record):
     if state.momenta is not None:
         data["momenta"] = state.momenta
     write_stage(path, "track", data, config=config, sources=sources,
-                attrs={"mesh_quality": mesh_record, "n_frames_sequence": seq.n_frames})
+                attrs={"mesh_quality": mesh_record, "n_frames_sequence": seq.n_frames,
+                       "voxel_size_mm": [float(s) for s in seq.spacing]},
+                units={"time": time_unit(seq)})
