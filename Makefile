@@ -18,7 +18,7 @@ install: $(STAMP)
 
 demo: $(STAMP)
 	$(VENV)/bin/bladder4d phantom demo/seq.nii.gz --config configs/quick.toml -q
-	$(VENV)/bin/bladder4d run demo/seq.nii.gz -o demo/out --config configs/quick.toml
+	$(VENV)/bin/bladder4d run demo/seq.nii.gz -o demo/out --truth demo/seq_truth.h5 --config configs/quick.toml
 	$(VENV)/bin/bladder4d score demo/out/track.h5 demo/seq_truth.h5 -q
 	@echo "results in demo/out: open demo/out/correlate/report.html"
 

@@ -165,17 +165,19 @@ def _point(text: str) -> tuple[float, float, float]:
 @click.option("--reference", type=click.IntRange(0), default=None, help="Reference frame index.")
 @click.option("--vertex", "vertex_ids", type=int, multiple=True, help="Vertex id (repeatable).")
 @click.option("--point", "points", multiple=True, help="World point X,Y,Z mm -> nearest vertex.")
+@click.option("--truth", type=click.Path(path_type=Path), default=None,
+              help="Phantom truth file: the report adds the vertex error against it.")
 @common
-def correlate(features, feature, reference, vertex_ids, points, output, config_path, **_):
+def correlate(features, feature, reference, vertex_ids, points, truth, output, config_path,
+              **_):
     """Correlation curves, regional evolution, plots, VTU series and report -> OUTDIR."""
     from bladder4d.pipeline import correlate_stage
 
     cfg = config_mod.load(config_path, {"correlate": {"reference": reference}})
     outdir = Path(output) if output else default_output(features[0], "_correlate")
     return correlate_stage(list(features), outdir, feature, cfg["correlate"]["reference"],
-                           cfg["correlate"]["ring"], vertex_ids, tuple(_point(p) for p in points))
-
-
+                           cfg["correlate"]["ring"], vertex_ids, tuple(_point(p) for p in points),
+                           truth)
 
 
 @main.command()
@@ -186,8 +188,10 @@ def correlate(features, feature, reference, vertex_ids, points, output, config_p
               help="Batch manifest: run one of its rows into OUTDIR/SUBJECT (job arrays).")
 @click.option("--index", type=click.IntRange(0), default=None, envvar="SLURM_ARRAY_TASK_ID",
               help="0-based row of --manifest (default: $SLURM_ARRAY_TASK_ID).")
+@click.option("--truth", type=click.Path(path_type=Path), default=None,
+              help="Phantom truth file of SOURCE: the report adds the vertex error.")
 @common
-def run(source, label, force, manifest, index, output, config_path, progress, **_):
+def run(source, label, force, manifest, index, truth, output, config_path, progress, **_):
     """The whole pipeline (mesh, track, feature, correlate) with the defaults -> OUTDIR.
 
     With --manifest and --index, runs that subject of a batch manifest (its own label and
@@ -214,7 +218,7 @@ def run(source, label, force, manifest, index, output, config_path, progress, **
         raise click.UsageError("missing SOURCE (or --manifest with --index)")
     cfg = config_mod.load(config_path)
     outdir = Path(output) if output else default_output(source, "_bladder4d")
-    return pipeline.run_all(Path(source), outdir, cfg, label, force, progress)
+    return pipeline.run_all(Path(source), outdir, cfg, label, force, progress, truth)
 
 
 @main.command()

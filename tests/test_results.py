@@ -112,3 +112,15 @@ def test_progress_lines_and_warnings_once_off_a_terminal(tracked, tmp_path):
     assert "(12/12, 100 %)" in progress[1]
     assert sum("kept the largest" in line for line in lines) == 2  # once, then the count
     assert any("came 12 times" in line for line in lines)
+
+
+def test_a_truth_file_adds_the_vertex_error_to_the_report(tracked, tmp_path):
+    out, _, _, truth, _ = tracked
+    result = invoke("correlate", out / "features.h5", "--truth", truth, "-o", tmp_path / "c",
+                    "-q")
+    assert result.exit_code == 0, result.output
+    corr = read_stage(tmp_path / "c" / "correlation.h5", "correlation")
+    score = pipeline.score_stage(out / "track.h5", truth, None)
+    assert np.allclose(corr["truth_error"], score["per_frame_mean_mm"], atol=1e-4)
+    assert "Vertex error against the known motion" in (tmp_path / "c" / "report.html"
+                                                        ).read_text()

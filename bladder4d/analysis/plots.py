@@ -154,10 +154,11 @@ def mesh_maps(path: Path, vertices: np.ndarray, faces: np.ndarray, frames: dict[
 
 def quality_plot(path: Path, time: np.ndarray, time_label: str, volumes: dict[str, np.ndarray],
                  phases: dict[str, int], contour_error: np.ndarray | None,
-                 tolerance_mm: float | None) -> Path:
+                 tolerance_mm: float | None, truth_error: np.ndarray | None = None) -> Path:
     """The organ's volume over time with the phases marked, and the tracking's per-frame
-    contour error against its tolerance (half a voxel)."""
-    rows = 2 if contour_error is not None else 1
+    contour error against its tolerance (half a voxel), with the vertex error against a
+    known motion when there is one."""
+    rows = 2 if contour_error is not None or truth_error is not None else 1
     fig, axes = plt.subplots(rows, 1, figsize=(9.5, 3.4 * rows), sharex=True, squeeze=False)
     ax = axes[0, 0]
     for (name, volume), (colour, line) in zip(volumes.items(), cycle(STYLES)):
@@ -168,9 +169,14 @@ def quality_plot(path: Path, time: np.ndarray, time_label: str, volumes: dict[st
     ax.set_title("organ volume; phases from the mask volume", fontsize=10)
     ax.grid(alpha=0.3)
     _legend_outside(ax)
-    if contour_error is not None:
+    if rows == 2:
         ax = axes[1, 0]
-        ax.plot(time, contour_error, color="k", marker="o", ms=3, label="mean contour error")
+        if contour_error is not None:
+            ax.plot(time, contour_error, color="k", marker="o", ms=3,
+                    label="mean contour error")
+        if truth_error is not None:
+            ax.plot(time, truth_error, color="tab:blue", marker="s", ms=3,
+                    label="mean vertex error against the truth")
         if tolerance_mm is not None:
             ax.axhline(tolerance_mm, color="tab:red", ls="--", lw=1,
                        label=f"half a voxel ({tolerance_mm:.2f} mm)")

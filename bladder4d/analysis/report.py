@@ -54,7 +54,8 @@ def _page(title: str, body: str) -> str:
 
 
 def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str]],
-                 times: np.ndarray, unit: str, correlation: np.ndarray) -> Path:
+                 times: np.ndarray, unit: str, correlation: np.ndarray,
+                 truth_error: np.ndarray | None = None) -> Path:
     """One subject: the summary with units, tracking and mesh quality, the figures with
     captions, a per-frame table, links to the data files and the parameters (folded)."""
     data = stage.data
@@ -86,6 +87,11 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
         rows.append(("Tracking: mean contour error",
                      f"{number(float(np.mean(error[1:])), 'mm')} over the frames; worst "
                      f"{number(float(error[worst]), 'mm')} at {_when(times, unit, worst)}"))
+    if truth_error is not None:
+        worst = int(np.argmax(truth_error))
+        rows.append(("Vertex error against the known motion",
+                     f"{number(float(np.mean(truth_error)), 'mm')} mean; worst frame "
+                     f"{number(float(truth_error[worst]), 'mm')} at {_when(times, unit, worst)}"))
     quality = json.loads(stage.attrs.get("mesh_quality", "{}") or "{}")
     if quality:
         repair = quality.get("topology_repair") or {}

@@ -33,7 +33,7 @@ UNITS = {
     "affine": "mm", "grid_shape": "voxel", "error": "mm", "affine_start": "mm",
     "momenta": "mm", "geodesic": "1", "thickness": "mm", "l0": "mm", "l1": "mm",
     "radius": "mm", "strain": "1", "area_ratio": "1", "elongation": "1",
-    "mask_volume": "mm^3", "track_error": "mm", "vertex_error_mean": "mm",
+    "mask_volume": "mm^3", "track_error": "mm", "truth_error": "mm", "vertex_error_mean": "mm",
     "vertex_error_max": "mm", "covariance/omnivariance": "mm^2",
     "anisotropy": "1", "linearity": "1", "planarity": "1", "sphericity": "1",
     "curvature": "1", "error_max": "mm", "error_p95": "mm", "loss": "mm^2",

@@ -31,6 +31,7 @@ from bladder4d.io.atomic import (
 from bladder4d.io.series import write_series
 from bladder4d.io.stagefile import StageFile
 from bladder4d.mesh import QuadMesh
+from bladder4d.pipeline.score import vertex_errors
 
 PER_VERTEX_SKIP = ("vertices", "faces", "frames", "time", "radius", "l0", "l1",
                    "mask_volume", "track_error")
@@ -102,7 +103,7 @@ def subject_names(paths: list[Path]) -> list[str]:
 
 
 def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: int, ring: int,
-                      vertex_ids=(), points=()) -> dict:
+                      vertex_ids=(), points=(), truth_error: np.ndarray | None = None) -> dict:
     """Curves, regional evolution, phases, pictures, VTU series and report of one features
     file, written into ``outdir`` (an existing folder)."""
     started = time.perf_counter()
@@ -143,6 +144,8 @@ def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: i
         data[f"deformation/{name}_mean"], data[f"deformation/{name}_sd"] = mean, spread
     if "mask_volume" in stage.data:
         data["mask_volume"] = stage["mask_volume"]
+    if truth_error is not None:
+        data["truth_error"] = truth_error
     data.update({"frames": stage["frames"], "time": times})
     descriptions = {f"regional/{k}": f"mean {feature} over {text} and its {ring}-ring, "
                     "divided by its reference value" for k, (_, text) in regions.items()}
@@ -179,11 +182,13 @@ def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: i
         tolerance = 0.5 * float(np.mean(json.loads(spacing))) if spacing else None
         figures.append((plots.quality_plot(outdir / "quality.png", times, label, volumes,
                                            {k: v for k, v in phase_frames.items()
-                                            if k != "rest"}, error, tolerance),
+                                            if k != "rest"}, error, tolerance, truth_error),
                         "Top: the organ's volume; the phases are its smallest (max "
                         "inspiration) and largest (max expiration) mask volume other than the "
                         "reference frame. Bottom: the tracking's mean distance to each frame's "
-                        "contour, with half a voxel marked."))
+                        "contour, with half a voxel marked"
+                        + (", and the mean vertex error against the known motion."
+                           if truth_error is not None else ".")))
     if faces is not None:
         figures.append((plots.mesh_maps(outdir / "maps.png", vertices, faces, phase_frames,
                                         maps[feature], feature),
@@ -203,7 +208,8 @@ def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: i
     }
     if n_frames == 1:
         summary["note"] = "one frame: the correlation of a frame with itself is 1 by definition"
-    write_report(outdir / "report.html", stage, summary, figures, times, unit, corr)
+    write_report(outdir / "report.html", stage, summary, figures, times, unit, corr,
+                 truth_error)
     return summary
 
 
@@ -259,16 +265,20 @@ def _check_outdir(outdir: Path, paths: list[Path]) -> None:
 
 
 def correlate_stage(paths: list[Path], outdir: Path, feature: str, reference: int, ring: int,
-                    vertex_ids=(), points=()) -> dict:
+                    vertex_ids=(), points=(), truth: Path | None = None) -> dict:
     """Correlate one features file, or several (one subfolder each and a comparison), into
     ``outdir``. Every input is checked before anything is written, and the folder is
     written whole: a temporary folder beside it, renamed onto it when complete."""
     stages = [read_features(p, feature, reference, vertex_ids, points) for p in paths]
-    _check_outdir(outdir, paths)
+    if truth is not None and len(paths) > 1:
+        raise BadInput("--truth: one features file at a time (the truth is one sequence's)")
+    truth_error = (vertex_errors(stages[0], truth, stages[0]["vertices"],
+                                 stages[0]["frames"]).mean(1) if truth is not None else None)
+    _check_outdir(outdir, [*paths, *([truth] if truth else [])])
     with atomic_folder(outdir) as folder:
         if len(paths) == 1:
             summary = correlate_subject(stages[0], folder, feature, reference, ring,
-                                        vertex_ids, points)
+                                        vertex_ids, points, truth_error)
             return {**summary, "output": str(outdir)}
         names = subject_names(paths)
         summaries = []

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,7 @@ from bladder4d.io import open_sequence, read_stage
 from bladder4d.io.atomic import (
     writable_target,
 )
+from bladder4d.io.stagefile import sha256
 from bladder4d.pipeline.common import check_outputs
 from bladder4d.pipeline.correlate import correlate_stage
 from bladder4d.pipeline.feature import feature_stage
@@ -19,14 +21,18 @@ from bladder4d.pipeline.track import track_stage
 
 
 def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: bool,
-            progress: bool = True) -> dict:
+            progress: bool = True, truth: Path | None = None) -> dict:
     """mesh -> track -> feature -> correlate into ``outdir``; a stage whose output exists and
-    was made from the same inputs and parameters is skipped (``force`` redoes it)."""
+    was made from the same inputs and parameters is skipped (``force`` redoes it). With a
+    phantom's ``truth`` file, the report adds the vertex error against the known motion."""
     from bladder4d.io.stagefile import same_inputs
 
     mesh_h5, track_h5, feat_h5 = outdir / "mesh.h5", outdir / "track.h5", outdir / "features.h5"
     check_outputs([mesh_h5, track_h5, feat_h5], [source])
     open_sequence(source, label=label, threshold=config["input"]["threshold"])  # before mkdir
+    if truth is not None and sha256(source) not in json.loads(
+            read_stage(truth, "phantom_truth").attrs.get("source_sha256", "[]")):
+        raise BadInput(f"{truth}: the truth of another sequence than {source}")
     writable_target(outdir, kind="folder")
     try:
         outdir.mkdir(parents=True, exist_ok=True)
@@ -48,7 +54,8 @@ def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: 
     if not fresh(feat_h5, "features", [source, track_h5]):
         feature_stage(source, feat_h5, config, track_h5, None, None, None, label, "cpu", progress)
     summary = correlate_stage([feat_h5], outdir / "correlate", "geodesic",
-                              config["correlate"]["reference"], config["correlate"]["ring"])
+                              config["correlate"]["reference"], config["correlate"]["ring"],
+                              truth=truth)
     done["correlation"] = "computed"
     tr = read_stage(track_h5, "track")
     return {"output": str(outdir), "stages": done, "frames": int(len(tr["frames"])),

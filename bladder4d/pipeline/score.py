@@ -13,22 +13,33 @@ from bladder4d.io import read_stage, write_stage
 from bladder4d.pipeline.common import check_outputs
 
 
+def vertex_errors(stage, truth_path: Path, positions: np.ndarray,
+                  frames: np.ndarray) -> np.ndarray:
+    """(T, N) mm: distance of tracked ``positions`` (T, N, 3) at ``frames`` from where the
+    known motion of the phantom truth file ``truth_path`` puts frame ``frames[0]``'s
+    points. ``stage`` (a track or features file) must come from that truth's sequence."""
+    truth = read_stage(truth_path, "phantom_truth")
+    tracked = json.loads(stage.attrs.get("source_sha256", "[]"))[:1]
+    if tracked and tracked[0] not in json.loads(truth.attrs.get("source_sha256", "[]")):
+        raise BadInput(f"{truth_path}: the truth of another sequence ({stage.path} was made "
+                       f"from {json.loads(stage.attrs['source'])[0]}, whose content differs)")
+    motion = phantom_mod.Motion.from_arrays(truth.data)
+    frames = np.asarray(frames).astype(int)
+    if frames.max() >= motion.n_frames:
+        raise BadInput(f"{truth_path}: has {motion.n_frames} frames, {stage.path} reaches "
+                       f"frame {frames.max()}: not this sequence's truth")
+    reference = (motion.inverse(positions[0], int(frames[0])) if frames[0]
+                 else positions[0])
+    true = np.stack([motion.forward(reference, int(t)) for t in frames])
+    return np.linalg.norm(positions - true, axis=-1)
+
+
 def score_stage(track_path: Path, truth_path: Path, output: Path | None) -> dict:
+    """Per-frame vertex error (mm) of a track against a phantom's truth -> score.h5."""
     check_outputs([output], [track_path, truth_path])
     tr = read_stage(track_path, "track")
-    truth = read_stage(truth_path, "phantom_truth")
-    tracked = json.loads(tr.attrs.get("source_sha256", "[]"))[:1]
-    if tracked and tracked[0] not in json.loads(truth.attrs.get("source_sha256", "[]")):
-        raise BadInput(f"{truth_path}: the truth of another sequence (the track was made from "
-                       f"{json.loads(tr.attrs['source'])[0]}, whose content differs)")
-    motion = phantom_mod.Motion.from_arrays(truth.data)
-    traj, frames = tr["trajectories"], tr["frames"].astype(int)
-    if frames.max() >= motion.n_frames:
-        raise BadInput(f"{truth_path}: has {motion.n_frames} frames, the track reaches frame "
-                       f"{frames.max()}: not this sequence's truth")
-    reference = motion.inverse(traj[0], int(frames[0])) if frames[0] else traj[0]
-    true = np.stack([motion.forward(reference, int(t)) for t in frames])
-    err = np.linalg.norm(traj - true, axis=-1)
+    frames = tr["frames"].astype(int)
+    err = vertex_errors(tr, truth_path, tr["trajectories"], frames)
     data = {"frames": frames, "vertex_error_mean": err.mean(1), "vertex_error_max": err.max(1)}
     if output is not None:
         write_stage(output, "score", data, sources=[track_path, truth_path])
