@@ -209,3 +209,27 @@ def test_every_soft_frog_organ_meshes_on_its_grid_and_on_oblique_thick_slices(
         assert mesh.signed_volume > 0
         assert (mesh.valence > 2).all()
         assert record["surface_distance_mean_mm"] <= 0.5 * seq.spacing.min()
+
+
+def test_frames_are_repaired_as_the_reference_and_never_cut():
+    from bladder4d.mesh.topology import organ_solid
+    from tests.conftest import ball
+
+    options = {"smoothing_mm": 0.5, "vertices": 342}
+    organ = ball(40, 14.0)
+    organ[19:21, 19:21, :] = False  # a tunnel
+    _, searched = organ_solid(organ, np.eye(4), topology="auto", **options)
+    # the reference frame's repair is tried first, and kept when it reaches genus 0
+    wider = ("closing", 2 * searched["radius_mm"])
+    solid, record = organ_solid(organ, np.eye(4), topology="auto", first=wider, **options)
+    assert record["radius_mm"] == wider[1] and record["euler_after"] == 2 == _euler(solid)
+    # a thin loop handle outside a ball: an opening cuts it away, a closing cannot fill it
+    g = np.indices((56, 56, 56)).astype(float) - 27.5
+    loop = (np.sqrt((g[0] - 12) ** 2 + g[1] ** 2) - 12) ** 2 + g[2] ** 2 <= 2.0**2
+    handled = (np.sqrt((g**2).sum(0)) <= 10) | loop
+    assert _euler(handled) == 0
+    cut, record = organ_solid(handled, np.eye(4), topology="sphere", **options)
+    assert record["operation"] == "opening" and (cut & ~handled).sum() == 0
+    kept, record = organ_solid(handled, np.eye(4), topology="auto", operations=("closing",),
+                               **options)
+    assert record["operation"] == "none" and (kept == handled).all()

@@ -67,6 +67,8 @@ def repair_topology(
     mode: str = "auto",
     edge_length_mm: float = 5.0,
     before: int | None = None,
+    first: tuple[str, float] | None = None,
+    operations: tuple[str, ...] = ("closing", "opening"),
 ) -> tuple[np.ndarray, dict]:
     """Close or cut the handles of ``solid`` (X, Y, Z) bool, one filled component.
 
@@ -77,7 +79,12 @@ def repair_topology(
     smallest change wins. Modes: ``sphere`` (genus 0, radius up to a quarter of the organ's
     smallest extent), ``auto`` (only handles smaller than about one edge: radius up to half of
     ``edge_length_mm``; larger handles, such as a torus's, stay), ``keep`` (no change).
-    ``before``: the solid's Euler characteristic when the caller knows it. Returns the mask and
+    ``before``: the solid's Euler characteristic when the caller knows it. ``first``: an
+    (operation, radius mm) tried before the search and kept when it reaches genus 0 within
+    the change cap: the frames of a sequence then get the same repair as the frame the mesh
+    was made from (consistent surfaces, one morphology instead of a search). ``operations``:
+    the candidates (closing only adds voxels: it fills tunnels but never cuts the organ's
+    thin parts away). Returns the mask and
     a record: Euler characteristic before/after, voxels changed, the operation and its
     radius (mm), the largest change (mm from the original surface). Raises BadInput in mode
     ``sphere`` when no candidate reaches genus 0.
@@ -102,8 +109,15 @@ def repair_topology(
     best = None  # (euler, -changed, radius, operation, mask)
     done: set[str] = set()  # operations that reached genus 0 or the change cap
     cap = MAX_CHANGE * solid.sum()
+    if first is not None and first[0] in operations:
+        candidate = _largest(morphology(solid, spacing, float(first[1]), first[0]))
+        changed = int((candidate ^ solid).sum())
+        euler = euler_of(candidate) if candidate.any() and changed <= cap else before
+        if euler >= 2:
+            best = (euler, -changed, float(first[1]), first[0], candidate)
+            radii = radii[:0]  # no search
     for radius in radii:
-        for operation in ("closing", "opening"):
+        for operation in operations:
             if operation in done:  # a larger radius only changes more
                 continue
             candidate = _largest(morphology(solid, spacing, float(radius), operation))
@@ -117,7 +131,7 @@ def repair_topology(
             key = (euler, -changed)
             if best is None or key > best[:2]:
                 best = (euler, -changed, float(radius), operation, candidate)
-        if len(done) == 2 or (best is not None and best[0] >= 2):
+        if len(done) == len(operations) or (best is not None and best[0] >= 2):
             break  # the smallest radius that reaches genus 0: larger ones change more
     if best is None or best[0] <= before or (mode == "sphere" and best[0] < 2):
         if mode == "sphere":
@@ -147,15 +161,18 @@ def describe_repair(record: dict) -> str:
 
 
 def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, topology: str,
-                  vertices: int, edge_length_mm: float = 0.0, name: str = "mask"):
+                  vertices: int, edge_length_mm: float = 0.0, name: str = "mask",
+                  first: tuple[str, float] | None = None,
+                  operations: tuple[str, ...] = ("closing", "opening")):
     """The organ as one filled solid (X, Y, Z) bool with the topology its mesh can carry, and
     that solid's smoothed marching-cubes surface (vertices (V, 3) world mm, triangles (F, 3)).
 
     The largest component, cavities filled (:func:`largest_component`), then
     :func:`repair_topology` judged on the surface that is meshed (marching cubes after the
     ``smoothing_mm`` Gaussian). The mesh's edge is ``edge_length_mm`` or, when 0, the edge of
-    ``vertices`` quads over that surface's area. Works on the organ's box. Returns (solid,
-    (verts, tris), repair record).
+    ``vertices`` quads over that surface's area; ``first`` a repair to try before the search
+    and ``operations`` the candidates (:func:`repair_topology`). Works on the organ's box.
+    Returns (solid, (verts, tris), repair record).
     """
     solid = largest_component(mask, name)
     spacing = voxel_sizes(affine)
@@ -181,7 +198,8 @@ def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, 
         edge_length_mm = float(np.sqrt(area / max(vertices, 1)))
     try:
         part, record = repair_topology(part, box_affine, euler_of, mode=topology,
-                                       edge_length_mm=edge_length_mm, before=before)
+                                       edge_length_mm=edge_length_mm, before=before,
+                                       first=first, operations=operations)
     except BadInput as exc:
         raise BadInput(f"{name}: {exc}") from None
     if record["voxels_changed"]:

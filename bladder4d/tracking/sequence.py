@@ -170,15 +170,25 @@ def track_sequence(
     frame_topology = ("sphere" if topology != "keep" and mesh.euler_characteristic == 2
                       else topology)
 
-    def clean(t):  # the frame as the mesh was made: one component, the same topology repair
+    first_repair: list[tuple[str, float]] = []  # the reference frame's repair
+
+    def clean(t):
+        """The frame cleaned as the mesh was made (one component), its handles closed: the
+        reference frame's closing is tried first, and the other frames are never opened (an
+        opening cuts thin parts of the organ away, which moves the target far more than a
+        tunnel does; the attachment does not need genus 0)."""
         options = {"smoothing_mm": smoothing_mm, "vertices": len(mesh.vertices),
-                   "edge_length_mm": edge_length_mm, "name": f"{seq.name} frame {t}"}
+                   "edge_length_mm": edge_length_mm, "name": f"{seq.name} frame {t}",
+                   "first": first_repair[0] if first_repair else None,
+                   "operations": ("closing",) if first_repair else ("closing", "opening")}
         try:
             solid, surface, record = organ_surface(seq.frame(t), seq.affine,
                                                    topology=frame_topology, **options)
         except BadInput:  # a frame that cannot be made genus 0: the attachment does not need it
             solid, surface, record = organ_surface(seq.frame(t), seq.affine, topology="auto",
                                                    **options)
+        if not first_repair:
+            first_repair.append((record["operation"], record["radius_mm"]))
         if record["voxels_changed"]:
             repaired.append(t)
         return solid, surface
