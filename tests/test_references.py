@@ -143,6 +143,10 @@ def test_the_feature_on_an_oblique_grid_matches_the_analytic_value():
     assert np.linalg.norm(field.centre) < 0.2  # the centroid, mapped through the affine
     assert f.mean() == pytest.approx(expected, rel=0.01)
     assert f.std() / f.mean() < 0.02
+    # pointwise: G is within one grid step of the truth (first-order upwind lengths), so f
+    # within (largest voxel side) / G of its value (measured 5.3 % against 12.7 % here)
+    thickness = field.radius / expected
+    assert np.abs(f - expected).max() / expected <= 1.5 / thickness
 
 
 def cube(offset=(0.0, 0.0, 0.0)):

@@ -151,8 +151,11 @@ def quad_remesh(
     request = max(4, vertices // 4)
     reached: set[int] = set()
 
+    sizes: list[int] = []  # vertex count of each extraction, valid or not
+
     def attempt(goal: int) -> QuadMesh | None:
         mesh = remove_degenerate(instant_meshes(verts, tris, goal))
+        sizes.append(len(mesh.vertices))
         if len(mesh.faces) and mesh.is_closed_manifold and (mesh.valence > 2).all():
             if mesh.euler_characteristic == expected_chi:
                 return mesh
@@ -162,11 +165,14 @@ def quad_remesh(
     best = None
     for _attempt in range(8):
         mesh = attempt(request)
+        ratio = sizes[-1] / vertices
         if mesh is not None:
-            ratio = len(mesh.vertices) / vertices
             best = mesh
             if 0.9 <= ratio <= 1.1:
                 break
+        if sizes[-1] and not 0.9 <= ratio <= 1.1:
+            # far from the count asked, valid or not: rescale the goal (Instant Meshes
+            # often gives about half the vertices asked on thin, lobed organs)
             request = max(4, int(round(request / ratio)))
         else:
             request += 1  # a neighbouring goal gives Instant Meshes another extraction
