@@ -154,7 +154,9 @@ def repair_topology(
 
 def describe_repair(record: dict) -> str:
     """One line for a repair record of :func:`repair_topology`."""
-    return (f"topology repaired by a {record['operation']} of {record['radius_mm']:.1f} mm "
+    article = "an" if record["operation"][0] in "aeiou" else "a"
+    return (f"topology repaired by {article} {record['operation']} of "
+            f"{record['radius_mm']:.1f} mm "
             f"(Euler characteristic {record['euler_before']} -> {record['euler_after']}, "
             f"{record['voxels_changed']} voxels changed, at most "
             f"{record['largest_change_mm']:.1f} mm from the surface)")
