@@ -280,3 +280,41 @@ def test_a_sequence_that_comes_back_to_rest_returns_the_vertices(tmp_path):
     assert max(score["per_frame_mean_mm"]) <= 0.5  # the goal for small breathing motion
     moved = np.linalg.norm(traj[2] - traj[0], axis=1).mean()
     assert moved > 1.0  # it did move in between
+
+
+def test_a_resumed_run_repairs_its_frames_as_an_uninterrupted_one(tmp_path):
+    """Frames of a thick-slice kidney need closings of their own; a resumed run must give
+    them the same repair (the first frame's tried first, closings only) as a run that was
+    not interrupted."""
+    import sys
+    from pathlib import Path
+
+    import nibabel as nib
+
+    from bladder4d import config, phantom
+    from tests.conftest import shared_file
+
+    labels_path = shared_file("frog/frog_labels.nii.gz")
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    from bench_track_real import lattice, organ_mask
+
+    cfg = config.load()
+    cfg["track"]["checkpoint_every"] = 1
+    image = nib.load(str(labels_path))
+    mask, mask_affine = organ_mask(np.asarray(image.dataobj), image.affine, 8, cfg)
+    known = phantom.organ_motion(mask, mask_affine, "large", 5, 8)
+    frames, affine = phantom.moving_frames(mask, mask_affine, known,
+                                           grid_affine=lattice("flipped 1x1x2.5"))
+    seq = tmp_path / "kidney.nii.gz"
+    nib.save(nib.Nifti1Image(frames, affine), str(seq))
+    pipeline.mesh_stage(seq, tmp_path / "mesh.h5", cfg, 0, None, None)
+    pipeline.track_stage(seq, tmp_path / "full.h5", cfg, tmp_path / "mesh.h5", "0:5", None,
+                         False, False)
+    pipeline.track_stage(seq, tmp_path / "part.h5", cfg, tmp_path / "mesh.h5", "0:3", None,
+                         False, False)
+    (tmp_path / "part.h5").rename(tmp_path / "resumed.h5.partial")
+    pipeline.track_stage(seq, tmp_path / "resumed.h5", cfg, tmp_path / "mesh.h5", "0:5", None,
+                         True, False)
+    full = read_stage(tmp_path / "full.h5", "track")["trajectories"]
+    resumed = read_stage(tmp_path / "resumed.h5", "track")["trajectories"]
+    assert np.allclose(full, resumed, atol=1e-6)

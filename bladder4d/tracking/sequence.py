@@ -165,7 +165,7 @@ def track_sequence(
         return [Target.from_surface(verts - centre, tris, torch_dtype, device,
                                     scales["attachment_cell_mm"] * f) for f in levels]
 
-    repaired: list[int] = []
+    repaired: set[int] = set()
     # the frames get the topology of the mesh: genus 0 when the mesh was made a sphere
     frame_topology = ("sphere" if topology != "keep" and mesh.euler_characteristic == 2
                       else topology)
@@ -190,10 +190,16 @@ def track_sequence(
         if not first_repair:
             first_repair.append((record["operation"], record["radius_mm"]))
         if record["voxels_changed"]:
-            repaired.append(t)
+            repaired.add(t)
         return solid, surface
 
+    anchored = mode == "anchored"
     reference = None
+    if state.frames and any(t not in done for t in frames):
+        # resumed: the first frame is cleaned first, as in an uninterrupted run, so that the
+        # later frames get its repair; then the reference contour is rebuilt
+        first = clean(state.frames[0])
+        reference = contour(*(first if anchored else clean(state.frames[-1])))
     for t in frames:
         if t in done:
             continue
@@ -216,10 +222,6 @@ def track_sequence(
                 on_frame(state)
             continue
         target = contour(solid, surface)
-        anchored = mode == "anchored"
-        if reference is None:  # resumed: rebuild the reference contour
-            ref_frame = state.frames[0] if anchored else state.frames[-1]
-            reference = contour(*clean(ref_frame))
         start = mesh.vertices if anchored else state.trajectories[-1]
         as_t = lambda a: torch.as_tensor(a, dtype=torch_dtype, device=device)  # noqa: E731
         vertices_t = as_t(start - centre)
