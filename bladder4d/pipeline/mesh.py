@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from pathlib import Path
@@ -60,11 +61,17 @@ def write_mesh(path: Path, mesh: QuadMesh, record: dict, config: dict, sources, 
                 config=config, sources=sources, attrs={"quality": record})
 
 
-def read_mesh(path: Path) -> QuadMesh:
+def read_mesh(path: Path, with_quality: bool = False):
+    """The frame-0 quad mesh of a mesh.h5 (or a track.h5's first frame); with
+    ``with_quality``, also its quality record (the mesh stage's, {} when absent)."""
     stage = read_stage(path, ("mesh", "track"))
     if stage.stage == "track":
-        return QuadMesh(stage["trajectories"][0], stage["faces"])
-    return QuadMesh(stage["vertices"], stage["faces"])
+        mesh = QuadMesh(stage["trajectories"][0], stage["faces"])
+        quality = stage.attrs.get("mesh_quality", "{}")
+    else:
+        mesh = QuadMesh(stage["vertices"], stage["faces"])
+        quality = stage.attrs.get("quality", "{}")
+    return (mesh, json.loads(quality)) if with_quality else mesh
 
 
 def mesh_stage(source: Path, output: Path, config: dict, frame: int, label: int | None,

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +16,7 @@ from bladder4d.pipeline.common import check_outputs
 from bladder4d.pipeline.correlate import correlate_stage
 from bladder4d.pipeline.feature import feature_stage
 from bladder4d.pipeline.mesh import mesh_stage
+from bladder4d.pipeline.score import read_truth
 from bladder4d.pipeline.track import track_stage
 
 
@@ -30,9 +30,8 @@ def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: 
     mesh_h5, track_h5, feat_h5 = outdir / "mesh.h5", outdir / "track.h5", outdir / "features.h5"
     check_outputs([mesh_h5, track_h5, feat_h5], [source])
     open_sequence(source, label=label, threshold=config["input"]["threshold"])  # before mkdir
-    if truth is not None and sha256(source) not in json.loads(
-            read_stage(truth, "phantom_truth").attrs.get("source_sha256", "[]")):
-        raise BadInput(f"{truth}: the truth of another sequence than {source}")
+    if truth is not None:  # before minutes of work
+        read_truth(truth, sha256(source), f"the input is {source}")
     writable_target(outdir, kind="folder")
     try:
         outdir.mkdir(parents=True, exist_ok=True)

@@ -13,16 +13,27 @@ from bladder4d.io import read_stage, write_stage
 from bladder4d.pipeline.common import check_outputs
 
 
+def read_truth(truth_path: Path, sequence_sha256: str | None, made_from: str):
+    """The phantom truth file ``truth_path``, refused when it is the truth of another sequence
+    than the one whose SHA-256 is ``sequence_sha256`` (None: not checked); ``made_from``
+    says which sequence in the message."""
+    truth = read_stage(truth_path, "phantom_truth")
+    if sequence_sha256 is not None and sequence_sha256 not in json.loads(
+            truth.attrs.get("source_sha256", "[]")):
+        raise BadInput(f"{truth_path}: the truth of another sequence ({made_from}, whose "
+                       "content differs)")
+    return truth
+
+
 def vertex_errors(stage, truth_path: Path, positions: np.ndarray,
                   frames: np.ndarray) -> np.ndarray:
     """(T, N) mm: distance of tracked ``positions`` (T, N, 3) at ``frames`` from where the
     known motion of the phantom truth file ``truth_path`` puts frame ``frames[0]``'s
     points. ``stage`` (a track or features file) must come from that truth's sequence."""
-    truth = read_stage(truth_path, "phantom_truth")
     tracked = json.loads(stage.attrs.get("source_sha256", "[]"))[:1]
-    if tracked and tracked[0] not in json.loads(truth.attrs.get("source_sha256", "[]")):
-        raise BadInput(f"{truth_path}: the truth of another sequence ({stage.path} was made "
-                       f"from {json.loads(stage.attrs['source'])[0]}, whose content differs)")
+    truth = read_truth(truth_path, tracked[0] if tracked else None,
+                       f"{stage.path} was made from {json.loads(stage.attrs['source'])[0]}"
+                       if tracked else "")
     motion = phantom_mod.Motion.from_arrays(truth.data)
     frames = np.asarray(frames).astype(int)
     if frames.max() >= motion.n_frames:

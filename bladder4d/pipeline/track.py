@@ -44,10 +44,7 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
     if len(frames) < 2:
         raise BadInput(f"{source}: {len(frames)} frame(s) selected; tracking needs at least 2")
     if mesh_path is not None:
-        mesh = read_mesh(mesh_path)
-        made = read_stage(mesh_path, ("mesh", "track"))  # its quality goes on to the report
-        mesh_record = json.loads(made.attrs.get("quality" if made.stage == "mesh" else
-                                                "mesh_quality", "{}"))
+        mesh, mesh_record = read_mesh(mesh_path, with_quality=True)  # quality: for the report
     else:
         mesh, mesh_record, _ = mesh_from(source, config, frames[0], label)
     sources = [source] + ([mesh_path] if mesh_path else [])
