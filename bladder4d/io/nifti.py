@@ -5,6 +5,7 @@ Everything downstream of this module speaks world millimetres (the NIfTI affine'
 
 from __future__ import annotations
 
+import functools
 import glob as globmod
 import gzip
 import re
@@ -178,6 +179,17 @@ def _load(path: Path):
     return img
 
 
+@functools.lru_cache(maxsize=64)
+def _decompressed_size(path: str, size: int, mtime_ns: int) -> int:
+    """Bytes of a gzip file's data, by one streaming pass (gzip checks its CRC and length);
+    keyed on the file's size and modification time too, so a changed file is read anew."""
+    total = 0
+    with gzip.open(path, "rb") as fh:
+        while block := fh.read(1 << 24):
+            total += len(block)
+    return total
+
+
 def check_complete(path: Path, img) -> None:
     """Refuse a truncated or corrupt image file before any work starts.
 
@@ -192,10 +204,8 @@ def check_complete(path: Path, img) -> None:
     expected = int(offset) + int(np.prod(img.shape, dtype=np.int64)) * dtype.itemsize
     try:
         if str(path).lower().endswith(".gz"):
-            size = 0
-            with gzip.open(path, "rb") as fh:
-                while block := fh.read(1 << 24):
-                    size += len(block)
+            info = path.stat()  # a file read through once in this process is not read again
+            size = _decompressed_size(str(path.resolve()), info.st_size, info.st_mtime_ns)
         else:
             size = path.stat().st_size
     except (OSError, EOFError, zlib.error) as exc:
