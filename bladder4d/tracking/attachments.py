@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from bladder4d.tracking.kernels import gaussian, sq_distances
+from bladder4d.tracking.kernels import gaussian, sq_distances, thin_matmul
 
 _CELL_OFFSET = 1 << 20  # cell indices are shifted by this to key them as non-negative int64
 
@@ -134,41 +134,56 @@ def _varifold_product(c1, t1, c2, t2, width):
 
 class VarifoldProduct(torch.autograd.Function):
     """sum_ij K_ij F_ij with K = exp(-|c1_i - c2_j|^2 / w^2) and F = (t1 * [1,1,1,2,2,2]) t2^T,
-    for centres c (n, 3) and tensors t (n, 6), with the gradient written out (M = K * F):
+    for centres c (n, 3) and tensors t (n, 6), with the gradient written out. Neither F nor
+    M = K * F is formed: every sum over j is one thin product of K, with D = [1,1,1,2,2,2],
 
-      d/dc1 = -(2 / w^2) (diag(M 1) c1 - M c2),   d/dt1 = (K t2) * [1,1,1,2,2,2],
+      value = sum_i (t1 D)_i . (K t2)_i,          d/dt1 = (K t2) D,
+      d/dc1 = -(2 / w^2) (diag(M 1) c1 - M c2),   M 1 = rows of (t1 D) . (K t2),
+      (M c2)_i = sum_a (t1 D)_ia (K (t2_a c2))_i,
 
     and the transposed forms for c2, t2. The attachment is the other hot loop of a
-    registration: one kernel matrix and two matmuls each way instead of autograd's ~20 passes
-    over the (n1, n2) matrices (tests check it against autograd of the plain expression).
+    registration: one kernel matrix and one thin product each way (tests check it against
+    autograd of the plain expression).
     """
 
     @staticmethod
     def forward(ctx, c1, t1, c2, t2, width):
         double = torch.tensor([1.0, 1.0, 1.0, 2.0, 2.0, 2.0], dtype=t1.dtype, device=t1.device)
         k = gaussian(c1, c2, width)
-        m = torch.mul(k, (t1 * double) @ t2.T)
-        ctx.save_for_backward(c1, t1, c2, t2, k, m, double)
+        kt2 = thin_matmul(k, t2)
+        ctx.save_for_backward(c1, t1, c2, t2, k, kt2, double)
         ctx.width = width
-        ctx.same = c1 is c2 and t1 is t2   # the self term: M is symmetric
-        return m.sum()
+        ctx.same = c1 is c2 and t1 is t2   # the self term: K is symmetric
+        return (t1 * double * kt2).sum()
+
+    @staticmethod
+    def _side(k, c1, t1d, c2, t2, kt2, s):
+        """Gradient of sum K F w.r.t. c1 (times ``s``), from K t2 = ``kt2`` and K (t2 c2^T);
+        ``t1d`` = t1 D."""
+        kt2c2 = thin_matmul(k, (t2[:, :, None] * c2[:, None, :]).reshape(len(c2), 18))
+        row_sums = (t1d * kt2).sum(1, keepdim=True)
+        m_c2 = (t1d[:, :, None] * kt2c2.reshape(len(c1), 6, 3)).sum(1)
+        return s * (row_sums * c1 - m_c2)
 
     @staticmethod
     def backward(ctx, grad):
-        c1, t1, c2, t2, k, m, double = ctx.saved_tensors
+        c1, t1, c2, t2, k, kt2, double = ctx.saved_tensors
         s = -2.0 / ctx.width**2 * grad
         need = ctx.needs_input_grad
         grads = [None] * 5
+        t1d = t1 * double
         if ctx.same or need[0]:
-            grads[0] = s * (m.sum(1, keepdim=True) * c1 - m @ c2)
+            grads[0] = VarifoldProduct._side(k, c1, t1d, c2, t2, kt2, s)
         if ctx.same or need[1]:
-            grads[1] = grad * (k @ t2) * double
-        if ctx.same:  # one tensor on both sides: M is symmetric, both sides give the same
+            grads[1] = grad * kt2 * double
+        if ctx.same:  # one tensor on both sides: K is symmetric, both sides give the same
             return 2 * grads[0], 2 * grads[1], None, None, None
-        if need[2]:
-            grads[2] = s * (m.sum(0)[:, None] * c2 - m.T @ c1)
-        if need[3]:
-            grads[3] = grad * (k.T @ (t1 * double))
+        if need[2] or need[3]:
+            kt1 = thin_matmul(k.T, t1)
+            if need[2]:
+                grads[2] = VarifoldProduct._side(k.T, c2, t2 * double, c1, t1, kt1, s)
+            if need[3]:
+                grads[3] = grad * kt1 * double
         return tuple(grads)
 
 

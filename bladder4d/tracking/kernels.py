@@ -13,6 +13,22 @@ def _expanded_sq_distances(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return d.addmm_(x, y.T, alpha=-2.0)
 
 
+def thin_matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a @ b for a large matrix a (n, m) and a thin one b (m, k), k <= ~9 (momenta, points,
+    varifold tensors against a kernel matrix), in the form that the CPU's GEMM runs fast.
+
+    MKL's float32 GEMM is slow on these shapes as written: measured on one core, a 1594^2
+    kernel matrix times (1594, 3) takes 3.1 ms, its transpose 8.0 ms, against 0.9 ms as
+    three matrix-vector products and 0.6 ms as (b^T a^T)^T when a is a transposed view; the
+    same order of gains on 1594 x 310 and 4300^2. Same numbers up to summation order.
+    """
+    if a.device.type != "cpu":
+        return a @ b
+    if not a.T.is_contiguous() and b.shape[1] <= 3:
+        return torch.stack([a.mv(column) for column in b.T], 1)
+    return (b.T @ a.T).T
+
+
 def sq_distances(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """(N, M) squared distances between x (N, 3) and y (M, 3), clamped at 0.
 
@@ -28,7 +44,14 @@ _EXP_FLOOR = -30.0
 
 
 def gaussian(x: torch.Tensor, y: torch.Tensor, sigma: float) -> torch.Tensor:
-    """(N, M) Gaussian kernel matrix, exp(-|x_i - y_j|^2 / sigma^2) (Deformetrica's convention),
-    in the distances' buffer; entries below exp(-30) ~ 1e-13 are 1e-13. A distance a hair
-    below 0 (round-off) moves K by ~1e-7."""
-    return _expanded_sq_distances(x, y).mul_(-1.0 / sigma**2).clamp_(min=_EXP_FLOOR).exp_()
+    """(N, M) Gaussian kernel matrix, exp(-|x_i - y_j|^2 / sigma^2) (Deformetrica's convention).
+
+    The exponent is one matmul of the augmented coordinates [2 x / s^2, -|x|^2 / s^2, -1 / s^2]
+    and [y, 1, |y|^2], s = sigma (no (N, M) temporaries besides the result); entries below
+    exp(-30) ~ 1e-13 are 1e-13. A distance a hair below 0 (round-off) moves K by ~1e-7.
+    """
+    s = 1.0 / sigma**2
+    ones = x.new_ones((len(x), 1))
+    left = torch.cat([x * (2 * s), -s * x.pow(2).sum(1, keepdim=True), -s * ones], 1)
+    right = torch.cat([y, y.new_ones((len(y), 1)), y.pow(2).sum(1, keepdim=True)], 1)
+    return (left @ right.T).clamp_(min=_EXP_FLOOR).exp_()

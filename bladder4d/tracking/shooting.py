@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from torchdiffeq import odeint
 
-from bladder4d.tracking.kernels import gaussian
+from bladder4d.tracking.kernels import gaussian, thin_matmul
 
 METHODS = ("euler", "midpoint", "rk4")
 
@@ -59,7 +59,7 @@ class ShootingRHS(torch.autograd.Function):
         g = gaussian(x, q, sigma)
         ctx.save_for_backward(q, mu, x, k, w, g)
         ctx.s = 1.0 / sigma**2
-        return dq, dmu, g @ mu
+        return dq, dmu, thin_matmul(g, mu)
 
     @staticmethod
     def backward(ctx, a, b, c):
@@ -67,15 +67,15 @@ class ShootingRHS(torch.autograd.Function):
         s2 = 2 * ctx.s
         d = (b * q).sum(1, keepdim=True) - b @ q.T          # D_ij = b_i.q_i - b_i.q_j
         kd = k * d
-        grad_mu = k @ a + s2 * ((kd + kd.T) @ mu) + g.T @ c
+        grad_mu = k @ a + s2 * ((kd + kd.T) @ mu) + thin_matmul(g.T, c)
         p = k * (a @ mu.T)
         wd = w * d
         sym = p + p.T + s2 * (wd + wd.T)
         r = g * (c @ mu.T)
         grad_q = (s2 * (w.sum(1, keepdim=True) * b - w @ b)
                   - s2 * (sym.sum(1, keepdim=True) * q - sym @ q)
-                  + s2 * (r.T @ x - r.sum(0)[:, None] * q))
-        grad_x = -s2 * (r.sum(1, keepdim=True) * x - r @ q)
+                  + s2 * (thin_matmul(r.T, x) - r.sum(0)[:, None] * q))
+        grad_x = -s2 * (r.sum(1, keepdim=True) * x - thin_matmul(r, q))
         return grad_q, grad_mu, grad_x, None
 
 
@@ -117,10 +117,65 @@ def shoot(
     return end[:n], end[n : 2 * n], (end[2 * n :] if points is not None else None)
 
 
+class JacobianRHS(torch.autograd.Function):
+    """(dq/dt, dmu/dt, dx/dt, dJ/dt) of the geodesic with carried points x (M, 3) and their flow
+    Jacobians J (M, 3, 3): dJ/dt = A J, A_m = Dv(x_m) = -2s sum_i G_mi mu_i (x_m - q_i)^T,
+    s = 1 / sigma^2, G = K(x, q). The kernel G is built once for both x and J, and the backward
+    pass is written out: for a cotangent C (M, 3, 3) of dJ/dt, with E_m = C_m J_m^T,
+    e_m = E_m x_m and H_mi = mu_i . E_m (x_m - q_i),
+
+      d/dJ  = A^T C
+      d/dmu = -2s (G^T e - (sum_m G_mi E_m) q_i)
+      d/dx  = -2s E_m^T dx_m,    d/dq = 2s (sum_m G_mi E_m)^T mu_i,
+
+    plus the kernel's own derivative, which joins that of :class:`ShootingRHS` with
+    R = G * (c mu^T - 2s H) in place of G * (c mu^T). Tests check it against autograd.
+    """
+
+    @staticmethod
+    def forward(ctx, q, mu, x, jac, sigma):
+        n, m = len(q), len(x)
+        k, w, dq, dmu = _rhs_terms(q, mu, sigma)
+        g = gaussian(x, q, sigma)
+        dx = thin_matmul(g, mu)
+        moments = thin_matmul(g, (mu[:, :, None] * q[:, None, :]).reshape(n, 9))  # G mu q^T
+        grad_v = (-2.0 / sigma**2) * (dx[:, :, None] * x[:, None, :] - moments.view(m, 3, 3))
+        ctx.save_for_backward(q, mu, x, jac, k, w, g, dx, grad_v)
+        ctx.s = 1.0 / sigma**2
+        return dq, dmu, dx, grad_v @ jac
+
+    @staticmethod
+    def backward(ctx, a, b, c, cj):
+        q, mu, x, jac, k, w, g, dx, grad_v = ctx.saved_tensors
+        a, b, c, cj = (torch.zeros_like(t) if g_ is None else g_
+                       for g_, t in ((a, q), (b, mu), (c, x), (cj, jac)))
+        s2 = 2 * ctx.s
+        n, m = len(q), len(x)
+        big_e = cj @ jac.transpose(-1, -2)                                  # (M, 3, 3)
+        e = (big_e @ x[:, :, None]).squeeze(-1)                             # (M, 3)
+        mq = (mu[:, :, None] * q[:, None, :]).reshape(n, 9)
+        h = e @ mu.T - big_e.reshape(m, 9) @ mq.T                           # (M, N)
+        ge = thin_matmul(g.T, big_e.reshape(m, 9)).reshape(n, 3, 3)         # sum_m G_mi E_m
+        d = (b * q).sum(1, keepdim=True) - b @ q.T                          # D_ij = b_i.(q_i - q_j)
+        kd = k * d
+        grad_mu = (k @ a + s2 * ((kd + kd.T) @ mu) + thin_matmul(g.T, c)
+                   - s2 * (thin_matmul(g.T, e) - (ge @ q[:, :, None]).squeeze(-1)))
+        p = k * (a @ mu.T)
+        wd = w * d
+        sym = p + p.T + s2 * (wd + wd.T)
+        r = g * (c @ mu.T - s2 * h)
+        grad_q = (s2 * (w.sum(1, keepdim=True) * b - w @ b)
+                  - s2 * (sym.sum(1, keepdim=True) * q - sym @ q)
+                  + s2 * (thin_matmul(r.T, x) - r.sum(0)[:, None] * q)
+                  + s2 * (ge.transpose(-1, -2) @ mu[:, :, None]).squeeze(-1))
+        grad_x = (-s2 * (r.sum(1, keepdim=True) * x - thin_matmul(r, q))
+                  - s2 * (big_e.transpose(-1, -2) @ dx[:, :, None]).squeeze(-1))
+        return grad_q, grad_mu, grad_x, grad_v.transpose(-1, -2) @ cj, None
+
+
 class _GeodesicWithJacobians(torch.nn.Module):
-    """The geodesic's right-hand side with points x (M, 3) and their flow Jacobians J (M, 3, 3):
-    dJ/dt = Dv(x) J, Dv(x) = -(2 / sigma^2) sum_i K(x, q_i) mu_i (x - q_i)^T. State
-    [q; mu; x; J as (3M, 3) rows]."""
+    """The geodesic's right-hand side with points x (M, 3) and their flow Jacobians J (M, 3, 3)
+    (:class:`JacobianRHS`), on one stacked state [q; mu; x; J as (3M, 3) rows]."""
 
     def __init__(self, sigma: float, n_controls: int, n_points: int):
         super().__init__()
@@ -128,13 +183,10 @@ class _GeodesicWithJacobians(torch.nn.Module):
 
     def forward(self, t, state):
         n, m = self.n, self.m
-        q, mu, x = state[:n], state[n : 2 * n], state[2 * n : 2 * n + m]
-        jac = state[2 * n + m :].view(m, 3, 3)
-        dq, dmu, dx = ShootingRHS.apply(q, mu, x, self.sigma)
-        g = gaussian(x, q, self.sigma)
-        moments = g @ (mu[:, :, None] * q[:, None, :]).reshape(n, 9)      # sum K mu q^T
-        grad_v = (-2.0 / self.sigma**2) * (dx[:, :, None] * x[:, None, :] - moments.view(m, 3, 3))
-        return torch.cat([dq, dmu, dx, (grad_v @ jac).reshape(3 * m, 3)])
+        dq, dmu, dx, djac = JacobianRHS.apply(state[:n], state[n : 2 * n],
+                                              state[2 * n : 2 * n + m],
+                                              state[2 * n + m :].view(m, 3, 3), self.sigma)
+        return torch.cat([dq, dmu, dx, djac.reshape(3 * m, 3)])
 
 
 def shoot_jacobians(
