@@ -233,3 +233,36 @@ def test_frames_are_repaired_as_the_reference_and_never_cut():
     kept, record = organ_solid(handled, np.eye(4), topology="auto", operations=("closing",),
                                **options)
     assert record["operation"] == "none" and (kept == handled).all()
+
+
+def test_every_frame_gets_the_reference_frames_repair_needed_or_not():
+    """A frame with no handle still gets the reference frame's closing (so that all targets
+    are processed alike), and a frame that still has one is closed further."""
+    from bladder4d.mesh.topology import organ_solid
+    from tests.conftest import ball
+
+    options = {"smoothing_mm": 0.5, "vertices": 342, "operations": ("closing",)}
+    organ = ball(40, 14.0)
+    organ[19:21, 19:21, 30:] = False  # a narrow well: genus 0, but a closing fills it
+    assert _euler(organ) == 2
+    solid, record = organ_solid(organ, np.eye(4), topology="sphere", **options)
+    assert record["voxels_changed"] == 0 and (solid == organ).all()
+    solid, record = organ_solid(organ, np.eye(4), topology="sphere",
+                                always=("closing", 2.0), **options)
+    assert record["operation"] == "closing" and record["radius_mm"] == 2.0
+    assert record["voxels_changed"] == int((solid ^ organ).sum()) > 0
+    assert solid[19:21, 19:21, 30:33].all()  # the well is filled as the reference's was
+    tunnel = ball(40, 14.0)
+    tunnel[19:21, 19:21, :] = False
+    solid, record = organ_solid(tunnel, np.eye(4), topology="sphere",
+                                always=("closing", 0.5), **options)  # too small to fill it
+    assert record["euler_after"] == 2 == _euler(solid) and record["radius_mm"] > 0.5
+
+
+def test_tracked_contours_are_smoothed_per_axis_up_to_a_share_of_the_attachment():
+    from bladder4d.tracking.sequence import SMOOTHING_PER_WIDTH, contour_smoothing
+
+    sigma = contour_smoothing(np.array([1.0, 1.0, 3.0]), voxels=0.75, attachment_width_mm=4.0)
+    assert np.allclose(sigma * [1.0, 1.0, 3.0], [0.75, 0.75, SMOOTHING_PER_WIDTH * 4.0])
+    small = contour_smoothing(np.array([1.0, 1.0, 1.0]), voxels=0.75, attachment_width_mm=2.0)
+    assert np.allclose(small, SMOOTHING_PER_WIDTH * 2.0)

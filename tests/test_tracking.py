@@ -318,3 +318,29 @@ def test_a_resumed_run_repairs_its_frames_as_an_uninterrupted_one(tmp_path):
     full = read_stage(tmp_path / "full.h5", "track")["trajectories"]
     resumed = read_stage(tmp_path / "resumed.h5", "track")["trajectories"]
     assert np.allclose(full, resumed, atol=1e-6)
+
+
+def test_closed_form_backward_of_the_geodesic_with_jacobians_equals_autograd():
+    from bladder4d.tracking.kernels import gaussian
+    from bladder4d.tracking.shooting import JacobianRHS
+
+    gen = torch.Generator().manual_seed(3)
+    q = (torch.randn(25, 3, generator=gen, dtype=torch.float64) * 5).requires_grad_()
+    mu = torch.randn(25, 3, generator=gen, dtype=torch.float64).requires_grad_()
+    x = (torch.randn(18, 3, generator=gen, dtype=torch.float64) * 5).requires_grad_()
+    jac = (torch.eye(3, dtype=torch.float64)
+           + 0.3 * torch.randn(18, 3, 3, generator=gen, dtype=torch.float64)).requires_grad_()
+    ours = JacobianRHS.apply(q, mu, x, jac, 6.0)
+    g = gaussian(x, q, 6.0)
+    diff = x[:, None, :] - q[None, :, :]                                    # (M, N, 3)
+    grad_v = (-2.0 / 36.0) * torch.einsum("mn,ni,mnj->mij", g, mu, diff)
+    plain = (*hamiltonian_rhs(q, mu, 6.0), g @ mu, grad_v @ jac)
+    cotangents = [torch.randn(o.shape, generator=gen, dtype=torch.float64) for o in ours]
+    grads = [torch.autograd.grad(sum((o * c).sum() for o, c in zip(outs, cotangents,
+                                                                    strict=True)),
+                                 (q, mu, x, jac))
+             for outs in (ours, plain)]
+    for mine, reference in zip(*grads, strict=True):
+        assert torch.allclose(mine, reference, atol=1e-8)
+    for mine, reference in zip(ours, plain, strict=True):
+        assert torch.allclose(mine, reference, atol=1e-12)

@@ -70,19 +70,22 @@ def mask_surface(
 
 
 def solid_surface(
-    solid: np.ndarray, affine: np.ndarray, smoothing_mm: float = 0.0, step: int = 1
+    solid: np.ndarray, affine: np.ndarray, smoothing_mm: float = 0.0, step: int = 1,
+    smoothing_voxels: float | np.ndarray = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Marching-cubes surface (world mm) of one solid component (bool, X, Y, Z).
 
     Padded so that an organ touching the border still closes, optionally smoothed (Gaussian,
-    sigma in mm), contoured at 0.5 with marching-cubes ``step`` (voxels; > 1 is coarser).
+    sigma ``smoothing_mm`` in mm, and at least ``smoothing_voxels`` grid steps (one number, or
+    one per axis), contoured at 0.5 with marching-cubes ``step`` (voxels; > 1 is coarser).
     Triangles are oriented outward also when det(affine) < 0.
     """
     spacing = voxel_sizes(affine)
-    pad = 2 + int(np.ceil(3 * smoothing_mm / spacing.min())) if smoothing_mm else 2
+    sigma = np.maximum(smoothing_mm / spacing, smoothing_voxels)  # grid steps per axis
+    pad = 2 + int(np.ceil(3 * sigma.max()))
     solid = np.pad(solid.astype(np.float32), pad)
-    if smoothing_mm > 0:
-        solid = ndimage.gaussian_filter(solid, smoothing_mm / spacing)
+    if sigma.max() > 0:
+        solid = ndimage.gaussian_filter(solid, sigma)
     verts, faces, _, _ = marching_cubes(solid, 0.5, step_size=step, allow_degenerate=False)
     world = apply_affine(affine, verts - pad)
     faces = faces.astype(np.int64)

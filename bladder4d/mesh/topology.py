@@ -30,6 +30,7 @@ def euler_characteristic(verts: np.ndarray, tris: np.ndarray) -> int:
 
 
 MAX_CHANGE = 0.2  # a repair may change at most this fraction of the organ's voxels
+MORPHOLOGY = ("closing", "opening")
 
 
 def morphology(mask: np.ndarray, spacing: np.ndarray, radius_mm: float,
@@ -165,7 +166,8 @@ def describe_repair(record: dict) -> str:
 def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, topology: str,
                   vertices: int, edge_length_mm: float = 0.0, name: str = "mask",
                   first: tuple[str, float] | None = None,
-                  operations: tuple[str, ...] = ("closing", "opening")):
+                  operations: tuple[str, ...] = ("closing", "opening"),
+                  always: tuple[str, float] | None = None):
     """The organ as one filled solid (X, Y, Z) bool with the topology its mesh can carry, and
     that solid's smoothed marching-cubes surface (vertices (V, 3) world mm, triangles (F, 3)).
 
@@ -173,8 +175,12 @@ def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, 
     :func:`repair_topology` judged on the surface that is meshed (marching cubes after the
     ``smoothing_mm`` Gaussian). The mesh's edge is ``edge_length_mm`` or, when 0, the edge of
     ``vertices`` quads over that surface's area; ``first`` a repair to try before the search
-    and ``operations`` the candidates (:func:`repair_topology`). Works on the organ's box.
-    Returns (solid, (verts, tris), repair record).
+    and ``operations`` the candidates (:func:`repair_topology`). ``always``: an (operation,
+    radius mm) applied first whatever the mask's topology, the search continuing from it
+    only where it is still needed: tracking gives every frame the reference frame's repair,
+    so that all frames are processed alike (a closing that one frame needs and the next does
+    not would otherwise differ between their targets by its filled voxels). Works on the
+    organ's box. Returns (solid, (verts, tris), repair record).
     """
     solid = largest_component(mask, name)
     spacing = voxel_sizes(affine)
@@ -186,29 +192,42 @@ def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, 
     def euler_of(m):
         return euler_characteristic(*solid_surface(m, box_affine, smoothing_mm))
 
+    original = part
+    if always is not None and always[0] in MORPHOLOGY and always[1] > 0 and topology != "keep":
+        part = _largest(morphology(part, spacing, float(always[1]), always[0]))
     verts, tris = solid_surface(part, box_affine, smoothing_mm)
     before = euler_characteristic(verts, tris)
     record = {"topology": topology, "euler_before": before, "euler_after": before,
-              "voxels_changed": 0, "operation": "none", "radius_mm": 0.0,
+              "voxels_changed": int((part ^ original).sum()),
+              "operation": always[0] if part is not original else "none",
+              "radius_mm": float(always[1]) if part is not original else 0.0,
               "largest_change_mm": 0.0}
     if before >= 2 or topology == "keep":
-        return solid, (verts, tris), record
+        return _in_place(solid, box, part, original), (verts, tris), record
     if edge_length_mm <= 0:
         corners = verts[tris]
         area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0],
                                              corners[:, 2] - corners[:, 0]), axis=1).sum()
         edge_length_mm = float(np.sqrt(area / max(vertices, 1)))
     try:
-        part, record = repair_topology(part, box_affine, euler_of, mode=topology,
-                                       edge_length_mm=edge_length_mm, before=before,
-                                       first=first, operations=operations)
+        repaired, searched = repair_topology(part, box_affine, euler_of, mode=topology,
+                                             edge_length_mm=edge_length_mm, before=before,
+                                             first=first, operations=operations)
     except BadInput as exc:
         raise BadInput(f"{name}: {exc}") from None
-    if record["voxels_changed"]:
-        verts, tris = solid_surface(part, box_affine, smoothing_mm)
-        solid = np.zeros_like(solid)
-        solid[box] = part
-    return solid, (verts, tris), record
+    if searched["voxels_changed"]:
+        verts, tris = solid_surface(repaired, box_affine, smoothing_mm)
+        record = {**searched, "voxels_changed": int((repaired ^ original).sum())}
+    return _in_place(solid, box, repaired, original), (verts, tris), record
+
+
+def _in_place(solid: np.ndarray, box, part: np.ndarray, original: np.ndarray) -> np.ndarray:
+    """``solid`` with its box replaced by ``part`` (a new array only when it changed)."""
+    if part is original:
+        return solid
+    out = np.zeros_like(solid)
+    out[box] = part
+    return out
 
 
 def organ_solid(mask: np.ndarray, affine: np.ndarray, **options) -> tuple[np.ndarray, dict]:

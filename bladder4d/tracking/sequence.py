@@ -79,6 +79,21 @@ def tracking_scales(mesh: QuadMesh, *, kernel_width: float, attachment_width: fl
             "attachment_width_mm": attachment_width * grow, "attachment_cell_mm": cell * grow}
 
 
+# contours are smoothed by at most this fraction of the finest attachment width: a small
+# organ's attachment looks at the voxel scale, where voxel-scale smoothing removes its detail
+SMOOTHING_PER_WIDTH = 0.3
+
+
+def contour_smoothing(spacing: np.ndarray, *, voxels: float,
+                      attachment_width_mm: float) -> np.ndarray:
+    """(3,) Gaussian sigma of the tracked contours in grid steps along each axis: ``voxels``
+    steps (the staircase of a moving organ's mask differs from frame to frame; a contour that
+    keeps it asks the flow to follow it), at most :data:`SMOOTHING_PER_WIDTH` of the finest
+    attachment width in mm."""
+    spacing = np.asarray(spacing, dtype=float)
+    return np.minimum(voxels * spacing, SMOOTHING_PER_WIDTH * attachment_width_mm) / spacing
+
+
 def contour_tolerance(spacing: np.ndarray) -> float:
     """Largest acceptable mean contour error of a frame, mm: half the mean voxel size."""
     return 0.5 * float(np.mean(spacing))
@@ -104,6 +119,7 @@ def track_sequence(
     control_spacing_mm: float = 8.0,
     mode: str = "anchored",
     contour_step_voxels: int = 1,
+    contour_smoothing_voxels: float = 0.75,
     max_iterations: int = 10,
     tolerance: float = 1e-3,
     dtype: str = "float32",
@@ -134,7 +150,9 @@ def track_sequence(
         (:func:`tracking_scales`).
     affine_start, affine_regularity : fit an affine first, with this prior weight.
     regularity : weight of the deformation energy.
-    contour_step_voxels : marching-cubes step of the contours.
+    contour_step_voxels, contour_smoothing_voxels : marching-cubes step of the contours, and
+        the Gaussian sigma they are smoothed with, in grid steps along each axis (at least
+        ``smoothing_mm``; :func:`contour_smoothing`).
     max_iterations, tolerance : per stage and level; relative loss decrease over 5 steps.
     dtype : float32 | float64.
     smoothing_mm, topology, edge_length_mm : how each frame is cleaned, as the mesh was
@@ -159,9 +177,14 @@ def track_sequence(
                "affine_regularity": affine_regularity, "max_iterations": max_iterations,
                "tolerance": tolerance}
 
+    contour_sigma = contour_smoothing(seq.spacing, voxels=contour_smoothing_voxels,
+                                      attachment_width_mm=scales["attachment_width_mm"])
+
     def contour(solid, surface):  # each frame's targets (one per level), and the reference
-        verts, tris = (surface if contour_step_voxels == 1 else
-                       solid_surface(solid, seq.affine, smoothing_mm, contour_step_voxels))
+        smoother = bool(np.any(contour_sigma > smoothing_mm / seq.spacing))
+        verts, tris = (solid_surface(solid, seq.affine, smoothing_mm, contour_step_voxels,
+                                     contour_sigma)
+                       if contour_step_voxels != 1 or smoother else surface)
         return [Target.from_surface(verts - centre, tris, torch_dtype, device,
                                     scales["attachment_cell_mm"] * f) for f in levels]
 
@@ -173,13 +196,14 @@ def track_sequence(
     first_repair: list[tuple[str, float]] = []  # the reference frame's repair
 
     def clean(t):
-        """The frame cleaned as the mesh was made (one component), its handles closed: the
-        reference frame's closing is tried first, and the other frames are never opened (an
-        opening cuts thin parts of the organ away, which moves the target far more than a
-        tunnel does; the attachment does not need genus 0)."""
+        """The frame cleaned as the mesh was made (one component): every frame gets the
+        reference frame's repair, needed or not, so that all targets are processed alike;
+        a frame that still has handles is closed further but never opened (an opening cuts
+        thin parts of the organ away, which moves the target far more than a tunnel does;
+        the attachment does not need genus 0)."""
         options = {"smoothing_mm": smoothing_mm, "vertices": len(mesh.vertices),
                    "edge_length_mm": edge_length_mm, "name": f"{seq.name} frame {t}",
-                   "first": first_repair[0] if first_repair else None,
+                   "always": first_repair[0] if first_repair else None,
                    "operations": ("closing",) if first_repair else ("closing", "opening")}
         try:
             solid, surface, record = organ_surface(seq.frame(t), seq.affine,
