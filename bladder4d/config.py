@@ -106,7 +106,8 @@ SCHEMA: dict[str, dict[str, Domain]] = {
         "outer_value": _positive(), "laplace_solver": _choice("multigrid", "cg", "jacobi"),
         "laplace_tolerance": _positive(1), "length_solver": _choice("ordered", "relaxation"),
         "length_tolerance": _positive(), "max_iterations": _range(1),
-        "margin": _range(1, 64), "dtype": _choice("float32", "float64"),
+        "margin": _range(1, 64), "resample_ratio": _range(0, 100),
+        "dtype": _choice("float32", "float64"),
         "knn": _range(3, 1000),
     },
     "correlate": {"reference": _range(0), "ring": _range(0, 20)},
@@ -141,7 +142,7 @@ def feature_options(config: dict) -> dict[str, Any]:
             "laplace_tolerance": f["laplace_tolerance"], "length_solver": f["length_solver"],
             "length_tolerance_mm": f["length_tolerance"],
             "max_iterations": f["max_iterations"], "margin_voxels": f["margin"],
-            "dtype": f["dtype"]}
+            "resample_ratio": f["resample_ratio"], "dtype": f["dtype"]}
 
 
 def track_options(config: dict) -> dict[str, Any]:

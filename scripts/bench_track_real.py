@@ -12,8 +12,10 @@ a twist), rasterised on a grid of the organ's own: flipped, anisotropic, oblique
 peak is the last frame (period 2 (frames - 1)); `still` uses 3 frames.
 
 Printed per organ and motion: the worst-frame mean and the max vertex error against the
-truth (mm), the mean contour error of the worst frame, seconds per frame (track stage, after
-frame 0), and the no-motion error (frame 0's vertices left in place) at the peak. With
+truth (mm), the mean contour error of the worst frame, seconds per frame (track stage: the
+median over frames 2.., as in a long run; frame 1, which also pays a one-off import, is
+printed in the row's comment), and the no-motion error (frame 0's vertices left in place)
+at the peak. With
 --ants / --deformetrica (their own virtual environments, ../shared/peers), the same mesh
 vertices are carried by ANTs SyN and by Deformetrica (the authors' settings, kernel width 8,
 15 time points, PointCloud on at most 4000 boundary voxel centres) on the pair 0 -> peak, scored
@@ -132,8 +134,8 @@ def main() -> None:
                             {**known.to_arrays(), "affine": out_affine}, config={},
                             sources=[tmp / "seq.nii.gz"])
                 started = time.perf_counter()
-                summary = pipeline.track_stage(tmp / "seq.nii.gz", tmp / "track.h5", cfg, None,
-                                               None, None, False, False)
+                pipeline.track_stage(tmp / "seq.nii.gz", tmp / "track.h5", cfg, None, None, None,
+                                     False, False)
                 total = time.perf_counter() - started
                 tr = read_stage(tmp / "track.h5", "track")
                 traj = tr["trajectories"]
@@ -142,9 +144,13 @@ def main() -> None:
                 worst = int(err.mean(1).argmax())
                 peak = n - 1
                 still = np.linalg.norm(truth[peak] - traj[0], axis=-1).mean()
+                # per frame in a long run: frame 1 also pays the one-off import of torch's
+                # compiler by torch.optim (~1.4 s), shown apart
+                seconds = tr["diagnostics/seconds"][1:]
+                steady = float(np.median(seconds[1:] if len(seconds) > 1 else seconds))
                 row = (f"| {organ} ({grid}) | {motion} | {still:.2f} | "
                        f"{err.mean(1).max():.3f} / {err.max():.2f} | "
-                       f"{tr['error'][worst]:.3f} | {summary['seconds_per_frame']:.2f} |")
+                       f"{tr['error'][worst]:.3f} | {steady:.2f} |")
                 peers = {"frame_0": frames[..., 0], f"frame_{peak}": frames[..., peak],
                          "targets": np.array([peak]), "affine": out_affine, "points": traj[0]}
                 for python, script, arrays in (
@@ -160,8 +166,8 @@ def main() -> None:
                     moved, seconds = run_peer(python, script, arrays, tmp, args.threads)
                     e = np.linalg.norm(moved - truth[peak], axis=-1)
                     row += f" {e.mean():.3f} / {e.max():.2f} ({seconds:.1f} s) |"
-                print(row + f"  <!-- total {total:.1f} s, peak-frame ours "
-                      f"{err[peak].mean():.3f} -->", flush=True)
+                print(row + f"  <!-- total {total:.1f} s, frame 1 {seconds[0]:.2f} s, "
+                      f"peak-frame ours {err[peak].mean():.3f} -->", flush=True)
 
 
 if __name__ == "__main__":

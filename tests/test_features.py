@@ -136,6 +136,40 @@ def test_ball_feature_on_thick_slices_is_unbiased():
     assert f.std() / f.mean() <= 0.015
 
 
+def test_thick_slices_are_resampled_with_a_surface_between_the_slices():
+    import sys
+    from pathlib import Path
+
+    from bladder4d.features.geodesic import finer_grid
+    from bladder4d.io.nifti import voxel_sizes
+    from bladder4d.mesh.surface import bounding_box
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    from bench_feature_slices import ball_on_grid
+
+    a, spacing = 20.0, np.array([1.0, 1.0, 3.0])
+    mask, affine = ball_on_grid(a, spacing)
+    fine, fine_affine = finer_grid(mask, affine)
+    assert np.allclose(voxel_sizes(fine_affine), [1.0, 1.0, 1.0])
+    # the finer grid's centres subdivide the thick voxels: a third of a slice apart, the
+    # first one a third of a slice below the first centre of the mask's box
+    assert np.allclose(fine_affine[:3, :3] * [1, 1, 3], affine[:3, :3])
+    start = np.array([s.start for s in bounding_box(mask, pad=2)])
+    assert np.allclose(fine_affine[:3, 3], affine[:3, :3] @ (start - [0, 0, 1 / 3])
+                       + affine[:3, 3])
+    # the surface moves between the slices: the finer ball is rounder than the staircase
+    assert fine.sum() * 1.0 == pytest.approx(4 / 3 * np.pi * a**3, rel=0.01)  # mm^3
+    assert finer_grid(mask, np.diag([1.0, 1.0, 1.5, 1.0]))[0] is mask  # not thick enough
+    # the feature of the ball at 1 x 1 x 3 mm (measured: bias -0.45 %, spread 1.35 %; on
+    # the 3 mm grid itself +2.2 % and 2.1 %)
+    field = geodesic_field(mask, affine, **P)
+    f = field.sample(_sphere_points(400, a - 0.5, 0.0))["geodesic"]
+    a_digital = np.cbrt(mask.sum() * spacing.prod() * 3 / (4 * np.pi))
+    expected = field.radius / (field.radius - a_digital + P["erosion_depth_mm"])
+    assert f.mean() == pytest.approx(expected, rel=0.005)
+    assert f.std() / f.mean() <= 0.015
+
+
 def test_ball_feature_with_the_papers_cross_erosion():
     a, n = 20.0, 80
     mask = ball(n, a)

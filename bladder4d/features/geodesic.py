@@ -12,8 +12,10 @@ paper's cross is ``erosion = "cross"``. L0 starts at minus each S_in voxel's dep
 inner surface and L1 is exact outside the sphere (R - |x - c| <= 0), so neither boundary adds
 a staircase bias. In upwind order the L0/L1 equations are triangular: they are solved exactly
 by one pass in that order (the ordered traversal, features/lengths.py), or by relaxation sweeps
-(``length_solver = "relaxation"``, the same fixed point). Anisotropic voxels use the
-anisotropic stencil (no resampling). Distances are in mm.
+(``length_solver = "relaxation"``, the same fixed point). Thick slices are first resampled
+onto a finer grid of nearly cubic voxels (:func:`finer_grid`: the signed depth below the
+surface interpolated, so that the surface between slices is no longer a staircase); the
+anisotropic stencil handles what remains. Distances are in mm.
 """
 
 from __future__ import annotations
@@ -218,6 +220,38 @@ def depth_below_surface(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
     return out
 
 
+def finer_grid(mask: np.ndarray, affine: np.ndarray, *,
+               max_ratio: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """The mask (X, Y, Z) bool with every axis whose voxels are longer than ``max_ratio``
+    times the smallest voxel size split into steps no longer than the smallest, and the finer
+    grid's (4, 4) affine. Returns the input unchanged when no axis is that long.
+
+    The signed depth below the surface (:func:`depth_below_surface` inside, minus the same
+    outside: the surface half a step beyond the last inside centre along each direction) is
+    interpolated linearly at the finer centres and thresholded at 0: between two thick slices
+    the surface moves continuously instead of by whole slices, which is what the feature's
+    erosion and streamlines then see. Works on the mask's bounding box (two voxels around).
+    """
+    spacing = voxel_sizes(affine)
+    split = np.where(spacing > max_ratio * spacing.min(),
+                     np.ceil(spacing / spacing.min() - 1e-9), 1).astype(int)
+    if (split == 1).all():
+        return mask, affine
+    box = bounding_box(mask, pad=2)
+    part = mask[box]
+    signed = depth_below_surface(part, spacing) - depth_below_surface(~part, spacing)
+    # finer centres in the box's index space: i + (j + 0.5) / k - 0.5, j = 0 .. k - 1
+    axes = [(np.arange(n * k) + 0.5) / k - 0.5 for n, k in zip(part.shape, split, strict=True)]
+    grid = np.meshgrid(*axes, indexing="ij", sparse=True)
+    fine = ndimage.map_coordinates(signed, np.broadcast_arrays(*grid), order=1,
+                                   mode="nearest") > 0
+    start = np.array([b.start for b in box], dtype=np.float64) + 0.5 / split - 0.5
+    out = affine.copy()
+    out[:3, :3] = affine[:3, :3] / split
+    out[:3, 3] = affine[:3, :3] @ start + affine[:3, 3]
+    return fine, out
+
+
 def _inner_boundary(work: np.ndarray, spacing: np.ndarray, length: float, *, erosion: str,
                     depth_mm: float, iterations: int, fraction: float,
                     name: str) -> tuple[np.ndarray, np.ndarray, float]:
@@ -275,6 +309,7 @@ def geodesic_field(
     length_tolerance_mm: float = 1e-4,
     max_iterations: int = 20000,
     margin_voxels: int = 2,
+    resample_ratio: float = 2.0,
     dtype: str = "float32",
     device: str = "cpu",
     previous: ThicknessField | None = None,
@@ -294,6 +329,9 @@ def geodesic_field(
     length_solver, length_tolerance_mm : ``ordered`` | ``relaxation``; its stopping change.
     max_iterations : cap of every iterative solve.
     margin_voxels : (margin) padding of the working grid around the sphere.
+    resample_ratio : (resample_ratio) axes whose voxels are longer than this times the
+        smallest voxel size are split first (:func:`finer_grid`); 0 works on the image's own
+        grid.
     dtype : ``float32`` | ``float64``. device : torch device of the Laplace solve.
     previous : the field of the previous frame of the same image grid; its Laplace solution
         is the initial guess where the working grids overlap (consecutive frames differ
@@ -301,9 +339,11 @@ def geodesic_field(
     name : how messages name the mask.
     """
     started = time.perf_counter()
-    spacing = voxel_sizes(affine)
     if not mask.any():
         raise BadInput(f"{name}: empty mask")
+    if resample_ratio > 0:
+        mask, affine = finer_grid(mask, affine, max_ratio=resample_ratio)
+    spacing = voxel_sizes(affine)
     # the organ's bounding box: a large image (a label map) costs no more than the organ
     box = bounding_box(mask, pad=1)
     offset = np.array([b.start for b in box])
