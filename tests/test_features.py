@@ -116,6 +116,17 @@ def test_ball_feature_matches_the_analytic_value():
     assert f.mean() == pytest.approx(1.6 * a_digital / (0.6 * a_digital + e), rel=0.025)
 
 
+def _assert_ball_feature_unbiased(mask, affine, a: float, spacing: np.ndarray) -> None:
+    """Mean f of a digital ball of radius ``a`` mm 0.5 mm inside its surface within 0.5 % of
+    R / (R - a + e), a from its volume; spread at most 1.5 %."""
+    field = geodesic_field(mask, affine, **P)
+    f = field.sample(_sphere_points(400, a - 0.5, 0.0))["geodesic"]
+    a_digital = np.cbrt(mask.sum() * spacing.prod() * 3 / (4 * np.pi))
+    expected = field.radius / (field.radius - a_digital + P["erosion_depth_mm"])
+    assert f.mean() == pytest.approx(expected, rel=0.005)
+    assert f.std() / f.mean() <= 0.015
+
+
 def test_ball_feature_on_thick_slices_is_unbiased():
     # 1 x 1 x 1.5 mm: the erosion depth is measured from the surface half a voxel beyond the
     # last inside centre along the direction to it (half a slice along z); measured -0.03 %
@@ -128,12 +139,7 @@ def test_ball_feature_on_thick_slices_is_unbiased():
 
     a, spacing = 20.0, np.array([1.0, 1.0, 1.5])
     mask, affine = ball_on_grid(a, spacing)
-    field = geodesic_field(mask, affine, **P)
-    f = field.sample(_sphere_points(400, a - 0.5, 0.0))["geodesic"]
-    a_digital = np.cbrt(mask.sum() * spacing.prod() * 3 / (4 * np.pi))
-    expected = field.radius / (field.radius - a_digital + P["erosion_depth_mm"])
-    assert f.mean() == pytest.approx(expected, rel=0.005)
-    assert f.std() / f.mean() <= 0.015
+    _assert_ball_feature_unbiased(mask, affine, a, spacing)
 
 
 def test_thick_slices_are_resampled_with_a_surface_between_the_slices():
@@ -162,12 +168,7 @@ def test_thick_slices_are_resampled_with_a_surface_between_the_slices():
     assert finer_grid(mask, np.diag([1.0, 1.0, 1.5, 1.0]))[0] is mask  # not thick enough
     # the feature of the ball at 1 x 1 x 3 mm (measured: bias -0.45 %, spread 1.35 %; on
     # the 3 mm grid itself +2.2 % and 2.1 %)
-    field = geodesic_field(mask, affine, **P)
-    f = field.sample(_sphere_points(400, a - 0.5, 0.0))["geodesic"]
-    a_digital = np.cbrt(mask.sum() * spacing.prod() * 3 / (4 * np.pi))
-    expected = field.radius / (field.radius - a_digital + P["erosion_depth_mm"])
-    assert f.mean() == pytest.approx(expected, rel=0.005)
-    assert f.std() / f.mean() <= 0.015
+    _assert_ball_feature_unbiased(mask, affine, a, spacing)
 
 
 def test_ball_feature_with_the_papers_cross_erosion():
