@@ -46,12 +46,12 @@ _EXP_FLOOR = -30.0
 def gaussian(x: torch.Tensor, y: torch.Tensor, sigma: float) -> torch.Tensor:
     """(N, M) Gaussian kernel matrix, exp(-|x_i - y_j|^2 / sigma^2) (Deformetrica's convention).
 
-    The exponent is one matmul of the augmented coordinates [2 x / s^2, -|x|^2 / s^2, -1 / s^2]
-    and [y, 1, |y|^2], s = sigma (no (N, M) temporaries besides the result); entries below
+    The exponent is one matmul of the augmented coordinates [2 x / sigma^2, -|x|^2 / sigma^2,
+    -1 / sigma^2] and [y, 1, |y|^2] (no (N, M) temporaries besides the result); entries below
     exp(-30) ~ 1e-13 are 1e-13. A distance a hair below 0 (round-off) moves K by ~1e-7.
     """
-    s = 1.0 / sigma**2
+    inv = 1.0 / sigma**2
     ones = x.new_ones((len(x), 1))
-    left = torch.cat([x * (2 * s), -s * x.pow(2).sum(1, keepdim=True), -s * ones], 1)
+    left = torch.cat([x * (2 * inv), -inv * x.pow(2).sum(1, keepdim=True), -inv * ones], 1)
     right = torch.cat([y, y.new_ones((len(y), 1)), y.pow(2).sum(1, keepdim=True)], 1)
     return (left @ right.T).clamp_(min=_EXP_FLOOR).exp_()

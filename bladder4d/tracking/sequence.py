@@ -179,12 +179,13 @@ def track_sequence(
 
     contour_sigma = contour_smoothing(seq.spacing, voxels=contour_smoothing_voxels,
                                       attachment_width_mm=scales["attachment_width_mm"])
+    # the cleaned frame's surface serves as its contour unless the contour differs from it
+    own_contour = (contour_step_voxels != 1
+                   or bool(np.any(contour_sigma > smoothing_mm / seq.spacing)))
 
     def contour(solid, surface):  # each frame's targets (one per level), and the reference
-        smoother = bool(np.any(contour_sigma > smoothing_mm / seq.spacing))
         verts, tris = (solid_surface(solid, seq.affine, smoothing_mm, contour_step_voxels,
-                                     contour_sigma)
-                       if contour_step_voxels != 1 or smoother else surface)
+                                     contour_sigma) if own_contour else surface)
         return [Target.from_surface(verts - centre, tris, torch_dtype, device,
                                     scales["attachment_cell_mm"] * f) for f in levels]
 

@@ -64,19 +64,25 @@ class ShootingRHS(torch.autograd.Function):
     @staticmethod
     def backward(ctx, a, b, c):
         q, mu, x, k, w, g = ctx.saved_tensors
-        s2 = 2 * ctx.s
-        d = (b * q).sum(1, keepdim=True) - b @ q.T          # D_ij = b_i.q_i - b_i.q_j
-        kd = k * d
-        grad_mu = k @ a + s2 * ((kd + kd.T) @ mu) + thin_matmul(g.T, c)
-        p = k * (a @ mu.T)
-        wd = w * d
-        sym = p + p.T + s2 * (wd + wd.T)
-        r = g * (c @ mu.T)
-        grad_q = (s2 * (w.sum(1, keepdim=True) * b - w @ b)
-                  - s2 * (sym.sum(1, keepdim=True) * q - sym @ q)
-                  + s2 * (thin_matmul(r.T, x) - r.sum(0)[:, None] * q))
-        grad_x = -s2 * (r.sum(1, keepdim=True) * x - thin_matmul(r, q))
-        return grad_q, grad_mu, grad_x, None
+        return (*_geodesic_backward(q, mu, x, k, w, g, a, b, g * (c @ mu.T), c, ctx.s), None)
+
+
+def _geodesic_backward(q, mu, x, k, w, g, a, b, r, c, s):
+    """(d/dq, d/dmu, d/dx) of :class:`ShootingRHS` for cotangents a, b, c of dq, dmu, dx, with
+    R = ``r`` the factor of the derivative of G = K(x, q) (G * (c mu^T) there; the Jacobians
+    of :class:`JacobianRHS` add their own term to it), s = 1 / sigma^2."""
+    s2 = 2 * s
+    d = (b * q).sum(1, keepdim=True) - b @ q.T          # D_ij = b_i.q_i - b_i.q_j
+    kd = k * d
+    grad_mu = k @ a + s2 * ((kd + kd.T) @ mu) + thin_matmul(g.T, c)
+    p = k * (a @ mu.T)
+    wd = w * d
+    sym = p + p.T + s2 * (wd + wd.T)
+    grad_q = (s2 * (w.sum(1, keepdim=True) * b - w @ b)
+              - s2 * (sym.sum(1, keepdim=True) * q - sym @ q)
+              + s2 * (thin_matmul(r.T, x) - r.sum(0)[:, None] * q))
+    grad_x = -s2 * (r.sum(1, keepdim=True) * x - thin_matmul(r, q))
+    return grad_q, grad_mu, grad_x
 
 
 class _Geodesic(torch.nn.Module):
@@ -156,20 +162,11 @@ class JacobianRHS(torch.autograd.Function):
         mq = (mu[:, :, None] * q[:, None, :]).reshape(n, 9)
         h = e @ mu.T - big_e.reshape(m, 9) @ mq.T                           # (M, N)
         ge = thin_matmul(g.T, big_e.reshape(m, 9)).reshape(n, 3, 3)         # sum_m G_mi E_m
-        d = (b * q).sum(1, keepdim=True) - b @ q.T                          # D_ij = b_i.(q_i - q_j)
-        kd = k * d
-        grad_mu = (k @ a + s2 * ((kd + kd.T) @ mu) + thin_matmul(g.T, c)
-                   - s2 * (thin_matmul(g.T, e) - (ge @ q[:, :, None]).squeeze(-1)))
-        p = k * (a @ mu.T)
-        wd = w * d
-        sym = p + p.T + s2 * (wd + wd.T)
-        r = g * (c @ mu.T - s2 * h)
-        grad_q = (s2 * (w.sum(1, keepdim=True) * b - w @ b)
-                  - s2 * (sym.sum(1, keepdim=True) * q - sym @ q)
-                  + s2 * (thin_matmul(r.T, x) - r.sum(0)[:, None] * q)
-                  + s2 * (ge.transpose(-1, -2) @ mu[:, :, None]).squeeze(-1))
-        grad_x = (-s2 * (r.sum(1, keepdim=True) * x - thin_matmul(r, q))
-                  - s2 * (big_e.transpose(-1, -2) @ dx[:, :, None]).squeeze(-1))
+        grad_q, grad_mu, grad_x = _geodesic_backward(q, mu, x, k, w, g, a, b,
+                                                     g * (c @ mu.T - s2 * h), c, ctx.s)
+        grad_mu = grad_mu - s2 * (thin_matmul(g.T, e) - (ge @ q[:, :, None]).squeeze(-1))
+        grad_q = grad_q + s2 * (ge.transpose(-1, -2) @ mu[:, :, None]).squeeze(-1)
+        grad_x = grad_x - s2 * (big_e.transpose(-1, -2) @ dx[:, :, None]).squeeze(-1)
         return grad_q, grad_mu, grad_x, grad_v.transpose(-1, -2) @ cj, None
 
 
