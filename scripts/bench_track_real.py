@@ -39,7 +39,8 @@ from bladder4d.mesh.surface import boundary_voxel_centres, bounding_box
 from bladder4d.mesh.topology import organ_solid
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "frog"
-ORGANS = {"heart": 6, "liver": 10, "stomach": 15, "kidney": 8, "spleen": 14, "brain": 2}
+ORGANS = {"heart": 6, "liver": 10, "stomach": 15, "kidney": 8, "spleen": 14, "brain": 2,
+          "eye": 5, "ileum": 7, "intestine": 9, "lung": 11}
 
 
 def rotation(axis, degrees: float) -> np.ndarray:
@@ -65,7 +66,8 @@ def lattice(kind: str) -> np.ndarray:
 
 GRIDS = {"heart": "flipped 1x1x1.5", "liver": "native 1x1x1.5", "brain": "oblique 1.2x1.2x3",
          "kidney": "flipped 1x1x2.5", "spleen": "oblique 1.2x1.2x3",
-         "stomach": "oblique 1.2x1.2x3"}
+         "stomach": "oblique 1.2x1.2x3", "eye": "oblique 1.2x1.2x3",
+         "ileum": "flipped 1x1x2.5", "intestine": "oblique 1.2x1.2x3", "lung": "flipped 1x1x1.5"}
 
 
 def organ_mask(labels: np.ndarray, affine: np.ndarray, label: int, cfg: dict):
@@ -146,8 +148,8 @@ def main() -> None:
                 still = np.linalg.norm(truth[peak] - traj[0], axis=-1).mean()
                 # per frame in a long run: frame 1 also pays the one-off import of torch's
                 # compiler by torch.optim (~1.4 s), shown apart
-                seconds = tr["diagnostics/seconds"][1:]
-                steady = float(np.median(seconds[1:] if len(seconds) > 1 else seconds))
+                per_frame = tr["diagnostics/seconds"][1:]
+                steady = float(np.median(per_frame[1:] if len(per_frame) > 1 else per_frame))
                 row = (f"| {organ} ({grid}) | {motion} | {still:.2f} | "
                        f"{err.mean(1).max():.3f} / {err.max():.2f} | "
                        f"{tr['error'][worst]:.3f} | {steady:.2f} |")
@@ -166,7 +168,7 @@ def main() -> None:
                     moved, seconds = run_peer(python, script, arrays, tmp, args.threads)
                     e = np.linalg.norm(moved - truth[peak], axis=-1)
                     row += f" {e.mean():.3f} / {e.max():.2f} ({seconds:.1f} s) |"
-                print(row + f"  <!-- total {total:.1f} s, frame 1 {seconds[0]:.2f} s, "
+                print(row + f"  <!-- total {total:.1f} s, frame 1 {per_frame[0]:.2f} s, "
                       f"peak-frame ours {err[peak].mean():.3f} -->", flush=True)
 
 

@@ -344,3 +344,27 @@ def test_closed_form_backward_of_the_geodesic_with_jacobians_equals_autograd():
         assert torch.allclose(mine, reference, atol=1e-8)
     for mine, reference in zip(ours, plain, strict=True):
         assert torch.allclose(mine, reference, atol=1e-12)
+
+
+def test_length_scales_never_fall_below_the_voxel_scale():
+    from bladder4d.mesh import QuadMesh
+    from bladder4d.tracking.sequence import ATTACHMENT_VOXELS, KERNEL_VOXELS, tracking_scales
+
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0],
+                  [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float) * 2.0  # 2 mm edges
+    f = np.array([[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6],
+                  [3, 0, 4, 7]])
+    mesh = QuadMesh(v, f)
+    options = {"kernel_width": 0.0, "attachment_width": 4.0, "cell": 3.0, "max_cells": 1500}
+    fine = tracking_scales(mesh, voxel_mm=1.0, **options)
+    # on a fine grid the scales follow the mesh: 0.85 and 2.5 edges
+    assert fine["attachment_width_mm"] == pytest.approx(0.85 * 2.0)
+    assert fine["kernel_width_mm"] == pytest.approx(2.5 * 2.0)
+    assert fine["attachment_cell_mm"] == pytest.approx(3.0 * 1.7 / 4.0)
+    thick = tracking_scales(mesh, voxel_mm=3.0, **options)  # the same organ on 3 mm slices
+    assert thick["attachment_width_mm"] == pytest.approx(ATTACHMENT_VOXELS * 3.0)
+    assert thick["kernel_width_mm"] == pytest.approx(KERNEL_VOXELS * 3.0)
+    assert thick["attachment_cell_mm"] == pytest.approx(3.0 * 3.0 / 4.0)
+    # a kernel width the user chose is kept
+    assert tracking_scales(mesh, voxel_mm=3.0, **{**options, "kernel_width": 5.0})[
+        "kernel_width_mm"] == 5.0

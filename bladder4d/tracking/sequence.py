@@ -55,27 +55,35 @@ def _shifted(affine: np.ndarray, centre: np.ndarray) -> np.ndarray:
     return shift @ affine @ np.linalg.inv(shift)
 
 
+# below the voxel scale a contour is its mask's staircase: the attachment looks at least this
+# many of the largest voxel sides, the automatic deformation kernel at least this many
+ATTACHMENT_VOXELS = 1.0
+KERNEL_VOXELS = 3.0
+
+
 def tracking_scales(mesh: QuadMesh, *, kernel_width: float, attachment_width: float,
-                    cell: float, max_cells: int) -> dict[str, float]:
+                    cell: float, max_cells: int, voxel_mm: float = 0.0) -> dict[str, float]:
     """The tracking's length scales in mm.
 
-    The deformation kernel is ``kernel_width`` mm, or 2.5 mean mesh edges where 0: the prior's
+    The deformation kernel is ``kernel_width`` mm, or where 0, 2.5 mean mesh edges and at
+    least :data:`KERNEL_VOXELS` voxels of ``voxel_mm`` (the largest voxel side): the prior's
     smoothness follows the organ's size (12 mm for a 37 mL heart meshed with 342 vertices).
     The attachment looks at ``attachment_width`` mm on cells of ``cell`` mm, both scaled
-    together: down to at most 0.85 mesh edges on a small organ (no coarser than the mesh), up
-    where the surface would hold more than ``max_cells`` cells (area / cell^2): the cost
-    grows with the square of the cell count, so a liver is matched a little coarser instead
-    of 10x slower.
+    together: down to 0.85 mesh edges on a small organ (no coarser than the mesh), but never
+    below :data:`ATTACHMENT_VOXELS` voxels (a small organ on thick slices); up where the surface
+    would hold more than ``max_cells`` cells (area / cell^2): the cost grows with the square
+    of the cell count, so a liver is matched a little coarser instead of 10x slower.
     """
     v = mesh.vertices[mesh.faces]
     area = 0.5 * float(np.linalg.norm(np.cross(v[:, 2] - v[:, 0], v[:, 3] - v[:, 1]),
                                       axis=1).sum())
     corners = mesh.vertices[mesh.edges]
     edge = float(np.linalg.norm(corners[:, 0] - corners[:, 1], axis=1).mean())
-    grow = min(1.0, 0.85 * edge / attachment_width)
-    grow = max(grow, float(np.sqrt(area / max_cells)) / cell)
-    return {"edge_mm": edge, "area_mm2": area,
-            "kernel_width_mm": kernel_width if kernel_width > 0 else 2.5 * edge,
+    grow = max(min(1.0, 0.85 * edge / attachment_width),
+               ATTACHMENT_VOXELS * voxel_mm / attachment_width,
+               float(np.sqrt(area / max_cells)) / cell)
+    kernel = kernel_width if kernel_width > 0 else max(2.5 * edge, KERNEL_VOXELS * voxel_mm)
+    return {"edge_mm": edge, "area_mm2": area, "kernel_width_mm": kernel,
             "attachment_width_mm": attachment_width * grow, "attachment_cell_mm": cell * grow}
 
 
@@ -141,7 +149,8 @@ def track_sequence(
 
     Parameters (defaults: the packaged ``[track]`` values, README for why)
     ----------
-    kernel_width_mm : Gaussian deformation kernel sigma; 0 = 2.5 mean mesh edges.
+    kernel_width_mm : Gaussian deformation kernel sigma; 0 = 2.5 mean mesh edges, at least 3
+        voxels (:func:`tracking_scales`).
     time_points, method : the shooting's fixed time grid and torchdiffeq solver.
     attachment, attachment_width_mm, coarse_to_fine, attachment_cell_mm,
     attachment_max_cells : the data term (varifold | pointcloud | chamfer), its finest
@@ -168,7 +177,8 @@ def track_sequence(
     done = set(state.frames)
     scales = tracking_scales(mesh, kernel_width=kernel_width_mm,
                              attachment_width=attachment_width_mm, cell=attachment_cell_mm,
-                             max_cells=attachment_max_cells)
+                             max_cells=attachment_max_cells,
+                             voxel_mm=float(np.max(seq.spacing)))
     levels = [2.0**k for k in reversed(range(coarse_to_fine))]
     widths = [scales["attachment_width_mm"] * f for f in levels]
     options = {"kernel_width_mm": scales["kernel_width_mm"], "regularity": regularity,
