@@ -172,16 +172,24 @@ def test_closed_manifold_means_one_fan_at_every_vertex():
     assert not QuadMesh(np.concatenate([v, [[5.0, 5, 5]]]), f).is_closed_manifold
 
 
-def test_inverted_faces_are_the_quads_around_a_vertex_pushed_through():
+def test_inverted_faces_are_the_quads_a_vertex_folded_over():
     masks, affine = moving_ellipsoid([[0.0, 0.0, 0.0]])
     mesh, _ = bladder4d.mesh_mask(masks[..., 0], affine, vertices=150)
     assert len(inverted_faces(mesh, mesh.vertices)) == 0
     assert len(inverted_faces(mesh, mesh.vertices * 1.3 + 2.0)) == 0  # similarity: none
+    k = int(np.argmax(mesh.vertices[:, 2]))
+    quad = int(np.flatnonzero((mesh.faces == k).any(1))[0])
+    corners = np.roll(mesh.faces[quad], -int(np.flatnonzero(mesh.faces[quad] == k)[0]))
     moved = mesh.vertices.copy()
-    k = int(np.argmax(mesh.vertices[:, 0]))
-    moved[k] -= 6.0 * mesh.vertex_normals[k]  # well through the surface
-    around = np.flatnonzero((mesh.faces == k).any(1))
-    assert set(inverted_faces(mesh, moved)) == set(around)
+    # a dimple is no fold: pushed along its normal, the quads keep their side
+    moved[k] -= 4.0 * mesh.vertex_normals[k]
+    assert len(inverted_faces(mesh, moved)) == 0
+    # across its quad's diagonal, beyond the opposite corner: that quad turns over, and only
+    # quads of the moved vertex can
+    opposite = mesh.vertices[corners[2]]
+    moved[k] = opposite + 0.5 * (opposite - mesh.vertices[k])
+    folded = set(inverted_faces(mesh, moved).tolist())
+    assert quad in folded and folded <= set(np.flatnonzero((mesh.faces == k).any(1)).tolist())
 
 
 def test_closest_points_equal_a_brute_force_search_with_trimesh():

@@ -17,6 +17,10 @@ from bladder4d.mesh.topology import describe_repair, organ_surface
 
 log = logging.getLogger("bladder4d")
 
+# handles too large to close are kept and meshed at other vertex counts only up to this many
+# (a gut's loop); a quad mesh of a few hundred vertices does not carry a dozen
+MAX_KEPT_HANDLES = 2
+
 
 def mesh_mask(
     mask: np.ndarray,
@@ -64,11 +68,19 @@ def mesh_mask(
     except BadInput:
         if not handles:
             raise
-        log.warning("%s: no quad mesh carries this surface's %d handle(s); making it a "
-                    "sphere topologically", name, (2 - repair["euler_after"]) // 2)
-        solid, (verts, tris), repair = organ_surface(mask, affine, topology="sphere",
-                                                     **options)
-        mesh, record = remesh(verts, tris)
+        log.warning("%s: no quad mesh carries this surface's %d handle(s) at this vertex "
+                    "count; making it a sphere topologically", name,
+                    (2 - repair["euler_after"]) // 2)
+        try:
+            sphere = organ_surface(mask, affine, topology="sphere", **options)
+            mesh, record = remesh(*sphere[1])
+            solid, (verts, tris), repair = sphere
+        except BadInput:  # handles too large to close: keep a few, other vertex counts
+            if repair["euler_after"] < 2 - 2 * MAX_KEPT_HANDLES:
+                raise
+            log.warning("%s: the handles are too large to remove; trying other vertex "
+                        "counts with them", name)
+            mesh, record = remesh(verts, tris)
     if repair["voxels_changed"]:
         log.warning("%s: %s", name, describe_repair(repair))
     if smoothing_mm > 0:  # measured against the raw marching-cubes surface of the solid

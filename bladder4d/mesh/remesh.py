@@ -35,14 +35,16 @@ def _quiet_c_stdout():
 
 def instant_meshes(verts: np.ndarray, tris: np.ndarray, request: int) -> QuadMesh:
     """One deterministic Instant Meshes run; ``request`` is its own vertex-count goal (the
-    final pure-quad subdivision roughly quadruples it)."""
+    final pure-quad subdivision roughly quadruples it). Crease detection is off: an organ has
+    no sharp features, and on a voxel staircase every vertex would be a crease (thousands of
+    orientation singularities and holes in the extraction)."""
     import pynanoinstantmeshes as pim
 
     centre = verts.mean(axis=0)
     with _quiet_c_stdout():
         v, f = pim.remesh(np.ascontiguousarray(verts - centre, dtype=np.float32),
                           np.ascontiguousarray(tris, dtype=np.uint32),
-                          int(request), deterministic=True)
+                          int(request), deterministic=True, creaseAngle=-1.0)
     return QuadMesh(np.asarray(v, dtype=np.float64) + centre, np.asarray(f, dtype=np.int64))
 
 

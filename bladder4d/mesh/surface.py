@@ -83,11 +83,12 @@ def solid_surface(
     spacing = voxel_sizes(affine)
     sigma = np.maximum(smoothing_mm / spacing, smoothing_voxels)  # grid steps per axis
     pad = 2 + int(np.ceil(3 * sigma.max()))
-    solid = np.pad(solid.astype(np.float32), pad)
+    box = bounding_box(solid)  # the work follows the organ, not the field of view
+    solid = np.pad(solid[box].astype(np.float32), pad)
     if sigma.max() > 0:
         solid = ndimage.gaussian_filter(solid, sigma)
     verts, faces, _, _ = marching_cubes(solid, 0.5, step_size=step, allow_degenerate=False)
-    world = apply_affine(affine, verts - pad)
+    world = apply_affine(affine, verts - pad + [b.start for b in box])
     faces = faces.astype(np.int64)
     if signed_volume(world, faces) < 0:
         faces = faces[:, ::-1].copy()

@@ -143,11 +143,13 @@ def repair_topology(
                            "to mesh it as it is")
         return solid, record
     euler, changed, radius, operation, repaired = best
-    moved = repaired ^ solid
-    # distance of each changed voxel from the original surface (mm)
-    inside = ndimage.distance_transform_edt(solid, sampling=spacing)
-    outside = ndimage.distance_transform_edt(~solid, sampling=spacing)
-    largest = float(np.maximum(inside, outside)[moved].max()) if moved.any() else 0.0
+    # distance of each changed voxel from the original surface (mm): added voxels lie
+    # outside it, removed ones inside (a closing only adds, an opening mostly removes)
+    largest = 0.0
+    for changed_side, side in ((repaired & ~solid, ~solid), (solid & ~repaired, solid)):
+        if changed_side.any():
+            depth = ndimage.distance_transform_edt(side, sampling=spacing)
+            largest = max(largest, float(depth[changed_side].max()))
     record.update(euler_after=euler, voxels_changed=-changed, operation=operation,
                   radius_mm=radius, largest_change_mm=largest)
     return repaired, record
@@ -184,8 +186,7 @@ def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, 
     """
     solid = largest_component(mask, name)
     spacing = voxel_sizes(affine)
-    pad = int(np.ceil(max(edge_length_mm, 12.0) / spacing.min())) + 3
-    box = bounding_box(solid, pad=pad)
+    box = bounding_box(solid, pad=1)  # morphology and surfaces pad for themselves
     part = solid[box]
     box_affine = subgrid_affine(affine, [b.start for b in box])  # the box's own affine
 
