@@ -179,20 +179,31 @@ def make_frames(p: dict) -> tuple[np.ndarray, np.ndarray, Motion]:
 # ------------------------------------------------------------- known motions of a user's mask
 MOTIONS: dict[str, dict] = {
     # relative scaling along the organ's principal axes at the cycle's peak, push amplitude
-    # (mm), rigid drift (mm, world) and twist (degrees over the organ's half-length)
-    "still": {"scaling": (0.0, 0.0, 0.0), "push": 0.0, "drift": (0.0, 0.0, 0.0), "twist": 0.0},
+    # (mm), rigid drift (mm, world), twist (degrees over the organ's half-length) and tilt
+    # (degrees of a rigid rotation about an axis across the organ)
+    "still": {"scaling": (0.0, 0.0, 0.0), "push": 0.0, "drift": (0.0, 0.0, 0.0), "twist": 0.0,
+              "tilt": 0.0},
     "breathing": {"scaling": (0.10, 0.06, -0.10), "push": 5.0, "drift": (0.0, 0.0, 0.0),
-                  "twist": 0.0},
+                  "twist": 0.0, "tilt": 0.0},
     "large": {"scaling": (0.18, 0.12, -0.18), "push": 8.0, "drift": (4.0, -3.0, 5.0),
-              "twist": 0.0},
+              "twist": 0.0, "tilt": 0.0},
     "contraction": {"scaling": (-0.25, -0.20, -0.18), "push": 4.0, "drift": (0.0, 0.0, 0.0),
-                    "twist": 0.0},
+                    "twist": 0.0, "tilt": 0.0},
     "twist": {"scaling": (0.05, 0.05, -0.05), "push": 0.0, "drift": (0.0, 0.0, 0.0),
-              "twist": 20.0},
+              "twist": 20.0, "tilt": 0.0},
+    "tilt": {"scaling": (0.10, 0.06, -0.10), "push": 5.0, "drift": (0.0, 0.0, 0.0),
+             "twist": 0.0, "tilt": 12.0},
 }
 """Motion presets of :func:`organ_motion`; every one returns to rest at multiples of the
 period (s(t) = sin^2(pi t / period)). ``contraction`` halves the volume at its peak
-(0.75 x 0.80 x 0.82 = 0.49), like end-diastole to end-systole."""
+(0.75 x 0.80 x 0.82 = 0.49), like end-diastole to end-systole; ``tilt`` is breathing with
+the organ turned rigidly by 12 degrees at the peak."""
+
+
+def _rotation(axis: np.ndarray, radians: float) -> np.ndarray:
+    """(3, 3) rotation by ``radians`` about the unit ``axis`` (Rodrigues)."""
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(radians) * k + (1 - np.cos(radians)) * k @ k
 
 
 def principal_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -210,7 +221,8 @@ def organ_motion(mask: np.ndarray, affine: np.ndarray, preset: str, frames: int,
 
     Scaling runs along the organ's principal axes (oblique to the grid in general), the push
     presses the organ's far end along its first axis towards the centroid (Gaussian width a
-    quarter of the organ's length, at least 8 mm), the twist turns about the first axis.
+    quarter of the organ's length, at least 8 mm), the twist turns about the first axis, the
+    tilt about the bisector of the second and third.
     """
     spec = MOTIONS[preset]
     inside = apply_affine(affine, np.argwhere(mask).astype(np.float64))
@@ -218,7 +230,9 @@ def organ_motion(mask: np.ndarray, affine: np.ndarray, preset: str, frames: int,
     t = np.arange(frames, dtype=np.float64)
     s = np.sin(np.pi * t / period) ** 2
     scale = axes @ np.diag(spec["scaling"]) @ axes.T
-    linear = np.eye(3)[None] + s[:, None, None] * scale[None]
+    across = (axes[:, 1] + axes[:, 2]) / np.sqrt(2)  # the tilt's axis, across the long axis
+    linear = np.stack([_rotation(across, np.radians(spec["tilt"]) * st)
+                       @ (np.eye(3) + st * scale) for st in s])
     far = inside[np.argmax((inside - centre) @ axes[:, 0])]
     direction = (centre - far) / np.linalg.norm(centre - far)
     width = max(8.0, 0.5 * half[0])

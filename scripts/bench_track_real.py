@@ -8,8 +8,10 @@ Each organ of the frog label map (../shared/data/frog, 1 x 1 x 1.5 mm) is cleane
 component, topology repair as `bladder4d mesh` does it) and moved by each preset of
 `bladder4d phantom --from` (bladder4d.phantom.MOTIONS; still frames, breathing-like
 anisotropic scaling with a local push, large motion with rigid drift, a -50 % volume change,
-a twist), rasterised on a grid of the organ's own: flipped, anisotropic, oblique. The cycle's
-peak is the last frame (period 2 (frames - 1)); `still` uses 3 frames.
+a twist, breathing with a rigid 12-degree tilt), rasterised on a grid of the organ's own:
+flipped, anisotropic, oblique. The cycle's peak is the last frame (period 2 (frames - 1));
+`still` uses 3 frames. Organs: heart, liver, kidney and brain (defaults chosen on them with
+the eye, ileum, large intestine, lung and spleen), stomach (its mask cannot be made genus 0).
 
 Printed per organ and motion: the worst-frame mean and the max vertex error against the
 truth (mm), the mean contour error of the worst frame, seconds per frame (track stage: the

@@ -1,4 +1,6 @@
 import numpy as np
+import pytest
+from scipy.linalg import polar
 
 from bladder4d import phantom
 from bladder4d.geometry import TriangleSurface
@@ -53,7 +55,7 @@ def test_known_motion_of_a_mask_maps_its_surface_onto_every_frame(tmp_path):
     c, s = np.cos(0.4), np.sin(0.4)
     oblique = np.eye(4)
     oblique[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.diag([1.2, 1.2, 2.5])
-    for preset in ("large", "twist", "contraction"):
+    for preset in ("large", "twist", "tilt", "contraction"):
         motion = phantom.organ_motion(organ, affine, preset, 3, 4)
         frames, out_affine = phantom.moving_frames(organ, affine, motion, grid_affine=oblique)
         assert np.allclose(out_affine[:3, :3], oblique[:3, :3])
@@ -67,6 +69,9 @@ def test_known_motion_of_a_mask_maps_its_surface_onto_every_frame(tmp_path):
         assert np.linalg.norm(mapped - v0, axis=1).max() > 3.0, preset  # not the identity
         inverse = motion.inverse(mapped, 2)
         assert np.abs(inverse - v0).max() < 1e-5
+        if preset == "tilt":  # a rigid turn of 12 degrees times the scaling at the peak
+            turn, _ = polar(motion.linear[2])
+            assert np.degrees(np.arccos((np.trace(turn) - 1) / 2)) == pytest.approx(12.0)
     volumes = frames.reshape(-1, 3).sum(0)
     assert volumes[2] < 0.55 * volumes[0]  # contraction: -50 % at the peak
 

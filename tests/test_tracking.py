@@ -348,7 +348,12 @@ def test_closed_form_backward_of_the_geodesic_with_jacobians_equals_autograd():
 
 def test_length_scales_never_fall_below_the_voxel_scale():
     from bladder4d.mesh import QuadMesh
-    from bladder4d.tracking.sequence import ATTACHMENT_VOXELS, KERNEL_VOXELS, tracking_scales
+    from bladder4d.tracking.sequence import (
+        ATTACHMENT_VOXELS,
+        KERNEL_EDGES,
+        KERNEL_VOXELS,
+        tracking_scales,
+    )
 
     v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0],
                   [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float) * 2.0  # 2 mm edges
@@ -357,9 +362,9 @@ def test_length_scales_never_fall_below_the_voxel_scale():
     mesh = QuadMesh(v, f)
     options = {"kernel_width": 0.0, "attachment_width": 4.0, "cell": 3.0, "max_cells": 1500}
     fine = tracking_scales(mesh, voxel_mm=1.0, **options)
-    # on a fine grid the scales follow the mesh: 0.85 and 2.5 edges
+    # on a fine grid the scales follow the mesh: 0.85 edges and KERNEL_EDGES edges
     assert fine["attachment_width_mm"] == pytest.approx(0.85 * 2.0)
-    assert fine["kernel_width_mm"] == pytest.approx(2.5 * 2.0)
+    assert fine["kernel_width_mm"] == pytest.approx(KERNEL_EDGES * 2.0)
     assert fine["attachment_cell_mm"] == pytest.approx(3.0 * 1.7 / 4.0)
     thick = tracking_scales(mesh, voxel_mm=3.0, **options)  # the same organ on 3 mm slices
     assert thick["attachment_width_mm"] == pytest.approx(ATTACHMENT_VOXELS * 3.0)

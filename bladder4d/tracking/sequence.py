@@ -55,6 +55,9 @@ def _shifted(affine: np.ndarray, centre: np.ndarray) -> np.ndarray:
     return shift @ affine @ np.linalg.inv(shift)
 
 
+# the automatic deformation kernel in mean mesh edges: about 0.7 of the radius of a sphere of
+# the organ's area at 342 vertices (README: chosen on ten organs under six known motions)
+KERNEL_EDGES = 3.5
 # below the voxel scale a contour is its mask's staircase: the attachment looks at least this
 # many of the largest voxel sides, the automatic deformation kernel at least this many
 ATTACHMENT_VOXELS = 1.0
@@ -65,9 +68,10 @@ def tracking_scales(mesh: QuadMesh, *, kernel_width: float, attachment_width: fl
                     cell: float, max_cells: int, voxel_mm: float = 0.0) -> dict[str, float]:
     """The tracking's length scales in mm.
 
-    The deformation kernel is ``kernel_width`` mm, or where 0, 2.5 mean mesh edges and at
-    least :data:`KERNEL_VOXELS` voxels of ``voxel_mm`` (the largest voxel side): the prior's
-    smoothness follows the organ's size (12 mm for a 37 mL heart meshed with 342 vertices).
+    The deformation kernel is ``kernel_width`` mm, or where 0, :data:`KERNEL_EDGES` mean mesh
+    edges and at least :data:`KERNEL_VOXELS` voxels of ``voxel_mm`` (the largest voxel side):
+    the prior's smoothness follows the organ's size (19 mm for a 37 mL heart meshed with 342
+    vertices).
     The attachment looks at ``attachment_width`` mm on cells of ``cell`` mm, both scaled
     together: down to 0.85 mesh edges on a small organ (no coarser than the mesh), but never
     below :data:`ATTACHMENT_VOXELS` voxels (a small organ on thick slices); up where the surface
@@ -82,7 +86,8 @@ def tracking_scales(mesh: QuadMesh, *, kernel_width: float, attachment_width: fl
     grow = max(min(1.0, 0.85 * edge / attachment_width),
                ATTACHMENT_VOXELS * voxel_mm / attachment_width,
                float(np.sqrt(area / max_cells)) / cell)
-    kernel = kernel_width if kernel_width > 0 else max(2.5 * edge, KERNEL_VOXELS * voxel_mm)
+    kernel = (kernel_width if kernel_width > 0
+              else max(KERNEL_EDGES * edge, KERNEL_VOXELS * voxel_mm))
     return {"edge_mm": edge, "area_mm2": area, "kernel_width_mm": kernel,
             "attachment_width_mm": attachment_width * grow, "attachment_cell_mm": cell * grow}
 
@@ -149,7 +154,7 @@ def track_sequence(
 
     Parameters (defaults: the packaged ``[track]`` values, README for why)
     ----------
-    kernel_width_mm : Gaussian deformation kernel sigma; 0 = 2.5 mean mesh edges, at least 3
+    kernel_width_mm : Gaussian deformation kernel sigma; 0 = 3.5 mean mesh edges, at least 3
         voxels (:func:`tracking_scales`).
     time_points, method : the shooting's fixed time grid and torchdiffeq solver.
     attachment, attachment_width_mm, coarse_to_fine, attachment_cell_mm,
