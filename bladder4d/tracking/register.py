@@ -146,7 +146,7 @@ def register(
     points: torch.Tensor | None = None,
     kernel_width_mm: float = 12.0,
     regularity: float = 3e-2,
-    time_points: int = 3,
+    time_points: int = 2,
     method: str = "midpoint",
     attachment: str = "varifold",
     attachment_widths_mm: Sequence[float] = (8.0, 4.0),

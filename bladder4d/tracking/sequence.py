@@ -118,7 +118,7 @@ def track_sequence(
     frames: range,
     *,
     kernel_width_mm: float = 0.0,
-    time_points: int = 3,
+    time_points: int = 2,
     method: str = "midpoint",
     attachment: str = "varifold",
     attachment_width_mm: float = 4.0,

@@ -191,7 +191,7 @@ def shoot_jacobians(
     mu0: torch.Tensor,
     sigma: float,
     points: torch.Tensor,
-    time_points: int = 3,
+    time_points: int = 2,
     method: str = "midpoint",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Flow ``points`` (M, 3) mm along the geodesic of (q0, mu0) (N, 3) from t = 0 to 1, with
