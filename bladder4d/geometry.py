@@ -7,6 +7,15 @@ import trimesh
 from scipy.spatial import cKDTree
 
 
+def rotation(axis, degrees: float) -> np.ndarray:
+    """(3, 3) rotation by ``degrees`` about ``axis`` (3,) (any length; Rodrigues' formula)."""
+    u = np.asarray(axis, dtype=np.float64)
+    u = u / np.linalg.norm(u)
+    k = np.array([[0, -u[2], u[1]], [u[2], 0, -u[0]], [-u[1], u[0], 0]])
+    a = np.radians(degrees)
+    return np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k
+
+
 class TriangleSurface:
     """A triangle surface with a centroid KD-tree for fast closest-point queries."""
 

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from bladder4d.geometry import rotation
 from bladder4d.io.nifti import apply_affine, voxel_sizes
 
 
@@ -200,12 +201,6 @@ period (s(t) = sin^2(pi t / period)). ``contraction`` halves the volume at its p
 the organ turned rigidly by 12 degrees at the peak."""
 
 
-def _rotation(axis: np.ndarray, radians: float) -> np.ndarray:
-    """(3, 3) rotation by ``radians`` about the unit ``axis`` (Rodrigues)."""
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(radians) * k + (1 - np.cos(radians)) * k @ k
-
-
 def principal_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Centroid (3,), unit principal axes as columns (3, 3), largest first, and the
     half-lengths (3,) mm (2 standard deviations) of world points (N, 3)."""
@@ -231,8 +226,8 @@ def organ_motion(mask: np.ndarray, affine: np.ndarray, preset: str, frames: int,
     s = np.sin(np.pi * t / period) ** 2
     scale = axes @ np.diag(spec["scaling"]) @ axes.T
     across = (axes[:, 1] + axes[:, 2]) / np.sqrt(2)  # the tilt's axis, across the long axis
-    linear = np.stack([_rotation(across, np.radians(spec["tilt"]) * st)
-                       @ (np.eye(3) + st * scale) for st in s])
+    linear = np.stack([rotation(across, spec["tilt"] * st) @ (np.eye(3) + st * scale)
+                       for st in s])
     far = inside[np.argmax((inside - centre) @ axes[:, 0])]
     direction = (centre - far) / np.linalg.norm(centre - far)
     width = max(8.0, 0.5 * half[0])

@@ -18,6 +18,7 @@ import numpy as np
 
 from bladder4d import config, phantom
 from bladder4d.errors import BadInput
+from bladder4d.geometry import rotation
 from bladder4d.io.nifti import subgrid_affine
 from bladder4d.mesh import mask_surface, quad_remesh
 from bladder4d.mesh.surface import bounding_box
@@ -30,11 +31,8 @@ SOFT_ORGANS = {"brain": 2, "duodenum": 3, "eye white": 5, "heart": 6, "ileum": 7
 
 def oblique_grid() -> np.ndarray:
     """Voxel axes of 1.2 x 1.2 x 3 mm slices turned 25 degrees about (1, 1, 0)."""
-    axis = np.array([1.0, 1.0, 0.0]) / np.sqrt(2)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    a = np.radians(25)
     out = np.eye(4)
-    out[:3, :3] = (np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k) @ np.diag([1.2, 1.2, 3.0])
+    out[:3, :3] = rotation([1.0, 1.0, 0.0], 25) @ np.diag([1.2, 1.2, 3.0])
     return out
 
 

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from bladder4d import config, phantom, pipeline
+from bladder4d.geometry import rotation
 from bladder4d.io import read_stage, write_stage
 from bladder4d.mesh.surface import boundary_voxel_centres, bounding_box
 from bladder4d.mesh.topology import organ_solid
@@ -43,13 +44,6 @@ from bladder4d.mesh.topology import organ_solid
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "frog"
 ORGANS = {"heart": 6, "liver": 10, "stomach": 15, "kidney": 8, "spleen": 14, "brain": 2,
           "eye": 5, "ileum": 7, "intestine": 9, "lung": 11}
-
-
-def rotation(axis, degrees: float) -> np.ndarray:
-    axis = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
-    a = np.radians(degrees)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k
 
 
 def lattice(kind: str) -> np.ndarray:

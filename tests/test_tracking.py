@@ -28,9 +28,15 @@ def test_closed_form_backward_of_the_geodesic_equals_autograd():
     x = (torch.randn(20, 3, generator=gen, dtype=torch.float64) * 5).requires_grad_()
     ours = ShootingRHS.apply(q, mu, x, 6.0)
     plain = (*hamiltonian_rhs(q, mu, 6.0), gaussian(x, q, 6.0) @ mu)
+    _assert_same_values_and_gradients(ours, plain, (q, mu, x), gen)
+
+
+def _assert_same_values_and_gradients(ours, plain, inputs, gen) -> None:
+    """Outputs equal to 1e-12 and their vector-Jacobian products for one random cotangent per
+    output equal to 1e-8 (float64): a closed-form backward against autograd."""
     cotangents = [torch.randn(o.shape, generator=gen, dtype=torch.float64) for o in ours]
     grads = [torch.autograd.grad(sum((o * c).sum() for o, c in zip(outs, cotangents,
-                                                                    strict=True)), (q, mu, x))
+                                                                    strict=True)), inputs)
              for outs in (ours, plain)]
     for mine, reference in zip(*grads, strict=True):
         assert torch.allclose(mine, reference, atol=1e-8)
@@ -335,15 +341,7 @@ def test_closed_form_backward_of_the_geodesic_with_jacobians_equals_autograd():
     diff = x[:, None, :] - q[None, :, :]                                    # (M, N, 3)
     grad_v = (-2.0 / 36.0) * torch.einsum("mn,ni,mnj->mij", g, mu, diff)
     plain = (*hamiltonian_rhs(q, mu, 6.0), g @ mu, grad_v @ jac)
-    cotangents = [torch.randn(o.shape, generator=gen, dtype=torch.float64) for o in ours]
-    grads = [torch.autograd.grad(sum((o * c).sum() for o, c in zip(outs, cotangents,
-                                                                    strict=True)),
-                                 (q, mu, x, jac))
-             for outs in (ours, plain)]
-    for mine, reference in zip(*grads, strict=True):
-        assert torch.allclose(mine, reference, atol=1e-8)
-    for mine, reference in zip(ours, plain, strict=True):
-        assert torch.allclose(mine, reference, atol=1e-12)
+    _assert_same_values_and_gradients(ours, plain, (q, mu, x, jac), gen)
 
 
 def test_length_scales_never_fall_below_the_voxel_scale():

@@ -30,7 +30,7 @@ def euler_characteristic(verts: np.ndarray, tris: np.ndarray) -> int:
 
 
 MAX_CHANGE = 0.2  # a repair may change at most this fraction of the organ's voxels
-MORPHOLOGY = ("closing", "opening")
+MORPHOLOGY = ("closing", "opening")  # the repairs tried, in this order at each radius
 
 
 def morphology(mask: np.ndarray, spacing: np.ndarray, radius_mm: float,
@@ -69,7 +69,7 @@ def repair_topology(
     edge_length_mm: float = 5.0,
     before: int | None = None,
     first: tuple[str, float] | None = None,
-    operations: tuple[str, ...] = ("closing", "opening"),
+    operations: tuple[str, ...] = MORPHOLOGY,
 ) -> tuple[np.ndarray, dict]:
     """Close or cut the handles of ``solid`` (X, Y, Z) bool, one filled component.
 
@@ -168,7 +168,7 @@ def describe_repair(record: dict) -> str:
 def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, topology: str,
                   vertices: int, edge_length_mm: float = 0.0, name: str = "mask",
                   first: tuple[str, float] | None = None,
-                  operations: tuple[str, ...] = ("closing", "opening"),
+                  operations: tuple[str, ...] = MORPHOLOGY,
                   always: tuple[str, float] | None = None):
     """The organ as one filled solid (X, Y, Z) bool with the topology its mesh can carry, and
     that solid's smoothed marching-cubes surface (vertices (V, 3) world mm, triangles (F, 3)).

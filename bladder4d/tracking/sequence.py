@@ -15,7 +15,7 @@ from bladder4d.geometry import TriangleSurface
 from bladder4d.io.nifti import Sequence
 from bladder4d.mesh import QuadMesh, inverted_faces
 from bladder4d.mesh.surface import solid_surface
-from bladder4d.mesh.topology import organ_surface
+from bladder4d.mesh.topology import MORPHOLOGY, organ_surface
 from bladder4d.tracking.attachments import Target
 from bladder4d.tracking.register import grid_control_points, register
 
@@ -220,7 +220,7 @@ def track_sequence(
         options = {"smoothing_mm": smoothing_mm, "vertices": len(mesh.vertices),
                    "edge_length_mm": edge_length_mm, "name": f"{seq.name} frame {t}",
                    "always": first_repair[0] if first_repair else None,
-                   "operations": ("closing",) if first_repair else ("closing", "opening")}
+                   "operations": ("closing",) if first_repair else MORPHOLOGY}
         try:
             solid, surface, record = organ_surface(seq.frame(t), seq.affine,
                                                    topology=frame_topology, **options)
