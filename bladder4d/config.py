@@ -95,7 +95,7 @@ SCHEMA: dict[str, dict[str, Domain]] = {
         "affine_start": ANY, "affine_regularity": _range(0), "regularity": _range(0),
         "controls": _choice("vertices", "grid"), "control_spacing": _positive(),
         "mode": _choice("anchored", "sequential"), "contour_step": _range(1, 16),
-        "contour_smoothing": _range(0, 10),
+        "contour_smoothing": _range(0, 10), "resample_ratio": _range(0, 100),
         "max_iterations": _range(1, 100_000), "tolerance": _range(0, 1, open_high=True),
         "dtype": _choice("float32", "float64"), "checkpoint_every": _range(1),
     },
@@ -159,6 +159,7 @@ def track_options(config: dict) -> dict[str, Any]:
             "control_spacing_mm": t["control_spacing"], "mode": t["mode"],
             "contour_step_voxels": t["contour_step"],
             "contour_smoothing_voxels": t["contour_smoothing"],
+            "resample_ratio": t["resample_ratio"],
             "max_iterations": t["max_iterations"],
             "tolerance": t["tolerance"], "dtype": t["dtype"], "smoothing_mm": m["smoothing"],
             "topology": m["topology"], "edge_length_mm": m["edge_length"]}

@@ -9,7 +9,8 @@ component, topology repair as `bladder4d mesh` does it) and moved by each preset
 `bladder4d phantom --from` (bladder4d.phantom.MOTIONS; still frames, breathing-like
 anisotropic scaling with a local push, large motion with rigid drift, a -50 % volume change,
 a twist, breathing with a rigid 12-degree tilt), rasterised on a grid of the organ's own:
-flipped, anisotropic, oblique. The cycle's peak is the last frame (period 2 (frames - 1));
+flipped, anisotropic, oblique (or, with --grid, one grid for all: thick oblique slices of 4 or
+5 mm). The cycle's peak is the last frame (period 2 (frames - 1));
 `still` uses 3 frames. Organs: heart, liver, kidney and brain (defaults chosen on them with
 the eye, ileum, large intestine, lung and spleen), stomach (its mask cannot be made genus 0).
 
@@ -55,6 +56,10 @@ def lattice(kind: str) -> np.ndarray:
         out[:3, :3] = rotation([1, 1, 0], 25) @ np.diag([1.2, 1.2, 3.0])
     elif kind == "flipped 1x1x2.5":
         out[:3, :3] = np.diag([1.0, -1.0, 2.5])
+    elif kind == "oblique 0.9x0.9x4":
+        out[:3, :3] = rotation([0.3, -1, 0.5], 35) @ np.diag([0.9, 0.9, 4.0])
+    elif kind == "oblique 0.8x0.8x5":
+        out[:3, :3] = rotation([1, -0.5, 0.2], 50) @ np.diag([0.8, 0.8, 5.0])
     else:
         out[:3, :3] = np.diag([1.0, 1.0, 1.5])
     return out
@@ -100,6 +105,9 @@ def main() -> None:
     ap.add_argument("--motions", default=",".join(phantom.MOTIONS))
     ap.add_argument("--frames", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--grid", default=None,
+                    help="one grid for every organ instead of its own, e.g. 'oblique "
+                         "0.9x0.9x4' or 'oblique 0.8x0.8x5' (thick slices)")
     ap.add_argument("--config", default=None)
     ap.add_argument("--ants", default=None, help="python of ANTs' venv (antspyx)")
     ap.add_argument("--deformetrica", default=None, help="python of Deformetrica's venv")
@@ -119,7 +127,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for organ in args.organs.split(","):
         mask, mask_affine = organ_mask(labels, affine, ORGANS[organ], cfg)
-        grid = GRIDS[organ]
+        grid = args.grid or GRIDS[organ]
         for motion in args.motions.split(","):
             n = 3 if motion == "still" else args.frames
             known = phantom.organ_motion(mask, mask_affine, motion, n, 2 * (n - 1))

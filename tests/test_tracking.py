@@ -371,3 +371,68 @@ def test_length_scales_never_fall_below_the_voxel_scale():
     # a kernel width the user chose is kept
     assert tracking_scales(mesh, voxel_mm=3.0, **{**options, "kernel_width": 5.0})[
         "kernel_width_mm"] == 5.0
+
+
+def _thick_slice_sequence(tmp_path, organ, affine, motion, slice_mm, period=8):
+    """Five frames of a known motion of ``organ`` (``period`` frames a cycle) resampled onto
+    oblique slices of 0.9 x 0.9 x ``slice_mm``."""
+    import nibabel as nib
+
+    from bladder4d import phantom
+    from bladder4d.geometry import rotation
+    from bladder4d.io import write_stage
+
+    grid = np.eye(4)
+    grid[:3, :3] = rotation([0.3, -1.0, 0.5], 35) @ np.diag([0.9, 0.9, slice_mm])
+    known = phantom.organ_motion(organ, affine, motion, 5, period)
+    frames, out_affine = phantom.moving_frames(organ, affine, known, grid_affine=grid)
+    nib.save(nib.Nifti1Image(frames, out_affine), str(tmp_path / "seq.nii.gz"))
+    write_stage(tmp_path / "truth.h5", "phantom_truth",
+                {**known.to_arrays(), "affine": out_affine}, sources=[tmp_path / "seq.nii.gz"])
+    return tmp_path / "seq.nii.gz", tmp_path / "truth.h5"
+
+
+def test_thick_slices_are_tracked_on_interpolated_contours_and_rest_is_rest(tmp_path):
+    """On 4 mm slices the contours are drawn on a finer grid (interpolated between slices);
+    they are built alike for every frame, so a frame equal to frame 0 still registers to
+    the identity."""
+    from tests.conftest import ball, quick_config
+
+    organ = ball(36, 11.0) | ball(36, 7.0, centre=(17.5, 17.5, 26.0))  # a domed ball
+    seq, _ = _thick_slice_sequence(tmp_path, organ, np.eye(4), "breathing", 4.0, period=4)
+    cfg = quick_config()
+    assert cfg["track"]["resample_ratio"] == 2.0  # 4 mm against 0.9 mm: resampled
+    pipeline.track_stage(seq, tmp_path / "t.h5", cfg, None, None, None, False, False)
+    traj = read_stage(tmp_path / "t.h5", "track")["trajectories"]
+    assert np.linalg.norm(traj[2] - traj[0], axis=1).mean() > 1.0  # it moves in between
+    assert np.linalg.norm(traj[4] - traj[0], axis=1).mean() <= 0.05  # and comes back
+
+
+def test_a_real_organ_on_4mm_slices_meets_the_breathing_goal(tmp_path):
+    """The frog brain (genus 0) under breathing-like motion on oblique 0.9 x 0.9 x 4 mm
+    slices: with contours interpolated between slices, the worst-frame mean vertex error is
+    within the 0.5 mm goal, and lower than with the staircase contours of the image grid."""
+    import sys
+    from pathlib import Path
+
+    import nibabel as nib
+
+    from bladder4d import config
+    from tests.conftest import shared_file
+
+    labels_path = shared_file("frog/frog_labels.nii.gz")
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    from bench_track_real import organ_mask
+
+    cfg = config.load()
+    image = nib.load(str(labels_path))
+    mask, mask_affine = organ_mask(np.asarray(image.dataobj), image.affine, 2, cfg)
+    seq, truth = _thick_slice_sequence(tmp_path, mask, mask_affine, "breathing", 4.0)
+    worst = {}
+    for ratio in (2.0, 0.0):
+        cfg["track"]["resample_ratio"] = ratio
+        out = tmp_path / f"t{ratio}.h5"
+        pipeline.track_stage(seq, out, cfg, None, None, None, False, False)
+        worst[ratio] = max(pipeline.score_stage(out, truth, None)["per_frame_mean_mm"])
+    assert worst[2.0] <= 0.5
+    assert worst[2.0] < worst[0.0]

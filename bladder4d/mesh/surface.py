@@ -93,3 +93,62 @@ def solid_surface(
     if signed_volume(world, faces) < 0:
         faces = faces[:, ::-1].copy()
     return world, faces
+
+
+def depth_below_surface(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+    """Depth (mm) of each inside voxel centre below the mask's surface (0 outside), (X, Y, Z).
+
+    The surface lies between the last inside and the first outside voxel centres: from the
+    exact distance d (mm) to the nearest outside voxel centre, along the unit direction u to
+    it, the half voxel on that side is taken off, 0.5 / sqrt(sum (u_i / s_i)^2): half a step
+    along any axis of an anisotropic grid (half a slice through thick slices, half a pixel in
+    plane) and half a step in every direction of an isotropic one. On the mask's bounding
+    box plus one voxel (the distance transform is the costly step).
+    """
+    spacing = np.asarray(spacing, dtype=np.float64)
+    box = bounding_box(mask)
+    padded = np.pad(mask[box], 1)  # background all round, even where the box is the grid
+    dist, nearest = ndimage.distance_transform_edt(padded, sampling=spacing,
+                                                   return_indices=True)
+    offsets = [(nearest[d] - np.arange(padded.shape[d]).reshape(
+        [-1 if k == d else 1 for k in range(3)])) for d in range(3)]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        # (u_i / s_i)^2 = (offset_i s_i / |d|)^2 / s_i^2 = offset_i^2 / |d|^2
+        inv = np.sqrt(sum(o.astype(np.float64) ** 2 for o in offsets)) / np.maximum(dist, 1e-12)
+        half = np.where(dist > 0, 0.5 / np.maximum(inv, 1e-12), 0.0)
+    out = np.zeros(mask.shape, dtype=np.float64)
+    out[box] = np.where(padded, dist - half, 0.0)[1:-1, 1:-1, 1:-1]
+    return out
+
+
+def finer_grid(mask: np.ndarray, affine: np.ndarray, *,
+               max_ratio: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """The mask (X, Y, Z) bool with every axis whose voxels are longer than ``max_ratio``
+    times the smallest voxel size split into steps no longer than the smallest, and the finer
+    grid's (4, 4) affine. Returns the input unchanged when no axis is that long.
+
+    The signed depth below the surface (:func:`depth_below_surface` inside, minus the same
+    outside: the surface half a step beyond the last inside centre along each direction) is
+    interpolated linearly at the finer centres and thresholded at 0: between two thick slices
+    the surface moves continuously instead of by whole slices (shape-based interpolation),
+    which is what the feature's erosion and streamlines and the tracking's contours then see.
+    Works on the mask's bounding box (two voxels around).
+    """
+    spacing = voxel_sizes(affine)
+    split = np.where(spacing > max_ratio * spacing.min(),
+                     np.ceil(spacing / spacing.min() - 1e-9), 1).astype(int)
+    if (split == 1).all():
+        return mask, affine
+    box = bounding_box(mask, pad=2)
+    part = mask[box]
+    signed = depth_below_surface(part, spacing) - depth_below_surface(~part, spacing)
+    # finer centres in the box's index space: i + (j + 0.5) / k - 0.5, j = 0 .. k - 1
+    axes = [(np.arange(n * k) + 0.5) / k - 0.5 for n, k in zip(part.shape, split, strict=True)]
+    grid = np.meshgrid(*axes, indexing="ij", sparse=True)
+    fine = ndimage.map_coordinates(signed, np.broadcast_arrays(*grid), order=1,
+                                   mode="nearest") > 0
+    start = np.array([b.start for b in box], dtype=np.float64) + 0.5 / split - 0.5
+    out = affine.copy()
+    out[:3, :3] = affine[:3, :3] / split
+    out[:3, 3] = affine[:3, :3] @ start + affine[:3, 3]
+    return fine, out

@@ -12,9 +12,9 @@ import torch
 
 from bladder4d.errors import BadInput, RunFailed
 from bladder4d.geometry import TriangleSurface
-from bladder4d.io.nifti import Sequence
+from bladder4d.io.nifti import Sequence, voxel_sizes
 from bladder4d.mesh import QuadMesh, inverted_faces
-from bladder4d.mesh.surface import solid_surface
+from bladder4d.mesh.surface import finer_grid, solid_surface
 from bladder4d.mesh.topology import MORPHOLOGY, organ_surface
 from bladder4d.tracking.attachments import Target
 from bladder4d.tracking.register import grid_control_points, register
@@ -133,6 +133,7 @@ def track_sequence(
     mode: str = "anchored",
     contour_step_voxels: int = 1,
     contour_smoothing_voxels: float = 0.75,
+    resample_ratio: float = 2.0,
     max_iterations: int = 10,
     tolerance: float = 1e-3,
     dtype: str = "float32",
@@ -167,6 +168,11 @@ def track_sequence(
     contour_step_voxels, contour_smoothing_voxels : marching-cubes step of the contours, and
         the Gaussian sigma they are smoothed with, in grid steps along each axis (at least
         ``smoothing_mm``; :func:`contour_smoothing`).
+    resample_ratio : thick slices: where an axis's voxels are longer than this times the
+        smallest voxel size, the contours are drawn on a finer grid whose surface between
+        slices is interpolated (:func:`bladder4d.mesh.surface.finer_grid`), not a staircase
+        that stays with the grid while the organ moves (0: on the image's grid). The contour
+        step then counts steps of the finer grid; the smoothing stays in image voxels.
     max_iterations, tolerance : per stage and level; relative loss decrease over 5 steps.
     dtype : float32 | float64.
     smoothing_mm, topology, edge_length_mm : how each frame is cleaned, as the mesh was
@@ -194,13 +200,21 @@ def track_sequence(
 
     contour_sigma = contour_smoothing(seq.spacing, voxels=contour_smoothing_voxels,
                                       attachment_width_mm=scales["attachment_width_mm"])
+    thick = resample_ratio > 0 and bool(np.any(seq.spacing > resample_ratio
+                                                 * seq.spacing.min()))
     # the cleaned frame's surface serves as its contour unless the contour differs from it
-    own_contour = (contour_step_voxels != 1
+    own_contour = (thick or contour_step_voxels != 1
                    or bool(np.any(contour_sigma > smoothing_mm / seq.spacing)))
 
     def contour(solid, surface):  # each frame's targets (one per level), and the reference
-        verts, tris = (solid_surface(solid, seq.affine, smoothing_mm, contour_step_voxels,
-                                     contour_sigma) if own_contour else surface)
+        if thick:
+            fine, fine_affine = finer_grid(solid, seq.affine, max_ratio=resample_ratio)
+            fine_sigma = contour_sigma * seq.spacing / voxel_sizes(fine_affine)
+            verts, tris = solid_surface(fine, fine_affine, smoothing_mm, contour_step_voxels,
+                                        fine_sigma)
+        else:
+            verts, tris = (solid_surface(solid, seq.affine, smoothing_mm, contour_step_voxels,
+                                         contour_sigma) if own_contour else surface)
         return [Target.from_surface(verts - centre, tris, torch_dtype, device,
                                     scales["attachment_cell_mm"] * f) for f in levels]
 
