@@ -207,6 +207,25 @@ def test_upwind_table_matches_a_numpy_reference():
         assert np.allclose(wts, np.array(expect_wts), rtol=1e-12, atol=0)
 
 
+def test_one_sort_of_h_serves_the_smaller_region_of_l0():
+    """The order of L0's region taken from the sort of L1's larger region is an increasing-h
+    order, and the ordered solve gives the same lengths with it as with its own sort."""
+    from bladder4d.features.lengths import ordered_solve, sub_order, upwind_table
+    rng = np.random.default_rng(2)
+    h = rng.random((12, 13, 14))
+    region = np.zeros(h.shape, dtype=bool)
+    region[1:-1, 1:-1, 1:-1] = rng.random((10, 11, 12)) < 0.8
+    part = region & (h < 0.6)
+    flat = np.flatnonzero(region)
+    order = sub_order(np.argsort(h.ravel()[flat]), part.ravel()[flat])
+    values = h.ravel()[np.flatnonzero(part)]
+    assert np.array_equal(values[order], np.sort(values))
+    start = np.where(region, 0.0, rng.random(h.shape))
+    table = upwind_table(h, part, (1.0, 0.8, 1.5), True)
+    assert np.array_equal(ordered_solve(start, h, *table, True, order),
+                          ordered_solve(start, h, *table, True))
+
+
 def test_the_compiled_passes_work_without_a_writable_cache(monkeypatch):
     import numba.core.caching
 

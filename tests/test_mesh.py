@@ -135,11 +135,15 @@ def test_a_voxel_scale_tunnel_is_closed_and_a_large_hole_kept():
         organ_solid(organ, np.eye(4), smoothing_mm=0.5, topology="genus0", vertices=342)
 
 
-def test_distance_transform_morphology_equals_a_ball_element_on_thick_slices():
+@pytest.mark.parametrize("small_ball", [0, 10**6])  # distance transforms only / elements only
+def test_distance_transform_morphology_equals_a_ball_element_on_thick_slices(monkeypatch,
+                                                                            small_ball):
     from scipy import ndimage
 
+    from bladder4d.mesh import topology
     from bladder4d.mesh.topology import morphology
 
+    monkeypatch.setattr(topology, "SMALL_BALL_VOXELS", small_ball)
     spacing = np.array([1.0, 1.0, 2.5])
     rng = np.random.default_rng(2)
     blob = ndimage.gaussian_filter(rng.random((30, 30, 14)), 2.0) > 0.5

@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 
 from bladder4d.errors import BadInput
 from bladder4d.features.laplace import multigrid_size, solve_laplace
-from bladder4d.features.lengths import ordered_solve, relax, upwind_table
+from bladder4d.features.lengths import ordered_solve, relax, sub_order, upwind_table
 from bladder4d.io.nifti import subgrid_affine, voxel_sizes, world_to_voxel
 from bladder4d.mesh.surface import (
     bounding_box,
@@ -180,15 +180,21 @@ def thickness_between(
     iterate = length_solver == "relaxation"
     tol, cap = length_tolerance_mm, max_iterations
     lengths, sweeps, change = [], [], 0.0
+    l1_region = shell | rim  # holds L0's region
+    if not iterate:  # one sort of h serves both ordered passes
+        flat = np.flatnonzero(l1_region)
+        l1_order = np.argsort(h.ravel()[flat])
+        orders = {True: sub_order(l1_order, l0_region.ravel()[flat]), False: l1_order}
+        del flat
     # one table at a time: L0 on the shell up to the surface level, L1 on the shell and rim
-    for start, region, lower in ((l0, l0_region, True), (l1, shell | rim, False)):
+    for start, region, lower in ((l0, l0_region, True), (l1, l1_region, False)):
         table = upwind_table(h, region, spacing, lower, real)
         if iterate:
             result, n_sweeps, last = relax(start, *table, tol, cap, device)
             sweeps.append(n_sweeps)
             change = max(change, last)
         else:
-            result = ordered_solve(start, h, *table, lower)
+            result = ordered_solve(start, h, *table, lower, orders[lower])
             sweeps.append(0)
         del table
         lengths.append(result)

@@ -71,16 +71,31 @@ def _fill_table(h, flat, strides, spacing, lower, nbrs, wts):  # pragma: no cove
             wts[d, i] *= scale / spacing[d]
 
 
-def ordered_solve(values: np.ndarray, h: np.ndarray, flat, nbrs, wts, lower: bool):
+def ordered_solve(values: np.ndarray, h: np.ndarray, flat, nbrs, wts, lower: bool,
+                  order: np.ndarray | None = None):
     """Solve the equations of :func:`upwind_table`'s voxels exactly, in upwind order of h
     (increasing for L0 = ``lower``, decreasing for L1): Yezzi & Prince's ordered traversal.
     ``values`` (X, Y, Z) holds the known lengths off ``flat`` (the boundaries); returns a copy
     with ``flat`` solved. A voxel with no upwind neighbour (a local extremum of h) gets 0.
+    ``order``: the increasing-h order of ``flat`` (an argsort of h there) when known
+    (:func:`sub_order`); voxels of equal h may come in any order, since an upwind neighbour
+    has a strictly lower (L0) or higher (L1) h.
     """
     out = values.ravel().copy()
-    order = np.argsort(h.ravel()[flat])
+    if order is None:
+        order = np.argsort(h.ravel()[flat])
     _forward_substitution(out, flat, nbrs, wts, order if lower else order[::-1])
     return out.reshape(values.shape)
+
+
+def sub_order(order: np.ndarray, inside: np.ndarray) -> np.ndarray:
+    """The increasing-h order of a subset of a region's voxels, from the region's own
+    (``order``, an argsort of h over its raster-ordered voxels) and ``inside`` (bool, one per
+    region voxel, raster order): both voxel lists are in raster order, so a region voxel's
+    place in the subset is the count of subset voxels before it. One sort serves L0's region
+    and L1's larger one (the sort is most of the ordered solve's time)."""
+    place = np.cumsum(inside) - 1
+    return place[order[inside[order]]]
 
 
 @_compiled

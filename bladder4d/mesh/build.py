@@ -20,6 +20,16 @@ log = logging.getLogger("bladder4d")
 # handles too large to close are kept and meshed at other vertex counts only up to this many
 # (a gut's loop); a quad mesh of a few hundred vertices does not carry a dozen
 MAX_KEPT_HANDLES = 2
+# Instant Meshes runs on a marching-cubes surface coarse enough for about this many triangles
+# per vertex asked (input edges ~4x shorter than the mesh's): its cost follows the input's size
+GUIDE_TRIANGLES_PER_VERTEX = 40
+
+
+def guide_step(triangles: int, vertices: int) -> int:
+    """The marching-cubes step (voxels) of the surface that Instant Meshes runs on: the
+    largest whose triangles, about ``triangles`` / step^2, still number
+    :data:`GUIDE_TRIANGLES_PER_VERTEX` per vertex of the ``vertices`` asked (1: full)."""
+    return max(1, int(np.sqrt(triangles / (GUIDE_TRIANGLES_PER_VERTEX * max(vertices, 1)))))
 
 
 def mesh_mask(
@@ -56,15 +66,23 @@ def mesh_mask(
                "edge_length_mm": edge_length_mm, "name": name}
     solid, (verts, tris), repair = organ_surface(mask, affine, topology=topology, **options)
 
-    def remesh(verts, tris, other_goals=True):
+    def remesh(solid, verts, tris, other_goals=True):
+        asked = vertices
+        if edge_length_mm > 0:
+            corners = verts[tris]
+            area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0],
+                                                 corners[:, 2] - corners[:, 0]), axis=1).sum()
+            asked = int(area / edge_length_mm**2)
+        step = guide_step(len(tris), asked)
+        guide = solid_surface(solid, affine, smoothing_mm, step) if step > 1 else None
         return quad_remesh(verts, tris, vertices=vertices, edge_length=edge_length_mm,
                            relax_iterations=relax_iterations, name=name,
-                           other_goals=other_goals)
+                           other_goals=other_goals, guide=guide)
 
     # handles kept by `auto` that no quad mesh carries: genus 0 before other vertex goals
     handles = topology == "auto" and repair["euler_after"] < 2
     try:
-        mesh, record = remesh(verts, tris, other_goals=not handles)
+        mesh, record = remesh(solid, verts, tris, other_goals=not handles)
     except BadInput:
         if not handles:
             raise
@@ -73,14 +91,14 @@ def mesh_mask(
                     (2 - repair["euler_after"]) // 2)
         try:
             sphere = organ_surface(mask, affine, topology="sphere", **options)
-            mesh, record = remesh(*sphere[1])
+            mesh, record = remesh(sphere[0], *sphere[1])
             solid, (verts, tris), repair = sphere
         except BadInput:  # handles too large to close: keep a few, other vertex counts
             if repair["euler_after"] < 2 - 2 * MAX_KEPT_HANDLES:
                 raise
             log.warning("%s: the handles are too large to remove; trying other vertex "
                         "counts with them", name)
-            mesh, record = remesh(verts, tris)
+            mesh, record = remesh(solid, verts, tris)
     if repair["voxels_changed"]:
         log.warning("%s: %s", name, describe_repair(repair))
     if smoothing_mm > 0:  # measured against the raw marching-cubes surface of the solid

@@ -128,12 +128,17 @@ def quad_remesh(
     relax_iterations: int = 10,
     name: str = "surface",
     other_goals: bool = True,
+    guide: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[QuadMesh, dict]:
     """Pure-quad, closed, outward mesh of a closed triangle surface (world mm).
 
     The target is ``vertices`` (± 20 %) or, when ``edge_length`` > 0, a mean edge of that many mm.
-    Returns the mesh and its quality record. Raises BadInput when no valid mesh comes out,
-    after trying larger vertex goals too when ``other_goals``.
+    ``guide``: a coarser triangulation (vertices, triangles) of the same surface on which
+    Instant Meshes runs (its cost grows with the input's size, and a few hundred quads need
+    no 100,000 triangles); the mesh is still relaxed onto and measured against the full
+    surface, and when no extraction from the guide is valid the full surface is tried the
+    same way. Returns the mesh and its quality record. Raises BadInput when no valid mesh
+    comes out, after trying larger vertex goals too when ``other_goals``.
     """
     started = time.perf_counter()
     surface = TriangleSurface(verts, tris)
@@ -150,9 +155,34 @@ def quad_remesh(
     if vertices > 20_000:
         log.warning("%s: remeshing to about %s vertices (Instant Meshes; a large mesh takes "
                     "a minute or more)", name, f"{vertices:,}")
-    request = max(4, vertices // 4)
     reached: set[int] = set()
+    best = None
+    if guide is not None:  # its own goals only: larger ones need the full surface's detail
+        best = _extract(*guide, vertices, expected_chi, reached, other_goals=False, name=name)
+    if best is None:
+        best = _extract(verts, tris, vertices, expected_chi, reached,
+                        other_goals=other_goals, name=name)
+    if best is None:
+        seen = ", ".join(map(str, sorted(reached))) or "none closed and manifold"
+        raise BadInput(f"{name}: Instant Meshes gave no closed manifold quad mesh with Euler "
+                       f"characteristic {expected_chi} (reached: {seen}) at up to 3x the "
+                       "vertices asked for; mesh.topology = \"sphere\" removes handles, "
+                       "more mesh.smoothing removes thin parts")
+    mesh = relax_on_surface(best, surface, relax_iterations)
+    if mesh.signed_volume < 0:
+        mesh = QuadMesh(mesh.vertices, mesh.faces[:, ::-1].copy())
+    record = quality(mesh, surface)
+    record["expected_euler_characteristic"] = int(expected_chi)
+    record["seconds"] = time.perf_counter() - started
+    return mesh, record
 
+
+def _extract(verts: np.ndarray, tris: np.ndarray, vertices: int, expected_chi: int,
+             reached: set[int], *, other_goals: bool, name: str) -> QuadMesh | None:
+    """The first valid Instant Meshes extraction (closed, manifold, no valence-2 vertex, Euler
+    characteristic ``expected_chi``) of a triangle surface near ``vertices`` vertices, or
+    None; the Euler characteristics of closed invalid ones are added to ``reached``."""
+    request = max(4, vertices // 4)
     sizes: list[int] = []  # vertex count of each extraction, valid or not
 
     def attempt(goal: int) -> QuadMesh | None:
@@ -188,16 +218,4 @@ def quad_remesh(
                             "as thin as an edge?); meshed with %d", name, vertices,
                             len(best.vertices))
                 break
-    if best is None:
-        seen = ", ".join(map(str, sorted(reached))) or "none closed and manifold"
-        raise BadInput(f"{name}: Instant Meshes gave no closed manifold quad mesh with Euler "
-                       f"characteristic {expected_chi} (reached: {seen}) at up to 3x the "
-                       "vertices asked for; mesh.topology = \"sphere\" removes handles, "
-                       "more mesh.smoothing removes thin parts")
-    mesh = relax_on_surface(best, surface, relax_iterations)
-    if mesh.signed_volume < 0:
-        mesh = QuadMesh(mesh.vertices, mesh.faces[:, ::-1].copy())
-    record = quality(mesh, surface)
-    record["expected_euler_characteristic"] = int(expected_chi)
-    record["seconds"] = time.perf_counter() - started
-    return mesh, record
+    return best
