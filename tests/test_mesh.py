@@ -86,6 +86,25 @@ def test_watertight_torus_file_remeshes_with_chi_0():
     assert mesh.is_closed_manifold and mesh.signed_volume > 0 and mesh.euler_characteristic == 0
 
 
+def test_a_coarse_guide_gives_a_mesh_on_the_full_surface():
+    """Instant Meshes on a marching-cubes guide of step 3: the mesh is valid, relaxed onto
+    the full surface (distance measured there) and about the size asked."""
+    from bladder4d.mesh.build import guide_step
+    from bladder4d.mesh.surface import solid_surface
+
+    n = 96
+    g = np.indices((n, n, n)).astype(float) - (n - 1) / 2
+    solid = (g[0] / 40) ** 2 + (g[1] / 30) ** 2 + (g[2] / 24) ** 2 <= 1
+    verts, tris = solid_surface(solid, np.eye(4), 0.5)
+    # the step keeps >= 40 triangles a vertex asked: 1 for this surface's 36,000
+    assert guide_step(len(tris), 342) == 1 and guide_step(9 * 40 * 342, 342) == 3
+    guide = solid_surface(solid, np.eye(4), 0.5, 3)
+    mesh, record = quad_remesh(verts, tris, vertices=342, guide=guide)
+    assert mesh.is_closed_manifold and mesh.euler_characteristic == 2
+    assert 0.8 * 342 <= len(mesh.vertices) <= 1.2 * 342
+    assert record["surface_distance_max_mm"] < 0.05  # on the full surface, not the guide's
+
+
 def test_bad_inputs(tmp_path):
     cfg = config.defaults()
     specks = np.zeros((20, 20, 20), np.uint8)
