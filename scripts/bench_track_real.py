@@ -60,8 +60,11 @@ def lattice(kind: str) -> np.ndarray:
         out[:3, :3] = rotation([0.3, -1, 0.5], 35) @ np.diag([0.9, 0.9, 4.0])
     elif kind == "oblique 0.8x0.8x5":
         out[:3, :3] = rotation([1, -0.5, 0.2], 50) @ np.diag([0.8, 0.8, 5.0])
-    else:
+    elif kind == "native 1x1x1.5":
         out[:3, :3] = np.diag([1.0, 1.0, 1.5])
+    else:
+        known = sorted({*GRIDS.values(), "oblique 0.9x0.9x4", "oblique 0.8x0.8x5"})
+        raise SystemExit(f"unknown grid {kind!r}: one of {', '.join(known)}")
     return out
 
 
