@@ -179,9 +179,11 @@ def quad_remesh(
 
 def _extract(verts: np.ndarray, tris: np.ndarray, vertices: int, expected_chi: int,
              reached: set[int], *, other_goals: bool, name: str) -> QuadMesh | None:
-    """The first valid Instant Meshes extraction (closed, manifold, no valence-2 vertex, Euler
-    characteristic ``expected_chi``) of a triangle surface near ``vertices`` vertices, or
-    None; the Euler characteristics of closed invalid ones are added to ``reached``."""
+    """A valid Instant Meshes extraction (closed, manifold, no valence-2 vertex, Euler
+    characteristic ``expected_chi``) of a triangle surface: the first within 10 % of
+    ``vertices``, else the last valid one of up to eight goals (then larger goals when
+    ``other_goals``), or None. The Euler characteristics of closed invalid extractions are
+    added to ``reached``."""
     request = max(4, vertices // 4)
     sizes: list[int] = []  # vertex count of each extraction, valid or not
 
