@@ -53,6 +53,13 @@ def quads_to_triangles(faces: np.ndarray) -> np.ndarray:
     return np.concatenate([faces[:, [0, 1, 2]], faces[:, [0, 2, 3]]])
 
 
+def surface_area(vertices: np.ndarray, triangles: np.ndarray) -> float:
+    """Area (mm^2) of a triangle surface: vertices (V, 3) mm, triangles (F, 3)."""
+    v = vertices[triangles]
+    return float(0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]),
+                                      axis=1).sum())
+
+
 def signed_volume(vertices: np.ndarray, triangles: np.ndarray) -> float:
     """Signed enclosed volume (mm^3) of a closed triangle surface: > 0 when outward."""
     v = vertices[triangles]

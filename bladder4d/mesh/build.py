@@ -11,7 +11,7 @@ from bladder4d.errors import BadInput
 from bladder4d.geometry import TriangleSurface
 from bladder4d.io.nifti import voxel_sizes
 from bladder4d.mesh.quadmesh import QuadMesh
-from bladder4d.mesh.remesh import quad_remesh, quality
+from bladder4d.mesh.remesh import quad_remesh, quality, vertex_goal
 from bladder4d.mesh.surface import solid_surface
 from bladder4d.mesh.topology import describe_repair, organ_surface
 
@@ -67,12 +67,8 @@ def mesh_mask(
     solid, (verts, tris), repair = organ_surface(mask, affine, topology=topology, **options)
 
     def remesh(solid, verts, tris, other_goals=True):
-        asked = vertices
-        if edge_length_mm > 0:
-            corners = verts[tris]
-            area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0],
-                                                 corners[:, 2] - corners[:, 0]), axis=1).sum()
-            asked = int(area / edge_length_mm**2)
+        asked = vertex_goal(verts, tris, vertices=vertices, edge_length=edge_length_mm,
+                            name=name)
         step = guide_step(len(tris), asked)
         guide = solid_surface(solid, affine, smoothing_mm, step) if step > 1 else None
         return quad_remesh(verts, tris, vertices=vertices, edge_length=edge_length_mm,

@@ -12,7 +12,7 @@ import numpy as np
 
 from bladder4d.config import MAX_VERTICES
 from bladder4d.errors import BadInput
-from bladder4d.geometry import TriangleSurface
+from bladder4d.geometry import TriangleSurface, surface_area
 from bladder4d.mesh.quadmesh import QuadMesh, vertex_normals
 
 log = logging.getLogger("bladder4d")
@@ -119,6 +119,22 @@ def quality(mesh: QuadMesh, surface: TriangleSurface) -> dict:
     }
 
 
+def vertex_goal(verts: np.ndarray, tris: np.ndarray, *, vertices: int, edge_length: float,
+                name: str = "surface") -> int:
+    """The vertex count a remesh of the surface aims for: ``vertices``, or where
+    ``edge_length`` (mm) > 0, the surface's area over its square (at least 8). Raises
+    BadInput when that edge asks for more than :data:`MAX_VERTICES`."""
+    if edge_length <= 0:
+        return vertices
+    area = surface_area(verts, tris)
+    goal = max(8, int(round(area / edge_length**2)))
+    if goal > MAX_VERTICES:
+        raise BadInput(f"{name}: an edge of {edge_length:g} mm asks for about {goal:,} "
+                       f"vertices on this {area:,.0f} mm^2 surface; the most is "
+                       f"{MAX_VERTICES:,}: give a longer edge")
+    return goal
+
+
 def quad_remesh(
     verts: np.ndarray,
     tris: np.ndarray,
@@ -144,14 +160,7 @@ def quad_remesh(
     surface = TriangleSurface(verts, tris)
     expected_chi = len(verts) - len(np.unique(np.sort(np.concatenate(
         [tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1), axis=0)) + len(tris)
-    if edge_length > 0:
-        area = np.linalg.norm(np.cross(verts[tris[:, 1]] - verts[tris[:, 0]],
-                                       verts[tris[:, 2]] - verts[tris[:, 0]]), axis=1).sum() / 2
-        vertices = max(8, int(round(area / edge_length**2)))
-        if vertices > MAX_VERTICES:
-            raise BadInput(f"{name}: an edge of {edge_length:g} mm asks for about {vertices:,} "
-                           f"vertices on this {area:,.0f} mm^2 surface; the most is "
-                           f"{MAX_VERTICES:,}: give a longer edge")
+    vertices = vertex_goal(verts, tris, vertices=vertices, edge_length=edge_length, name=name)
     if vertices > 20_000:
         log.warning("%s: remeshing to about %s vertices (Instant Meshes; a large mesh takes "
                     "a minute or more)", name, f"{vertices:,}")

@@ -14,6 +14,7 @@ import numpy as np
 from scipy import ndimage
 
 from bladder4d.errors import BadInput
+from bladder4d.geometry import surface_area
 from bladder4d.io.nifti import subgrid_affine, voxel_sizes
 from bladder4d.mesh.surface import bounding_box, largest_component, solid_surface
 
@@ -228,10 +229,7 @@ def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, 
     if before >= 2 or topology == "keep":
         return _in_place(solid, box, part, original), (verts, tris), record
     if edge_length_mm <= 0:
-        corners = verts[tris]
-        area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0],
-                                             corners[:, 2] - corners[:, 0]), axis=1).sum()
-        edge_length_mm = float(np.sqrt(area / max(vertices, 1)))
+        edge_length_mm = float(np.sqrt(surface_area(verts, tris) / max(vertices, 1)))
     try:
         repaired, searched = repair_topology(part, box_affine, euler_of, mode=topology,
                                              edge_length_mm=edge_length_mm, before=before,

@@ -203,7 +203,7 @@ def track_sequence(
     thick = resample_ratio > 0 and bool(np.any(seq.spacing > resample_ratio
                                                  * seq.spacing.min()))
     # the cleaned frame's surface serves as its contour unless the contour differs from it
-    own_contour = (thick or contour_step_voxels != 1
+    own_contour = (contour_step_voxels != 1
                    or bool(np.any(contour_sigma > smoothing_mm / seq.spacing)))
 
     def contour(solid, surface):  # each frame's targets (one per level), and the reference
