@@ -66,6 +66,10 @@ def test_bad_inputs_give_one_line_and_exit_1(tmp_path):
     _one_line_error(invoke("mesh", _save(tmp_path, "labels.nii.gz", labels)), "--label")
     _one_line_error(invoke("mesh", _save(tmp_path, "labels2.nii.gz", labels), "--label", 7),
                     "label 7")
+    g = np.indices((24, 24, 24)) - 11.5  # a torus: its handle is kept, yet an edge too
+    torus = (np.hypot(g[0], g[1]) - 6.0) ** 2 + g[2] ** 2 <= 2.5**2  # short is refused first
+    _one_line_error(invoke("mesh", _save(tmp_path, "torus.nii.gz", torus.astype(np.uint8)),
+                           "--edge-length", 0.001), "give a longer edge")
     assert not list(tmp_path.glob("*_mesh.h5"))
 
 

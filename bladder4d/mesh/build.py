@@ -75,6 +75,8 @@ def mesh_mask(
                            relax_iterations=relax_iterations, name=name,
                            other_goals=other_goals, guide=guide)
 
+    # an edge too short for any mesh is refused here, not taken for a failed extraction
+    vertex_goal(verts, tris, vertices=vertices, edge_length=edge_length_mm, name=name)
     # handles kept by `auto` that no quad mesh carries: genus 0 before other vertex goals
     handles = topology == "auto" and repair["euler_after"] < 2
     try:
