@@ -19,6 +19,7 @@ from pathlib import Path
 import click
 
 from bladder4d.errors import BadInput, RunFailed
+from bladder4d.pipeline.parallel import limit_threads
 
 log = logging.getLogger("bladder4d")
 
@@ -33,22 +34,6 @@ def thread_count(threads: int | None) -> int | None:
     if not text.strip().isdigit() or int(text) < 1:
         raise click.UsageError(f"SLURM_CPUS_PER_TASK={text!r} is not a positive whole number")
     return int(text)
-
-
-def limit_threads(n: int) -> None:
-    """Bound every thread pool to ``n``: torch's intra-op pool, numba's, and the BLAS/OpenMP
-    pools (through threadpoolctl, which reaches libraries already loaded), and the environment
-    for any started later. Oversubscribed pools on a shared node cost more than they give."""
-    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-                 "NUMBA_NUM_THREADS"):
-        os.environ[name] = str(n)
-    import numba
-    import torch
-    from threadpoolctl import threadpool_limits
-
-    torch.set_num_threads(n)
-    numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
-    threadpool_limits(limits=n)
 
 
 def _setup(threads: int | None, verbose: int, quiet: bool) -> None:

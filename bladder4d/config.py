@@ -98,6 +98,7 @@ SCHEMA: dict[str, dict[str, Domain]] = {
         "contour_smoothing": _range(0, 10), "resample_ratio": _range(0, 100),
         "max_iterations": _range(1, 100_000), "tolerance": _range(0, 1, open_high=True),
         "dtype": _choice("float32", "float64"), "checkpoint_every": _range(1),
+        "segment_frames": _range(0),
     },
     "feature": {
         "erosion": _choice("euclidean", "cross"), "erosion_depth": _positive(),
@@ -160,7 +161,7 @@ def track_options(config: dict) -> dict[str, Any]:
             "contour_step_voxels": t["contour_step"],
             "contour_smoothing_voxels": t["contour_smoothing"],
             "resample_ratio": t["resample_ratio"],
-            "max_iterations": t["max_iterations"],
+            "max_iterations": t["max_iterations"], "segment_frames": t["segment_frames"],
             "tolerance": t["tolerance"], "dtype": t["dtype"], "smoothing_mm": m["smoothing"],
             "topology": m["topology"], "edge_length_mm": m["edge_length"]}
 

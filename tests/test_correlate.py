@@ -81,3 +81,23 @@ def test_a_single_frame_file_correlates_to_one(tracked, tmp_path):
     summary = correlate_stage([single], tmp_path / "c", "geodesic", 0, 1)
     assert summary["frames"] == 1 and summary["min_correlation"] == pytest.approx(1.0)
     assert "by definition" in summary["note"]
+
+
+def test_feature_segments_in_worker_processes_give_the_numbers_of_one(tracked, tmp_path,
+                                                                        monkeypatch):
+    """The feature stage's segments (each Laplace chain started afresh) in two worker
+    processes and in one give the same features, to the Laplace solve's tolerance."""
+    from bladder4d import pipeline
+    from bladder4d.pipeline import feature
+
+    out, _, seq, _, cfg = tracked
+    monkeypatch.setattr(feature, "FIELD_SEGMENT_FRAMES", 3)
+    one, two = tmp_path / "one.h5", tmp_path / "two.h5"
+    for path, workers in ((one, 1), (two, 2)):
+        pipeline.feature_stage(seq, path, cfg, out / "track.h5", None, None, "0:8", None,
+                               progress=False, workers=workers)
+    a, b = read_stage(one, "features"), read_stage(two, "features")
+    assert list(b["frames"]) == list(range(8))
+    assert np.allclose(a["geodesic"], b["geodesic"], rtol=1e-4, atol=0)
+    assert np.array_equal(a["covariance/anisotropy"], b["covariance/anisotropy"])
+    assert np.array_equal(a["mask_volume"], b["mask_volume"])

@@ -436,3 +436,60 @@ def test_a_real_organ_on_4mm_slices_meets_the_breathing_goal(tmp_path):
         worst[ratio] = max(pipeline.score_stage(out, truth, None)["per_frame_mean_mm"])
     assert worst[2.0] <= 0.5
     assert worst[2.0] < worst[0.0]
+
+
+def test_segments_in_worker_processes_give_the_results_of_one_process(phantom_files, tmp_path):
+    """Anchored segments started afresh: two worker processes, one process, and a resume
+    whose checkpoint holds only a later segment's frames all give the same numbers."""
+    seq, _, cfg = phantom_files
+    cfg = {k: dict(v) for k, v in cfg.items()}
+    cfg["track"].update(segment_frames=2, checkpoint_every=1)
+    mesh_h5 = tmp_path / "mesh.h5"
+    pipeline.mesh_stage(seq, mesh_h5, cfg, 0, None, None)
+    one, two = tmp_path / "one.h5", tmp_path / "two.h5"
+    pipeline.track_stage(seq, one, cfg, mesh_h5, "0:5", None, False, False, workers=1)
+    pipeline.track_stage(seq, two, cfg, mesh_h5, "0:5", None, False, False, workers=2)
+    a, b = read_stage(one, "track"), read_stage(two, "track")
+    assert list(b["frames"]) == [0, 1, 2, 3, 4]
+    assert np.array_equal(a["trajectories"], b["trajectories"])
+    assert np.array_equal(a["momenta"], b["momenta"]) and a["momenta"].shape[0] == 5
+    assert np.abs(a["trajectories"][3] - a["trajectories"][0]).max() > 0.1  # it moved
+
+    # a checkpoint with frames 0, 3 and 4 (the second segment finished first)
+    from bladder4d.io import write_stage
+
+    part = {k: a[k] for k in ("faces", "affine", "grid_shape")}
+    rows = [0, 3, 4]
+    for key in ("trajectories", "frames", "time", "error", "affine_start", "momenta"):
+        part[key] = a[key][rows]
+    for key, values in a.data.items():
+        if key.startswith("diagnostics/"):
+            part[key] = values[rows]
+    partial = tmp_path / "resumed.h5.partial"
+    write_stage(partial, "track", part, config=cfg, sources=[seq, mesh_h5],
+                attrs={"mesh_quality": a.attrs["mesh_quality"]}, units={"time": "s"})
+    pipeline.track_stage(seq, tmp_path / "resumed.h5", cfg, mesh_h5, "0:5", None, True,
+                         False, workers=2)
+    resumed = read_stage(tmp_path / "resumed.h5", "track")
+    assert np.array_equal(resumed["trajectories"], a["trajectories"])
+    assert np.array_equal(resumed["diagnostics/seconds"][rows], a["diagnostics/seconds"][rows])
+
+
+def test_a_worker_process_error_is_the_stage_error(phantom_files, tmp_path):
+    """A frame that fails in a worker (here: empty) stops the stage with its own message and
+    leaves no output."""
+    import nibabel as nib
+
+    seq, _, cfg = phantom_files
+    cfg = {k: dict(v) for k, v in cfg.items()}
+    cfg["track"]["segment_frames"] = 2
+    image = nib.load(str(seq))
+    data = np.asarray(image.dataobj).copy()
+    data[..., 4] = 0
+    broken = tmp_path / "broken.nii.gz"
+    nib.save(nib.Nifti1Image(data, image.affine, image.header), str(broken))
+    pipeline.mesh_stage(broken, tmp_path / "mesh.h5", cfg, 0, None, None)
+    with pytest.raises(BadInput, match="frame 4"):
+        pipeline.track_stage(broken, tmp_path / "t.h5", cfg, tmp_path / "mesh.h5", "0:6",
+                             None, False, False, workers=2)
+    assert not (tmp_path / "t.h5").exists()

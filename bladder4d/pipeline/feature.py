@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,7 @@ from bladder4d.geometry import TriangleSurface
 from bladder4d.io import open_sequence, read_stage, write_stage
 from bladder4d.io.nifti import frame_range
 from bladder4d.mesh import QuadMesh
-from bladder4d.mesh.surface import largest_component, solid_surface
+from bladder4d.mesh.surface import solid_surface
 from bladder4d.pipeline.common import (
     Progress,
     check_outputs,
@@ -51,52 +52,57 @@ def _points(source: Path, seq, track_path, mesh_path, points_path):
     raise BadInput("give -t track.h5, or -m mesh.h5 / --points FILE for a single shape")
 
 
+# the Laplace solve of a frame starts from the previous frame's solution, within segments of
+# this many frames: segments are independent, so that worker processes give the numbers of one
+FIELD_SEGMENT_FRAMES = 20
+
+
 def feature_stage(source: Path, output: Path, config: dict, track_path: Path | None,
                   mesh_path: Path | None, points_path: Path | None, frames_text: str | None,
-                  label: int | None, device: str = "cpu", progress: bool = True) -> dict:
+                  label: int | None, device: str = "cpu", progress: bool = True,
+                  workers: int | None = None) -> dict:
     """The geodesic feature, thickness, covariance features and strain at the points of every
     selected frame, plus each frame's mask volume (mm^3) and, from a track, its contour
-    error (mm) and mesh quality for the report."""
+    error (mm) and mesh quality for the report. On a CPU, segments of
+    :data:`FIELD_SEGMENT_FRAMES` run in up to ``workers`` processes (default: the thread
+    bound, ``--threads``), the threads shared among them."""
+    from bladder4d.pipeline.parallel import run_segments, segments, thread_budget
+
     started = time.perf_counter()
     check_outputs([output], [source, track_path, mesh_path, points_path])
-    seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
+    threshold = config["input"]["threshold"]
+    seq = open_sequence(source, label=label, threshold=threshold)
     traj, frame_ids, faces, tr = _points(source, seq, track_path, mesh_path, points_path)
     selected = list(frame_range(frames_text, len(frame_ids)))
     traj, frame_ids = traj[selected], frame_ids[selected]
-    reference = QuadMesh(traj[0], faces) if faces is not None else None
-    voxel_mm3 = float(np.prod(seq.spacing))
-    out: dict[str, list] = {}
+    rows: dict[int, dict] = {}
     bar = Progress(len(frame_ids), "feature", progress)
-    field = None
+
+    def collect(row: tuple[int, dict]) -> None:
+        rows[row[0]] = row[1]
+        bar.update(int(frame_ids[row[0]]), f_mean=float(row[1]["geodesic"].mean()))
+
+    jobs = [(source, label, threshold, config, [(i, int(frame_ids[i]), traj[i]) for i in part],
+             traj[0], faces, device) for part in segments(range(len(frame_ids)),
+                                                          FIELD_SEGMENT_FRAMES)]
+    threads = thread_budget() if workers is None else workers
+    workers = min(threads, len(jobs)) if device == "cpu" else 1
     try:
         with warnings_once("feature"):
-            for i, t in enumerate(frame_ids):
-                name = f"{source} frame {t}"
-                mask = seq.frame(int(t))
-                values = {"mask_volume": float(mask.sum()) * voxel_mm3}
-                if i == 0:  # points of another sequence show at the first frame
-                    mask = largest_component(mask, name)
-                    surface = TriangleSurface(*solid_surface(mask, seq.affine))
-                    far = surface.distance(traj[i]).mean()
-                    if far > 2 * seq.spacing.max():
-                        raise BadInput(f"frame {t}: the points are {far:.1f} mm from the "
-                                       "surface on average: made from another sequence?")
-                # warm start: the previous frame's Laplace solution is the initial guess
-                field = geodesic_field(mask, seq.affine, **feature_options(config), name=name,
-                                       device=device, previous=field)
-                values.update(field.sample(traj[i]))
-                values.update({f"covariance/{k}": v for k, v in
-                               covariance_features(traj[i], config["feature"]["knn"]).items()})
-                if reference is not None:
-                    values.update(strain(reference, traj[i]))
-                values["radius"] = field.radius
-                values.update({f"diagnostics/{k}": v for k, v in field.diagnostics.items()
-                               if not isinstance(v, list)})
-                for key, value in values.items():
-                    out.setdefault(key, []).append(value)
-                bar.update(int(t), f_mean=float(values["geodesic"].mean()))
+            _check_points(seq, int(frame_ids[0]), traj[0])
+            if workers <= 1:
+                for job in jobs:
+                    for row in segment_features(seq, *job[3:]):
+                        collect(row)
+            else:
+                run_segments(_feature_job, jobs, expected=len(frame_ids), workers=workers,
+                             threads=max(1, threads // workers), on_result=collect)
     finally:
         bar.close()
+    out: dict[str, list] = {}
+    for i in range(len(frame_ids)):
+        for key, value in rows[i].items():
+            out.setdefault(key, []).append(value)
     data = {k: np.asarray(v, dtype=np.float64) for k, v in out.items()}
     data.update({"frames": frame_ids, "vertices": traj, "time": frame_times(seq, frame_ids)})
     attrs = {"voxel_size_mm": [float(s) for s in seq.spacing]}
@@ -113,3 +119,46 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
             "radius_mm": float(data["radius"][0]),
             "seconds_per_frame": float(data["diagnostics/seconds"].mean()),
             "seconds": time.perf_counter() - started}
+
+
+def _check_points(seq, t: int, points: np.ndarray) -> None:
+    """Points of another sequence show at the first frame: far from its surface."""
+    far = TriangleSurface(*solid_surface(seq.frame(t), seq.affine)).distance(points).mean()
+    if far > 2 * seq.spacing.max():
+        raise BadInput(f"frame {t}: the points are {far:.1f} mm from the surface on average: "
+                       "made from another sequence?")
+
+
+def segment_features(seq, config: dict, frames: list[tuple[int, int, np.ndarray]],
+                     reference: np.ndarray, faces: np.ndarray | None,
+                     device: str) -> Iterator[tuple[int, dict]]:
+    """(row, values) for each (row, frame, points (N, 3) mm) of a segment: the features at the
+    points, the frame's mask volume and the Laplace diagnostics; the strain against the
+    ``reference`` vertices where ``faces`` are given. Each Laplace solve starts from the
+    previous frame's solution (consecutive frames differ little)."""
+    mesh = QuadMesh(reference, faces) if faces is not None else None
+    voxel_mm3 = float(np.prod(seq.spacing))
+    field = None
+    for row, t, points in frames:
+        mask = seq.frame(t)
+        values = {"mask_volume": float(mask.sum()) * voxel_mm3}
+        field = geodesic_field(mask, seq.affine, **feature_options(config),
+                               name=f"{seq.name} frame {t}", device=device, previous=field)
+        values.update(field.sample(points))
+        values.update({f"covariance/{k}": v for k, v in
+                       covariance_features(points, config["feature"]["knn"]).items()})
+        if mesh is not None:
+            values.update(strain(mesh, points))
+        values["radius"] = field.radius
+        values.update({f"diagnostics/{k}": v for k, v in field.diagnostics.items()
+                       if not isinstance(v, list)})
+        yield row, values
+
+
+def _feature_job(source: Path, label: int | None, threshold: float, *args) -> None:
+    """In a worker process: :func:`segment_features` of one segment, each frame reported."""
+    from bladder4d.pipeline.parallel import report
+
+    seq = open_sequence(source, label=label, threshold=threshold)
+    for row in segment_features(seq, *args):
+        report(row)

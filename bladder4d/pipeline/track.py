@@ -28,13 +28,20 @@ log = logging.getLogger("bladder4d")
 
 def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None,
                 frames_text: str | None, label: int | None, resume: bool,
-                progress: bool = True, device: str = "cpu", strict_resume: bool = True) -> dict:
+                progress: bool = True, device: str = "cpu", strict_resume: bool = True,
+                workers: int | None = None) -> dict:
     """Track ``source`` into ``output``. ``resume`` continues the checkpoint
     ``output.partial`` when it was made from the same inputs (content hashes), parameters
     and frames; another checkpoint is refused (``strict_resume``) or replaced with a warning.
+
+    On a CPU every registration runs on one thread: its round-off, and so the result, does
+    not depend on the thread count (L-BFGS turns round-off into differences of up to ~0.1
+    mm). Anchored tracking runs its segments (``track.segment_frames``) in up to ``workers``
+    processes (default: the thread bound, ``--threads``) with the results of one.
     """
     from bladder4d.config import track_options
-    from bladder4d.tracking.sequence import TrackState, track_sequence
+    from bladder4d.pipeline.parallel import run_segments, single_thread, thread_budget
+    from bladder4d.tracking.sequence import TrackState, segment_jobs, track_frames, warn_frames
 
     started = time.perf_counter()
     checkpoint = output.with_name(output.name + ".partial")
@@ -57,12 +64,14 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
     if foreign:
         log.warning("%s: a checkpoint of %s; starting afresh", checkpoint, foreign)
     elif ck is not None:
+        n = len(ck["frames"])
+        momenta = ck.data.get("momenta", np.zeros((n, 0, 3)))  # absent: varying grids
         state = TrackState(list(ck["frames"].astype(int)), list(ck["trajectories"]),
                            {k.split("/", 1)[1]: list(v) for k, v in ck.data.items()
-                            if k.startswith("diagnostics/")}, ck.data.get("momenta"),
+                            if k.startswith("diagnostics/")}, list(momenta),
                            list(ck["affine_start"]))
         mesh = QuadMesh(ck["trajectories"][0], ck["faces"])
-        log.info("resuming from frame %d (%s)", state.frames[-1] + 1, checkpoint)
+        log.info("resuming: %d of %d frames done (%s)", n, len(frames), checkpoint)
     elif checkpoint.exists() and not resume:
         log.warning("%s: an unfinished run exists; --resume continues it", checkpoint)
 
@@ -73,10 +82,30 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
         if len(st.frames) % config["track"]["checkpoint_every"] == 0:
             _write_track(checkpoint, st, mesh, seq, config, sources, mesh_record)
 
+    options = track_options(config)
+    jobs = (segment_jobs(frames, options["segment_frames"], state.frames if state else ())
+            if options["mode"] == "anchored" and device == "cpu" else [])
+    workers = min(thread_budget() if workers is None else workers, len(jobs))
     try:
-        with warnings_once("track"):
-            state = track_sequence(seq, mesh, frames, **track_options(config), state=state,
-                                   on_frame=on_frame, device=device)
+        with warnings_once("track"), single_thread(device == "cpu"):
+            if workers <= 1:
+                state = track_frames(seq, mesh, frames, **options, state=state,
+                                     on_frame=on_frame, device=device)
+            else:  # the reference frame here, the segments in worker processes
+                state = track_frames(seq, mesh, frames[:1], **options, state=state,
+                                     on_frame=on_frame, device=device)
+
+                def merge(result: TrackState) -> None:
+                    state.extend(result)
+                    on_frame(state)
+
+                run_segments(_track_job, [
+                    (source, label, config["input"]["threshold"], mesh.vertices, mesh.faces,
+                     job, options, _part(state, job)) for job in jobs],
+                    expected=sum(t not in state.frames for job in jobs for t in job),
+                    workers=workers, threads=1, on_result=merge)
+            state = state.ordered(frames)
+            warn_frames(state, seq)
     finally:
         bar.close()
     _write_track(output, state, mesh, seq, config, sources, mesh_record)
@@ -90,6 +119,27 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
             "seconds": time.perf_counter() - started}
 
 
+def _part(state, frames: list[int]):
+    """The finished frames of ``state`` among ``frames`` (a worker's start)."""
+    part = type(state)()
+    for t in frames:
+        if t in state.frames:
+            part.extend(state.frame(t))
+    return part
+
+
+def _track_job(source: Path, label: int | None, threshold: float, vertices: np.ndarray,
+               faces: np.ndarray, frames: list[int], options: dict, state) -> None:
+    """In a worker process: track one segment (``frames`` = [reference, *segment]) and
+    report each frame's results."""
+    from bladder4d.pipeline.parallel import report
+    from bladder4d.tracking.sequence import track_frames
+
+    seq = open_sequence(source, label=label, threshold=threshold)
+    track_frames(seq, QuadMesh(vertices, faces), frames, **options, state=state,
+                 on_frame=lambda st: report(st.frame(st.frames[-1])))
+
+
 def _foreign_checkpoint(ck, config: dict, sources: list[Path], frames: range) -> str | None:
     """Why checkpoint ``ck`` cannot be continued here (None when it can): it must come from
     the same input files (content hashes), parameters and first frames."""
@@ -98,12 +148,13 @@ def _foreign_checkpoint(ck, config: dict, sources: list[Path], frames: range) ->
     if ck.attrs.get("source_sha256") != json.dumps([sha256(s) for s in sources]):
         return "another input (sequence or mesh: their content differs)"
     done = [int(t) for t in ck["frames"]]
-    if done != list(frames[: len(done)]):
-        return f"other frames ({done[0]}..{done[-1]})"
+    if done[0] != frames[0] or not set(done) <= set(frames):
+        return f"other frames ({min(done)}..{max(done)})"
     return None
 
 
 def _write_track(path, state, mesh, seq, config, sources, mesh_record):
+    state = state.ordered()
     data = {"trajectories": np.stack(state.trajectories), "faces": mesh.faces,
             "frames": np.array(state.frames, dtype=np.int64), "affine": seq.affine,
             "grid_shape": np.array(seq.shape), "time": frame_times(seq, state.frames)}
@@ -111,8 +162,8 @@ def _write_track(path, state, mesh, seq, config, sources, mesh_record):
         data[f"diagnostics/{key}"] = np.array(values)
     data["error"] = data["diagnostics/error"]  # the contract's /error: mean contour distance
     data["affine_start"] = np.stack(state.affines)
-    if state.momenta is not None:
-        data["momenta"] = state.momenta
+    if len({m.shape for m in state.momenta}) == 1:  # grid controls of sequential mode vary
+        data["momenta"] = np.stack(state.momenta)
     write_stage(path, "track", data, config=config, sources=sources,
                 attrs={"mesh_quality": mesh_record, "n_frames_sequence": seq.n_frames,
                        "voxel_size_mm": [float(s) for s in seq.spacing]},

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,15 +24,17 @@ log = logging.getLogger("bladder4d")
 
 @dataclass
 class TrackState:
-    """What a checkpoint holds: results of the finished frames and the warm start.
+    """What a checkpoint holds: the results of the finished frames, in the order they were
+    finished (:meth:`ordered` sorts them).
 
-    ``affines`` are each frame's affine start (4, 4), world mm to world mm; ``momenta`` the
-    last registration's (C, 3)."""
+    ``affines`` are each frame's affine start (4, 4), world mm to world mm; ``momenta`` each
+    frame's (C, 3) momenta at the affinely moved control points (zero at the reference frame):
+    with the affine they give the frame's flow, and they warm-start the next frame."""
 
     frames: list[int] = field(default_factory=list)
     trajectories: list[np.ndarray] = field(default_factory=list)
     diagnostics: dict[str, list[float]] = field(default_factory=dict)
-    momenta: np.ndarray | None = None
+    momenta: list[np.ndarray] = field(default_factory=list)
     affines: list[np.ndarray] = field(default_factory=list)
 
     @property
@@ -40,12 +42,36 @@ class TrackState:
         """(T, N, 3) world mm: the tracked vertices at every finished frame."""
         return np.stack(self.trajectories)
 
-    def add(self, t: int, vertices: np.ndarray, affine: np.ndarray, **diag: float) -> None:
+    def add(self, t: int, vertices: np.ndarray, affine: np.ndarray, momenta: np.ndarray,
+            **diag: float) -> None:
         self.frames.append(t)
         self.trajectories.append(vertices)
         self.affines.append(affine)
+        self.momenta.append(momenta)
         for key, value in diag.items():
             self.diagnostics.setdefault(key, []).append(float(value))
+
+    def frame(self, t: int) -> TrackState:
+        """Frame ``t``'s results alone (what a worker reports)."""
+        i = self.frames.index(t)
+        return TrackState([t], [self.trajectories[i]],
+                          {k: [v[i]] for k, v in self.diagnostics.items()},
+                          [self.momenta[i]], [self.affines[i]])
+
+    def extend(self, other: TrackState) -> None:
+        """Append the frames of ``other`` (results that came from a worker)."""
+        for i, t in enumerate(other.frames):
+            self.add(t, other.trajectories[i], other.affines[i], other.momenta[i],
+                     **{k: v[i] for k, v in other.diagnostics.items()})
+
+    def ordered(self, frames: Iterable[int] | None = None) -> TrackState:
+        """The finished frames in the order of ``frames`` (default: ascending)."""
+        rank = {t: i for i, t in enumerate(frames if frames is not None else sorted(self.frames))}
+        order = sorted(range(len(self.frames)), key=lambda i: rank[self.frames[i]])
+        return TrackState([self.frames[i] for i in order],
+                          [self.trajectories[i] for i in order],
+                          {k: [v[i] for i in order] for k, v in self.diagnostics.items()},
+                          [self.momenta[i] for i in order], [self.affines[i] for i in order])
 
 
 def _shifted(affine: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -112,10 +138,20 @@ def contour_tolerance(spacing: np.ndarray) -> float:
     return 0.5 * float(np.mean(spacing))
 
 
-def track_sequence(
+def track_sequence(seq: Sequence, mesh: QuadMesh, frames: Iterable[int],
+                   **options) -> TrackState:
+    """Track ``mesh`` (on frame ``frames[0]``) through ``frames`` of ``seq``: the
+    registrations of :func:`track_frames` (same keyword parameters), then one warning for each
+    kind of frame that needs a look (:func:`warn_frames`)."""
+    state = track_frames(seq, mesh, frames, **options)
+    warn_frames(state, seq)
+    return state
+
+
+def track_frames(
     seq: Sequence,
     mesh: QuadMesh,
-    frames: range,
+    frames: Iterable[int],
     *,
     kernel_width_mm: float = 0.0,
     time_points: int = 2,
@@ -140,11 +176,12 @@ def track_sequence(
     smoothing_mm: float = 0.5,
     topology: str = "auto",
     edge_length_mm: float = 0.0,
+    segment_frames: int = 20,
     state: TrackState | None = None,
     on_frame: Callable[[TrackState], None] | None = None,
     device: str = "cpu",
 ) -> TrackState:
-    """Track ``mesh`` (on frame ``frames[0]``) through ``frames`` of ``seq``.
+    """Register ``mesh`` (on frame ``frames[0]``) onto every other frame of ``frames``.
 
     The reference frame's smoothed marching-cubes contour is registered onto every frame's
     contour, built the same way (``mode="anchored"``, warm-started from the previous frame's
@@ -177,7 +214,11 @@ def track_sequence(
     dtype : float32 | float64.
     smoothing_mm, topology, edge_length_mm : how each frame is cleaned, as the mesh was
         (:func:`bladder4d.mesh.topology.organ_surface`).
-    state : a checkpoint to continue. on_frame : called after each frame (checkpointing,
+    segment_frames : anchored mode: the frames after the reference are cut into segments of
+        this many (0: one), each started from the identity and warm-started within, so that
+        segments can run in parallel with the results of one process (:func:`segment_jobs`).
+    state : a checkpoint to continue: its frames are skipped, a frame after them is
+        warm-started from theirs. on_frame : called after each frame (checkpointing,
         progress). device : torch device.
 
     Returns the state with (T, N, 3) world-mm trajectories.
@@ -218,7 +259,6 @@ def track_sequence(
         return [Target.from_surface(verts - centre, tris, torch_dtype, device,
                                     scales["attachment_cell_mm"] * f) for f in levels]
 
-    repaired: set[int] = set()
     # the frames get the topology of the mesh: genus 0 when the mesh was made a sphere
     frame_topology = ("sphere" if topology != "keep" and mesh.euler_characteristic == 2
                       else topology)
@@ -230,7 +270,7 @@ def track_sequence(
         reference frame's repair, needed or not, so that all targets are processed alike;
         a frame that still has handles is closed further but never opened (an opening cuts
         thin parts of the organ away, which moves the target far more than a tunnel does;
-        the attachment does not need genus 0)."""
+        the attachment does not need genus 0). Returns (solid, surface, voxels changed)."""
         options = {"smoothing_mm": smoothing_mm, "vertices": len(mesh.vertices),
                    "edge_length_mm": edge_length_mm, "name": f"{seq.name} frame {t}",
                    "always": first_repair[0] if first_repair else None,
@@ -243,54 +283,62 @@ def track_sequence(
                                                    **options)
         if not first_repair:
             first_repair.append((record["operation"], record["radius_mm"]))
-        if record["voxels_changed"]:
-            repaired.add(t)
-        return solid, surface
+        return solid, surface, record["voxels_changed"]
 
+    as_t = lambda a: torch.as_tensor(a, dtype=torch_dtype, device=device)  # noqa: E731
+
+    def control_points(start):
+        if controls == "grid":
+            return as_t(grid_control_points(start - centre, control_spacing_mm,
+                                            scales["kernel_width_mm"] / 2))
+        return as_t(start - centre)
+
+    frames = list(frames)
     anchored = mode == "anchored"
-    reference = None
+    # anchored frames start afresh at each segment's first frame (position 1, 1 + L, ...)
+    fresh = {i for i in range(1, len(frames))
+             if not anchored or segment_frames <= 0 or (i - 1) % segment_frames == 0}
+    reference, reference_frame = None, None  # the contour registered, and its frame
     if state.frames and any(t not in done for t in frames):
         # resumed: the first frame is cleaned first, as in an uninterrupted run, so that the
-        # later frames get its repair; then the reference contour is rebuilt
-        first = clean(state.frames[0])
-        reference = contour(*(first if anchored else clean(state.frames[-1])))
-    for t in frames:
+        # later frames get its repair
+        reference, reference_frame = contour(*clean(state.frames[0])[:2]), state.frames[0]
+    for i, t in enumerate(frames):
         if t in done:
             continue
         started = time.perf_counter()
         # one cleaning of the frame serves both surfaces: the raw one (the contour error) and
         # the smoothed target
-        solid, surface = clean(t)
+        solid, surface, repair = clean(t)
         raw = TriangleSurface(*solid_surface(solid, seq.affine))
         if not state.frames:
             dist = raw.distance(mesh.vertices)
             if dist.mean() > 2 * seq.spacing.max():
                 raise BadInput(f"mesh does not lie on frame {t}'s surface (mean distance "
                                f"{dist.mean():.2f} mm): made from another sequence?")
-            reference = contour(solid, surface)
-            state.add(t, mesh.vertices.copy(), np.eye(4), error=dist.mean(),
+            reference, reference_frame = contour(solid, surface), t
+            state.add(t, mesh.vertices.copy(), np.eye(4),
+                      np.zeros((len(control_points(mesh.vertices)), 3)), error=dist.mean(),
                       error_max=dist.max(), error_p95=np.percentile(dist, 95), loss=0.0,
                       attachment=0.0, iterations=0, seconds=time.perf_counter() - started,
-                      retries=0, inverted_quads=0)
+                      retries=0, inverted_quads=0, repair_voxels=repair)
             if on_frame:
                 on_frame(state)
             continue
-        target = contour(solid, surface)
-        start = mesh.vertices if anchored else state.trajectories[-1]
-        as_t = lambda a: torch.as_tensor(a, dtype=torch_dtype, device=device)  # noqa: E731
+        previous = state.frames.index(frames[i - 1])
+        wanted = frames[0] if anchored else frames[i - 1]
+        if reference_frame != wanted:  # sequential, resumed
+            reference, reference_frame = contour(*clean(wanted)[:2]), wanted
+        start = mesh.vertices if anchored else state.trajectories[previous]
         vertices_t = as_t(start - centre)
-        control_points = vertices_t
-        if controls == "grid":
-            control_points = as_t(grid_control_points(start - centre, control_spacing_mm,
-                                                      scales["kernel_width_mm"] / 2))
-        warm = (anchored and state.momenta is not None
-                and len(state.momenta) == len(control_points))
+        controls_t = control_points(start)
+        warm = i not in fresh and len(state.momenta[previous]) == len(controls_t)
         try:
             result = register(
-                reference, target, controls=control_points,
+                reference, target := contour(solid, surface), controls=controls_t,
                 points=None if controls == "vertices" else vertices_t,
-                momenta=as_t(state.momenta) if warm else None,
-                affine=as_t(_shifted(state.affines[-1], -centre)) if anchored else None,
+                momenta=as_t(state.momenta[previous]) if warm else None,
+                affine=as_t(_shifted(state.affines[previous], -centre)) if warm else None,
                 **options)
         except RunFailed as exc:
             raise RunFailed(f"{seq.name}: frame {t}: {exc}") from None
@@ -301,24 +349,42 @@ def track_sequence(
         inverted = inverted_faces(mesh, vertices)
         if len(inverted):
             log.warning("frame %d: %d inverted quads", t, len(inverted))
-        state.momenta = result.momenta.double().cpu().numpy()
         state.add(t, vertices, _shifted(result.affine.double().cpu().numpy(), centre),
+                  result.momenta.double().cpu().numpy(),
                   error=dist.mean(), error_max=dist.max(),
                   error_p95=np.percentile(dist, 95), loss=result.loss,
                   attachment=result.attachment, iterations=result.iterations,
                   seconds=time.perf_counter() - started, retries=result.retries,
-                  inverted_quads=len(inverted))
+                  inverted_quads=len(inverted), repair_voxels=repair)
         if not anchored:
-            reference = target
+            reference, reference_frame = target, t
         if on_frame:
             on_frame(state)
+    return state
+
+
+def warn_frames(state: TrackState, seq: Sequence) -> None:
+    """One warning line for the frames whose topology was repaired and one naming the frames
+    whose mean contour error is above :func:`contour_tolerance`."""
+    repaired = sum(1 for v in state.diagnostics.get("repair_voxels", []) if v)
     if repaired:
         log.warning("%s: topology repaired below the mesh's resolution on %d frame(s), as for "
-                    "the mesh", seq.name, len(repaired))
+                    "the mesh", seq.name, repaired)
     limit = contour_tolerance(seq.spacing)
-    far = [f for f, e in zip(state.frames, state.diagnostics["error"], strict=True) if e > limit]
+    far = sorted(f for f, e in zip(state.frames, state.diagnostics["error"], strict=True)
+                 if e > limit)
     if far:
         shown = ", ".join(map(str, far[:10])) + (" ..." if len(far) > 10 else "")
         log.warning("%s: %d frame(s) with a mean contour error above %.2f mm (half a voxel): "
                     "%s", seq.name, len(far), limit, shown)
-    return state
+
+
+def segment_jobs(frames: Iterable[int], segment_frames: int,
+                 done: Iterable[int] = ()) -> list[list[int]]:
+    """The anchored tracking's independent jobs: ``[reference, *segment]`` for each segment of
+    :func:`track_frames` (``segment_frames`` each, 0: one) with a frame not yet ``done``."""
+    frames, done = list(frames), set(done)
+    length = segment_frames if segment_frames > 0 else max(len(frames) - 1, 1)
+    rest = frames[1:]
+    return [[frames[0], *rest[k:k + length]] for k in range(0, len(rest), length)
+            if not set(rest[k:k + length]) <= done]
