@@ -34,10 +34,10 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
     ``output.partial`` when it was made from the same inputs (content hashes), parameters
     and frames; another checkpoint is refused (``strict_resume``) or replaced with a warning.
 
-    On a CPU every registration runs on one thread: its round-off, and so the result, does
-    not depend on the thread count (L-BFGS turns round-off into differences of up to ~0.1
-    mm). Anchored tracking runs its segments (``track.segment_frames``) in up to ``workers``
-    processes (default: the thread bound, ``--threads``) with the results of one.
+    Anchored tracking on a CPU runs its segments (``track.segment_frames``) in up to
+    ``workers`` processes (default: the thread bound, ``--threads``), one thread each, with
+    the numbers of one process on one thread: a sequence of several segments gives the
+    same track for any ``--threads``.
     """
     from bladder4d.config import track_options
     from bladder4d.pipeline.parallel import run_segments, single_thread, thread_budget
@@ -83,11 +83,17 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
             _write_track(checkpoint, st, mesh, seq, config, sources, mesh_record)
 
     options = track_options(config)
-    jobs = (segment_jobs(frames, options["segment_frames"], state.frames if state else ())
-            if options["mode"] == "anchored" and device == "cpu" else [])
+    parallel = options["mode"] == "anchored" and device == "cpu"
+    every = segment_jobs(frames, options["segment_frames"]) if parallel else []
+    jobs = (segment_jobs(frames, options["segment_frames"], state.frames)
+            if parallel and state is not None else every)
     workers = min(thread_budget() if workers is None else workers, len(jobs))
     try:
-        with warnings_once("track"), single_thread(device == "cpu"):
+        # one thread per registration where the sequence has segments to share the threads
+        # (resumed or not): the round-off, and so the result, is then that of any --threads
+        # (L-BFGS turns round-off into differences of up to ~0.1 mm); a sequence of one
+        # segment takes all threads (1.2x on 2)
+        with warnings_once("track"), single_thread(len(every) > 1):
             if workers <= 1:
                 state = track_frames(seq, mesh, frames, **options, state=state,
                                      on_frame=on_frame, device=device)
