@@ -5,8 +5,10 @@ vertices), optionally side by side with Deformetrica 4.3 on the same frames.
                                   [--deformetrica /tmp/dfca/bin/python] [--subsample 0]
 Prints seconds per frame (the mean over the tracked frames after the first, whose one-off
 warm-up of ~1 s a long run amortises; the mean with it beside it), the time of a 400-frame
-subject (first frame + 399 of the others), the mean/max vertex error against the phantom's
-truth (frames 0..10 reach the peak of the breathing cycle) and the inverted quads.
+subject on one process (first frame + 399 of the others; `track` runs a long sequence's
+segments in --threads worker processes, faster: README, Threads), the mean/max vertex
+error against the phantom's truth (frames 0..10 reach the peak of the breathing cycle) and
+the inverted quads.
 `--config configs/fast.toml` times the fast preset (a coarser attachment, fewer iterations).
 
 Deformetrica (not a dependency; the authors' settings: Registration, PointCloud attachment,
@@ -104,7 +106,7 @@ def main() -> None:
         subject = (seconds[0] + 399 * per_frame) / 60
         print(f"ours          vertices={summary['vertices']}  frames={summary['frames']}  "
               f"time_points={cfg['track']['time_points']}  seconds/frame={per_frame:.2f} "
-              f"(with the first frame {np.mean(seconds):.2f})  400-frame subject ~ "
+              f"(with the first frame {np.mean(seconds):.2f})  400 frames on one process ~ "
               f"{subject:.1f} min  total={total:.1f}s  inverted quads="
               f"{int(ours['diagnostics/inverted_quads'].sum())}")
         print(f"ours          truth error mean={err.mean():.3f} mm  worst-frame mean="

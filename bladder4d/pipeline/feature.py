@@ -54,7 +54,7 @@ def _points(source: Path, seq, track_path, mesh_path, points_path):
 
 # the Laplace solve of a frame starts from the previous frame's solution, within segments of
 # this many frames: segments are independent, so that worker processes give the numbers of one
-FIELD_SEGMENT_FRAMES = 20
+FIELD_SEGMENT_FRAMES = 10
 
 
 def feature_stage(source: Path, output: Path, config: dict, track_path: Path | None,

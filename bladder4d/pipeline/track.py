@@ -107,10 +107,10 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
 
                 run_segments(_track_job, [
                     (source, label, config["input"]["threshold"], mesh.vertices, mesh.faces,
-                     job, options, _part(state, job)) for job in jobs],
+                     job, options, state.only(job)) for job in jobs],
                     expected=sum(t not in state.frames for job in jobs for t in job),
                     workers=workers, threads=1, on_result=merge)
-            state = state.ordered(frames)
+            state = state.ordered()
             warn_frames(state, seq)
     finally:
         bar.close()
@@ -125,15 +125,6 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
             "seconds": time.perf_counter() - started}
 
 
-def _part(state, frames: list[int]):
-    """The finished frames of ``state`` among ``frames`` (a worker's start)."""
-    part = type(state)()
-    for t in frames:
-        if t in state.frames:
-            part.extend(state.frame(t))
-    return part
-
-
 def _track_job(source: Path, label: int | None, threshold: float, vertices: np.ndarray,
                faces: np.ndarray, frames: list[int], options: dict, state) -> None:
     """In a worker process: track one segment (``frames`` = [reference, *segment]) and
@@ -143,7 +134,7 @@ def _track_job(source: Path, label: int | None, threshold: float, vertices: np.n
 
     seq = open_sequence(source, label=label, threshold=threshold)
     track_frames(seq, QuadMesh(vertices, faces), frames, **options, state=state,
-                 on_frame=lambda st: report(st.frame(st.frames[-1])))
+                 on_frame=lambda st: report(st.only(st.frames[-1:])))
 
 
 def _foreign_checkpoint(ck, config: dict, sources: list[Path], frames: range) -> str | None:

@@ -51,12 +51,14 @@ class TrackState:
         for key, value in diag.items():
             self.diagnostics.setdefault(key, []).append(float(value))
 
-    def frame(self, t: int) -> TrackState:
-        """Frame ``t``'s results alone (what a worker reports)."""
-        i = self.frames.index(t)
-        return TrackState([t], [self.trajectories[i]],
-                          {k: [v[i]] for k, v in self.diagnostics.items()},
-                          [self.momenta[i]], [self.affines[i]])
+    def only(self, frames: Iterable[int]) -> TrackState:
+        """The results of those of ``frames`` that are finished (a worker's start, or the one
+        frame it reports)."""
+        rows = [self.frames.index(t) for t in frames if t in self.frames]
+        return TrackState([self.frames[i] for i in rows],
+                          [self.trajectories[i] for i in rows],
+                          {k: [v[i] for i in rows] for k, v in self.diagnostics.items()},
+                          [self.momenta[i] for i in rows], [self.affines[i] for i in rows])
 
     def extend(self, other: TrackState) -> None:
         """Append the frames of ``other`` (results that came from a worker)."""
@@ -64,14 +66,10 @@ class TrackState:
             self.add(t, other.trajectories[i], other.affines[i], other.momenta[i],
                      **{k: v[i] for k, v in other.diagnostics.items()})
 
-    def ordered(self, frames: Iterable[int] | None = None) -> TrackState:
-        """The finished frames in the order of ``frames`` (default: ascending)."""
-        rank = {t: i for i, t in enumerate(frames if frames is not None else sorted(self.frames))}
-        order = sorted(range(len(self.frames)), key=lambda i: rank[self.frames[i]])
-        return TrackState([self.frames[i] for i in order],
-                          [self.trajectories[i] for i in order],
-                          {k: [v[i] for i in order] for k, v in self.diagnostics.items()},
-                          [self.momenta[i] for i in order], [self.affines[i] for i in order])
+    def ordered(self) -> TrackState:
+        """The finished frames in ascending order (frames are selected with a step > 0: the
+        reference first)."""
+        return self.only(sorted(self.frames))
 
 
 def _shifted(affine: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -176,7 +174,7 @@ def track_frames(
     smoothing_mm: float = 0.5,
     topology: str = "auto",
     edge_length_mm: float = 0.0,
-    segment_frames: int = 20,
+    segment_frames: int = 10,
     state: TrackState | None = None,
     on_frame: Callable[[TrackState], None] | None = None,
     device: str = "cpu",
