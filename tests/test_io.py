@@ -97,3 +97,15 @@ def test_a_sheared_affine_is_refused_in_every_input_path(tmp_path):
         assert result.exit_code == 1 and "sheared" in result.output
         assert len(result.output.strip().splitlines()) == 1
     assert not (tmp_path / "m.h5").exists()
+
+
+def test_frames_of_a_compressed_4d_file_read_in_any_order(tmp_path):
+    """The 4D file stays open between frames (read on, not from the start, for every frame):
+    frames read forward, backward and again equal the stored ones."""
+    rng = np.random.default_rng(1)
+    data = (rng.random((9, 8, 7, 6)) > 0.5).astype(np.uint8)
+    path = tmp_path / "seq.nii.gz"
+    nib.save(nib.Nifti1Image(data, np.eye(4)), str(path))
+    seq = open_sequence(path)
+    for t in (0, 1, 5, 2, 5, 0, 3):
+        assert np.array_equal(seq.raw_frame(t), data[..., t])

@@ -166,13 +166,16 @@ class Sequence:
         return world_to_voxel(self.affine, xyz)
 
 
-def _load(path: Path):
+def _load(path: Path, keep_open: bool = False):
+    """The NIfTI image at ``path``, its data not read; ``keep_open`` keeps the file open
+    between reads (a 4D .nii.gz read frame after frame then decompresses each byte once,
+    instead of from the start for every frame: 0.16 s a frame at the end of 400 small ones)."""
     if not path.exists():
         raise BadInput(f"{path}: file not found")
     if path.is_dir():
         raise BadInput(f"{path}: is a folder with no NIfTI frames")
     try:
-        img = nib.load(str(path))
+        img = nib.load(str(path), keep_file_open=keep_open)
     except Exception as exc:
         raise BadInput(f"{path}: not a readable NIfTI image ({exc})") from None
     check_complete(path, img)
@@ -267,7 +270,7 @@ def open_sequence(
                 raise BadInput(f"{p}: affine differs from the first frame's")
         return Sequence(files, tuple(images[0].shape), len(files), affine,
                         _time_interval(images[0]), label, threshold, images)
-    img = _load(path)
+    img = _load(path, keep_open=True)
     shape = img.shape
     if len(shape) < 3 or len(shape) > 4:
         raise BadInput(f"{path}: expected a 3D or 4D image, got {len(shape)}-D shape {shape}")

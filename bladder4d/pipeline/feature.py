@@ -157,8 +157,8 @@ def segment_features(seq, config: dict, frames: list[tuple[int, int, np.ndarray]
 
 def _feature_job(source: Path, label: int | None, threshold: float, *args) -> None:
     """In a worker process: :func:`segment_features` of one segment, each frame reported."""
-    from bladder4d.pipeline.parallel import report
+    from bladder4d.pipeline.parallel import report, worker_sequence
 
-    seq = open_sequence(source, label=label, threshold=threshold)
+    seq = worker_sequence(source, label, threshold)
     for row in segment_features(seq, *args):
         report(row)

@@ -11,6 +11,7 @@ torch's thread pools do not survive a fork.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import multiprocessing
 import os
@@ -71,6 +72,15 @@ def segments(items: Sequence, length: int) -> list[list]:
 
 
 _results: Any = None  # in a worker: the queue back to the parent
+
+
+@functools.lru_cache(maxsize=4)
+def worker_sequence(source, label: int | None, threshold: float):
+    """In a worker, the sequence at ``source``, opened once for all the jobs it takes (its
+    file stays open: a later segment's frames are read on from where the last one stopped)."""
+    from bladder4d.io import open_sequence
+
+    return open_sequence(source, label=label, threshold=threshold)
 
 
 def report(item: Any) -> None:

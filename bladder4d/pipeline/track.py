@@ -129,10 +129,10 @@ def _track_job(source: Path, label: int | None, threshold: float, vertices: np.n
                faces: np.ndarray, frames: list[int], options: dict, state) -> None:
     """In a worker process: track one segment (``frames`` = [reference, *segment]) and
     report each frame's results."""
-    from bladder4d.pipeline.parallel import report
+    from bladder4d.pipeline.parallel import report, worker_sequence
     from bladder4d.tracking.sequence import track_frames
 
-    seq = open_sequence(source, label=label, threshold=threshold)
+    seq = worker_sequence(source, label, threshold)
     track_frames(seq, QuadMesh(vertices, faces), frames, **options, state=state,
                  on_frame=lambda st: report(st.only(st.frames[-1:])))
 
