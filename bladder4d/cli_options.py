@@ -54,8 +54,9 @@ def common(func):
     @click.option("--config", "config_path", type=click.Path(), default=None,
                   help="TOML parameter file (see configs/paper.toml); flags override it.")
     @click.option("--threads", type=click.IntRange(1, 1024), default=None,
-                  help="Bound on every thread pool: torch, numba, BLAS (default: "
-                       "$SLURM_CPUS_PER_TASK if set, else all cores).")
+                  help="Bound on every thread pool (torch, numba, BLAS) and on the worker "
+                       "processes of track and feature (default: $SLURM_CPUS_PER_TASK if "
+                       "set, else all cores).")
     @click.option("-v", "--verbose", count=True, help="More logging; tracebacks on errors.")
     @click.option("-q", "--quiet", is_flag=True, help="Only errors on stderr; no progress bar.")
     @click.option("--json", "as_json", is_flag=True,
