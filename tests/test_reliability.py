@@ -267,3 +267,16 @@ def test_truncated_files_are_found_before_any_work(tmp_path):
     short = tmp_path / "short.nii"
     short.write_bytes(raw.read_bytes()[:-100])
     check_refused(tmp_path, "track", short, needles=("short.nii", "truncated"))
+
+
+def test_worker_processes_are_bounded_by_the_available_memory(tmp_path):
+    from bladder4d.pipeline.parallel import WORKER_MEMORY_BYTES, worker_count
+
+    meminfo = tmp_path / "meminfo"
+    kib = 3 * WORKER_MEMORY_BYTES // 1024 + 5
+    meminfo.write_text(f"MemTotal:       99999999 kB\nMemAvailable:   {kib} kB\n")
+    assert worker_count(8, str(meminfo)) == 3
+    assert worker_count(2, str(meminfo)) == 2
+    meminfo.write_text("MemAvailable:   10 kB\n")
+    assert worker_count(8, str(meminfo)) == 1
+    assert worker_count(8, str(tmp_path / "absent")) == 8

@@ -63,6 +63,27 @@ def single_thread(enabled: bool = True) -> Iterator[None]:
         torch.set_num_threads(before)
 
 
+# what a worker may take, with room: measured 0.5 GB resident (tracking) and 0.7 GB (features)
+# on a 37 mL heart
+WORKER_MEMORY_BYTES = 1 << 30
+
+
+def worker_count(wanted: int, meminfo: str = "/proc/meminfo") -> int:
+    """At most ``wanted`` workers, and no more than the available memory holds at
+    :data:`WORKER_MEMORY_BYTES` each (Linux's MemAvailable; where it cannot be read,
+    ``wanted``): a laptop's many cores must not mean swapping."""
+    try:
+        with open(meminfo) as fh:
+            kib = next(int(line.split()[1]) for line in fh if line.startswith("MemAvailable:"))
+    except (OSError, StopIteration, ValueError, IndexError):
+        return wanted
+    fits = max(1, kib * 1024 // WORKER_MEMORY_BYTES)
+    if fits < wanted:
+        log.info("%d worker processes, not %d: %.1f GB of memory available", fits, wanted,
+                 kib / 2**20)
+    return min(wanted, fits)
+
+
 def segments(items: Sequence, length: int) -> list[list]:
     """``items`` cut into consecutive runs of ``length`` (0: one run)."""
     items = list(items)
@@ -122,7 +143,8 @@ def run_segments(function: Callable, jobs: Iterable[tuple], *, expected: int, wo
     each), a free worker taking the next job; every :func:`report` in them comes to
     ``on_result`` here, in the order they are made, until ``expected`` have come.
 
-    ``function`` must be importable (a module-level function). Log records of the workers
+    ``function`` must be importable (a module-level function). Fewer workers start where the
+    memory would not hold them (:func:`worker_count`). Log records of the workers
     are logged here. A worker's exception is raised here (the others are stopped); a worker
     that dies (killed, out of memory) is a :class:`RunFailed`.
     """
@@ -131,7 +153,7 @@ def run_segments(function: Callable, jobs: Iterable[tuple], *, expected: int, wo
     jobs = list(jobs)
     for job in jobs:
         tasks.put(job)
-    workers = max(1, min(workers, len(jobs)))
+    workers = worker_count(max(1, min(workers, len(jobs))))
     for _ in range(workers):
         tasks.put(None)
     level = log.getEffectiveLevel()
