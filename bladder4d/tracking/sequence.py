@@ -183,10 +183,10 @@ def track_frames(
 
     The reference frame's smoothed marching-cubes contour is registered onto every frame's
     contour, built the same way (``mode="anchored"``, warm-started from the previous frame's
-    affine and momenta when they fit better than the identity), or frame t-1's contour onto
-    frame t's (``"sequential"``, the paper); the mesh vertices (or a grid of
-    ``control_spacing_mm``, ``controls="grid"``) are the control points and the vertices ride
-    on the flow.
+    affine and momenta within a segment, when they fit better than the identity), or frame
+    t-1's contour onto frame t's (``"sequential"``, the paper); the mesh vertices (or a grid
+    of ``control_spacing_mm``, ``controls="grid"``) are the control points and the vertices
+    ride on the flow.
 
     Parameters (defaults: the packaged ``[track]`` values, README for why)
     ----------
