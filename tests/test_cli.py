@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import nibabel as nib
 import numpy as np
@@ -94,3 +95,21 @@ def test_every_subcommand_documents_the_shared_options(name):
     assert result.exit_code == 0, result.output
     for option in ("--output", "--config", "--threads", "--quiet", "--json"):
         assert option in result.output, (name, option)
+
+
+def test_python_m_bladder4d_runs_worker_processes(phantom_files, tmp_path):
+    """``python -m bladder4d track`` with segments in two spawned worker processes (spawn
+    skips a package's ``__main__``, so the command runs once)."""
+    import subprocess
+    import sys
+
+    seq, _, _ = phantom_files
+    cfg = tmp_path / "segments.toml"
+    cfg.write_text(Path("configs/quick.toml").read_text()
+                    + "\n[track]\nsegment_frames = 1\n")
+    out = tmp_path / "track.h5"
+    done = subprocess.run([sys.executable, "-m", "bladder4d", "track", str(seq), "--frames",
+                           "0:3", "-o", str(out), "--config", str(cfg), "--threads", "2",
+                           "-q", "--json"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["frames"] == 3 and out.exists()
