@@ -493,3 +493,11 @@ def test_a_worker_process_error_is_the_stage_error(phantom_files, tmp_path):
         pipeline.track_stage(broken, tmp_path / "t.h5", cfg, tmp_path / "mesh.h5", "0:6",
                              None, False, False, workers=2)
     assert not (tmp_path / "t.h5").exists()
+
+
+def test_segments_of_the_anchored_tracking():
+    from bladder4d.tracking.sequence import segment_jobs
+
+    assert segment_jobs(range(6), 2) == [[0, 1, 2], [0, 3, 4], [0, 5]]
+    assert segment_jobs(range(6), 0) == [[0, 1, 2, 3, 4, 5]]  # 0: one chain
+    assert segment_jobs([3, 5, 7], 10) == [[3, 5, 7]]

@@ -121,6 +121,17 @@ def depth_below_surface(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
     return out
 
 
+def finer_split(spacing: np.ndarray, max_ratio: float) -> np.ndarray:
+    """(3,) int: how many finer steps :func:`finer_grid` splits each axis's voxels into (1
+    where the axis is no longer than ``max_ratio`` times the smallest voxel size; all 1 when
+    ``max_ratio`` <= 0)."""
+    spacing = np.asarray(spacing, dtype=np.float64)
+    if max_ratio <= 0:
+        return np.ones(3, dtype=int)
+    return np.where(spacing > max_ratio * spacing.min(),
+                    np.ceil(spacing / spacing.min() - 1e-9), 1).astype(int)
+
+
 def finer_grid(mask: np.ndarray, affine: np.ndarray, *,
                max_ratio: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
     """The mask (X, Y, Z) bool with every axis whose voxels are longer than ``max_ratio``
@@ -135,8 +146,7 @@ def finer_grid(mask: np.ndarray, affine: np.ndarray, *,
     Works on the mask's bounding box (two voxels around).
     """
     spacing = voxel_sizes(affine)
-    split = np.where(spacing > max_ratio * spacing.min(),
-                     np.ceil(spacing / spacing.min() - 1e-9), 1).astype(int)
+    split = finer_split(spacing, max_ratio)
     if (split == 1).all():
         return mask, affine
     box = bounding_box(mask, pad=2)

@@ -85,8 +85,8 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
     options = track_options(config)
     parallel = options["mode"] == "anchored" and device == "cpu"
     every = segment_jobs(frames, options["segment_frames"]) if parallel else []
-    jobs = (segment_jobs(frames, options["segment_frames"], state.frames)
-            if parallel and state is not None else every)
+    done = set(state.frames) if state is not None else set()
+    jobs = [job for job in every if not set(job[1:]) <= done]  # those with frames left
     workers = min(thread_budget() if workers is None else workers, len(jobs))
     try:
         # one thread per registration where the sequence has segments to share the threads

@@ -14,7 +14,7 @@ from bladder4d.errors import BadInput, RunFailed
 from bladder4d.geometry import TriangleSurface
 from bladder4d.io.nifti import Sequence, voxel_sizes
 from bladder4d.mesh import QuadMesh, inverted_faces
-from bladder4d.mesh.surface import finer_grid, solid_surface
+from bladder4d.mesh.surface import finer_grid, finer_split, solid_surface
 from bladder4d.mesh.topology import MORPHOLOGY, organ_surface
 from bladder4d.tracking.attachments import Target
 from bladder4d.tracking.register import grid_control_points, register
@@ -239,8 +239,7 @@ def track_frames(
 
     contour_sigma = contour_smoothing(seq.spacing, voxels=contour_smoothing_voxels,
                                       attachment_width_mm=scales["attachment_width_mm"])
-    thick = resample_ratio > 0 and bool(np.any(seq.spacing > resample_ratio
-                                                 * seq.spacing.min()))
+    thick = bool((finer_split(seq.spacing, resample_ratio) > 1).any())
     # the cleaned frame's surface serves as its contour unless the contour differs from it
     own_contour = (contour_step_voxels != 1
                    or bool(np.any(contour_sigma > smoothing_mm / seq.spacing)))
@@ -293,9 +292,9 @@ def track_frames(
 
     frames = list(frames)
     anchored = mode == "anchored"
-    # anchored frames start afresh at each segment's first frame (position 1, 1 + L, ...)
-    fresh = {i for i in range(1, len(frames))
-             if not anchored or segment_frames <= 0 or (i - 1) % segment_frames == 0}
+    # anchored frames start afresh at each segment's first frame, sequential ones at every one
+    starts = ({job[1] for job in segment_jobs(frames, segment_frames)} if anchored
+              else set(frames[1:]))
     reference, reference_frame = None, None  # the contour registered, and its frame
     if state.frames and any(t not in done for t in frames):
         # resumed: the first frame is cleaned first, as in an uninterrupted run, so that the
@@ -330,7 +329,7 @@ def track_frames(
         start = mesh.vertices if anchored else state.trajectories[previous]
         vertices_t = as_t(start - centre)
         controls_t = control_points(start)
-        warm = i not in fresh and len(state.momenta[previous]) == len(controls_t)
+        warm = t not in starts and len(state.momenta[previous]) == len(controls_t)
         try:
             result = register(
                 reference, target := contour(solid, surface), controls=controls_t,
@@ -377,12 +376,10 @@ def warn_frames(state: TrackState, seq: Sequence) -> None:
                     "%s", seq.name, len(far), limit, shown)
 
 
-def segment_jobs(frames: Iterable[int], segment_frames: int,
-                 done: Iterable[int] = ()) -> list[list[int]]:
+def segment_jobs(frames: Iterable[int], segment_frames: int) -> list[list[int]]:
     """The anchored tracking's independent jobs: ``[reference, *segment]`` for each segment of
-    :func:`track_frames` (``segment_frames`` each, 0: one) with a frame not yet ``done``."""
-    frames, done = list(frames), set(done)
+    :func:`track_frames` (``segment_frames`` each, 0: one)."""
+    frames = list(frames)
     length = segment_frames if segment_frames > 0 else max(len(frames) - 1, 1)
     rest = frames[1:]
-    return [[frames[0], *rest[k:k + length]] for k in range(0, len(rest), length)
-            if not set(rest[k:k + length]) <= done]
+    return [[frames[0], *rest[k:k + length]] for k in range(0, len(rest), length)]
