@@ -154,6 +154,66 @@ def test_a_voxel_scale_tunnel_is_closed_and_a_large_hole_kept():
         organ_solid(organ, np.eye(4), smoothing_mm=0.5, topology="genus0", vertices=342)
 
 
+def _porous_tube(n: int = 48) -> tuple[np.ndarray, np.ndarray]:
+    """A tube's wall (radii 8-11 voxels, open at both ends) with four pores through it, and
+    the solid the wall bounds (its lumen filled, the ends capped)."""
+    g = np.indices((n, n, n)).astype(float) - (n - 1) / 2
+    r = np.hypot(g[0], g[1])
+    along = np.abs(g[2]) <= 16
+    wall = (r >= 8) & (r <= 11) & along
+    for z, axis in ((-8, 0), (0, 1), (6, 0), (12, 1)):  # pores of radius 1.5 across the wall
+        other = 1 - axis
+        wall &= ~((np.hypot(g[other], g[2] - z) <= 1.5) & (g[axis] > 0))
+    return wall, (r <= 11) & along
+
+
+def test_slice_holes_are_filled_as_slice_by_slice_fills():
+    from scipy import ndimage
+
+    from bladder4d.mesh.topology import slice_holes_filled
+
+    rng = np.random.default_rng(3)
+    mask = ndimage.binary_opening(rng.random((30, 26, 22)) < 0.55)
+    expected = mask.copy()
+    for _ in range(2):
+        for axis in range(3):
+            moved = np.moveaxis(expected, axis, 0).copy()
+            for k in range(moved.shape[0]):
+                moved[k] = ndimage.binary_fill_holes(moved[k])
+            expected = np.moveaxis(moved, 0, axis)
+    assert (slice_holes_filled(mask) == expected).all() and (expected & ~mask).any()
+
+
+def test_a_wall_around_a_lumen_is_meshed_as_the_organ_it_bounds():
+    from bladder4d.mesh.topology import LUMEN, describe_repair, is_wall, organ_solid
+    from tests.conftest import ball
+
+    wall, organ = _porous_tube()
+    assert _euler(wall) < 0
+    assert is_wall(wall, np.ones(3))
+    # a torus's hole and a tunnel add no depth: neither is a wall
+    assert not is_wall(_torus(48, 13.0, 6.0), np.ones(3))
+    tunnel = ball(40, 14.0)
+    tunnel[19:21, 19:21, :] = False
+    assert not is_wall(tunnel, np.ones(3))
+    for topology in ("auto", "sphere"):
+        solid, record = organ_solid(wall, np.eye(4), smoothing_mm=0.5, topology=topology,
+                                    vertices=342)
+        assert record["operation"] == LUMEN and record["euler_after"] == 2 == _euler(solid)
+        assert (solid & ~wall).sum() == record["voxels_changed"]  # only added: wall kept
+        assert (solid ^ organ).sum() <= 0.02 * organ.sum()  # the lumen filled, ends capped
+        assert record["lumen_voxels"] > 0.5 * wall.sum()
+        assert "wall around a lumen" in describe_repair(record)
+    kept, record = organ_solid(wall, np.eye(4), smoothing_mm=0.5, topology="keep",
+                               vertices=342)
+    assert record["operation"] == "none" and (kept == wall).all()
+    # a frame given the reference frame's lumen fill gets the same solid
+    solid, record = organ_solid(wall, np.eye(4), smoothing_mm=0.5, topology="sphere",
+                                vertices=342, always=(LUMEN, record["radius_mm"]),
+                                operations=("closing",))
+    assert record["operation"] == LUMEN and record["lumen_voxels"] > 0.5 * wall.sum()
+
+
 @pytest.mark.parametrize("small_ball", [0, 10**6])  # distance transforms only / elements only
 def test_distance_transform_morphology_equals_a_ball_element_on_thick_slices(monkeypatch,
                                                                             small_ball):
@@ -210,12 +270,7 @@ def frog_labels():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("organ", [
-    pytest.param(organ, marks=pytest.mark.xfail(
-        strict=True, raises=BadInput,
-        reason="the frog's stomach label is porous (Euler characteristic -184): no closing "
-               "or opening changing <= 20 % of it reaches a meshable topology"))
-    if organ == "stomach" else organ for organ in FROG_SOFT_ORGANS])
+@pytest.mark.parametrize("organ", FROG_SOFT_ORGANS)
 def test_every_soft_frog_organ_meshes_on_its_grid_and_on_oblique_thick_slices(
         organ, frog_labels, tmp_path):
     import sys

@@ -32,6 +32,11 @@ def euler_characteristic(verts: np.ndarray, tris: np.ndarray) -> int:
 
 MAX_CHANGE = 0.2  # a repair may change at most this fraction of the organ's voxels
 MORPHOLOGY = ("closing", "opening")  # the repairs tried, in this order at each radius
+LUMEN = "lumen fill"  # a wall's repair: a closing, then the lumen it encloses filled
+# a mask is a wall around a lumen when filling its slices' enclosed holes makes it this much
+# deeper (largest distance inside, mm): 2.5-2.7 for the frog's stomach, at most 1.09 for every
+# other soft frog organ and 1.00 for tori, whose filled hole is no thicker than their tube
+WALL_DEPTH_RATIO = 1.5
 
 
 # a ball of at most this many voxels is applied as a structuring element (about 10x faster
@@ -73,6 +78,50 @@ def morphology(mask: np.ndarray, spacing: np.ndarray, radius_mm: float,
 
     out = erode(dilate(m)) if operation == "closing" else dilate(erode(m))
     return out[pad:-pad, pad:-pad, pad:-pad]
+
+
+def slice_holes_filled(mask: np.ndarray, rounds: int = 2) -> np.ndarray:
+    """``mask`` (X, Y, Z) bool with the enclosed holes of every 2D slice filled, along each
+    axis in turn, ``rounds`` times: a tube's lumen is filled in the slices across it, its
+    open ends capped. The background is labelled with in-plane connectivity (each slice on
+    its own, all in one pass); a hole is a label that meets no edge of its slice."""
+    for _ in range(rounds):
+        for axis in range(3):
+            plane = np.zeros((3, 3, 3), dtype=bool)
+            plane[tuple(1 if a == axis else slice(None) for a in range(3))] = (
+                ndimage.generate_binary_structure(2, 1))
+            labels, n = ndimage.label(~mask, structure=plane)
+            across = np.moveaxis(labels, axis, 0)
+            open_ = np.zeros(n + 1, dtype=bool)  # labels that reach the slice's edge
+            for edge in (across[:, 0], across[:, -1], across[:, :, 0], across[:, :, -1]):
+                open_[edge] = True
+            open_[0] = False  # the mask itself
+            mask = ~open_[labels]
+    return mask
+
+
+def is_wall(solid: np.ndarray, spacing: np.ndarray) -> bool:
+    """Whether ``solid`` (X, Y, Z) bool is a wall around a lumen (a hollow organ labelled by
+    its wall, such as a stomach): filling its slices' holes makes it at least
+    :data:`WALL_DEPTH_RATIO` times deeper (the largest distance from the background, in mm
+    on a grid of ``spacing``). A tunnel or a torus's hole adds no depth."""
+    filled = slice_holes_filled(solid)
+    if (filled ^ solid).sum() < 0.1 * solid.sum():
+        return False  # no lumen worth the distance transforms
+    pad = np.pad(solid, 1), np.pad(filled, 1)
+    depth = [ndimage.distance_transform_edt(m, sampling=spacing).max() for m in pad]
+    return bool(depth[1] >= WALL_DEPTH_RATIO * depth[0])
+
+
+def apply_repair(mask: np.ndarray, spacing: np.ndarray, operation: str,
+                 radius_mm: float) -> np.ndarray:
+    """One repair of ``mask``: a closing or opening by a ball of ``radius_mm``
+    (:func:`morphology`), or :data:`LUMEN` (a closing of ``radius_mm``, none when 0, then
+    :func:`slice_holes_filled`), the largest component kept, cavities filled."""
+    if operation == LUMEN:
+        closed = morphology(mask, spacing, radius_mm, "closing") if radius_mm > 0 else mask
+        return _largest(slice_holes_filled(closed))
+    return _largest(morphology(mask, spacing, radius_mm, operation))
 
 
 def _largest(mask: np.ndarray) -> np.ndarray:
@@ -118,24 +167,31 @@ def repair_topology(
     before = euler_of(solid) if before is None else before
     record = {"topology": mode, "euler_before": before, "euler_after": before,
               "voxels_changed": 0, "operation": "none", "radius_mm": 0.0,
-              "largest_change_mm": 0.0}
+              "largest_change_mm": 0.0, "lumen_voxels": 0}
     if mode == "keep" or before >= 2:
         return solid, record
     spacing = voxel_sizes(affine)
+    # a wall around a lumen is meshed as the organ it bounds: its lumen filled, genus 0
+    wall = is_wall(solid, spacing)
+    organ = slice_holes_filled(solid) if wall else solid  # what the change is counted against
+    if wall:
+        operations = (LUMEN,)
     extent = np.array([s.stop - s.start for s in ndimage.find_objects(solid.astype(np.uint8))[0]])
-    limit = (edge_length_mm / 2 if mode == "auto"
+    limit = (edge_length_mm / 2 if mode == "auto" and not wall
              else max(0.25 * float((extent * spacing).min()), 2 * spacing.max()))
     step = float(spacing.min())
     # radii from one voxel up, half-voxel steps at first, then growing by a quarter each
     grid = np.unique(np.round(np.concatenate([step * np.arange(1.0, 3.01, 0.5),
                                               step * 3.0 * 1.25 ** np.arange(1, 30)]), 6))
     radii = grid[grid <= limit + 1e-9] if limit >= step else np.array([step])
+    if wall:
+        radii = np.concatenate([[0.0], radii])  # the lumen filled without a closing first
     best = None  # (euler, -changed, radius, operation, mask)
     done: set[str] = set()  # operations that reached genus 0 or the change cap
-    cap = MAX_CHANGE * solid.sum()
+    cap = MAX_CHANGE * organ.sum()
     if first is not None and first[0] in operations:
-        candidate = _largest(morphology(solid, spacing, float(first[1]), first[0]))
-        changed = int((candidate ^ solid).sum())
+        candidate = apply_repair(solid, spacing, first[0], float(first[1]))
+        changed = int((candidate ^ organ).sum())
         euler = euler_of(candidate) if candidate.any() and changed <= cap else before
         if euler >= 2:
             best = (euler, -changed, float(first[1]), first[0], candidate)
@@ -144,8 +200,8 @@ def repair_topology(
         for operation in operations:
             if operation in done:  # a larger radius only changes more
                 continue
-            candidate = _largest(morphology(solid, spacing, float(radius), operation))
-            changed = int((candidate ^ solid).sum())
+            candidate = apply_repair(solid, spacing, operation, float(radius))
+            changed = int((candidate ^ organ).sum())
             if not candidate.any() or changed > cap:
                 done.add(operation)
                 continue
@@ -157,10 +213,11 @@ def repair_topology(
                 best = (euler, -changed, float(radius), operation, candidate)
         if len(done) == len(operations) or (best is not None and best[0] >= 2):
             break  # the smallest radius that reaches genus 0: larger ones change more
-    if best is None or best[0] <= before or (mode == "sphere" and best[0] < 2):
-        if mode == "sphere":
+    if best is None or best[0] <= before or ((mode == "sphere" or wall) and best[0] < 2):
+        if mode == "sphere" or wall:
+            what = "the wall's lumen filled after closings" if wall else "closing or opening"
             raise BadInput(f"cannot make the mask a sphere topologically (Euler "
-                           f"characteristic {before}) by closing or opening up to "
+                           f"characteristic {before}) by {what} up to "
                            f"{limit:.1f} mm with at most {MAX_CHANGE:.0%} of its voxels "
                            "changed; clean the segmentation, or set mesh.topology = \"keep\" "
                            "to mesh it as it is")
@@ -168,18 +225,29 @@ def repair_topology(
     euler, changed, radius, operation, repaired = best
     # distance of each changed voxel from the original surface (mm): added voxels lie
     # outside it, removed ones inside (a closing only adds, an opening mostly removes)
+    # (a wall's: from the outer surface of the wall and its lumen)
     largest = 0.0
-    for changed_side, side in ((repaired & ~solid, ~solid), (solid & ~repaired, solid)):
+    for changed_side, side in ((repaired & ~organ, ~organ), (organ & ~repaired, organ)):
         if changed_side.any():
             depth = ndimage.distance_transform_edt(side, sampling=spacing)
             largest = max(largest, float(depth[changed_side].max()))
-    record.update(euler_after=euler, voxels_changed=-changed, operation=operation,
-                  radius_mm=radius, largest_change_mm=largest)
+    record.update(euler_after=euler, voxels_changed=int((repaired ^ solid).sum()),
+                  operation=operation, radius_mm=radius, largest_change_mm=largest,
+                  lumen_voxels=int((organ & ~solid).sum()))
     return repaired, record
 
 
 def describe_repair(record: dict) -> str:
     """One line for a repair record of :func:`repair_topology`."""
+    if record["operation"] == LUMEN:
+        closing = (f" after a closing of {record['radius_mm']:.1f} mm"
+                   if record["radius_mm"] else "")
+        what = (f"the mask is a wall around a lumen: its lumen filled ({record['lumen_voxels']} "
+                f"voxels){closing}")
+        beyond = record["voxels_changed"] - record["lumen_voxels"]
+        return (f"{what} (Euler characteristic {record['euler_before']} -> "
+                f"{record['euler_after']}, {beyond} more voxels changed, at most "
+                f"{record['largest_change_mm']:.1f} mm from the wall's outer surface)")
     article = "an" if record["operation"][0] in "aeiou" else "a"
     return (f"topology repaired by {article} {record['operation']} of "
             f"{record['radius_mm']:.1f} mm "
@@ -217,15 +285,18 @@ def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, 
         return euler_characteristic(*solid_surface(m, box_affine, smoothing_mm))
 
     original = part
-    if always is not None and always[0] in MORPHOLOGY and always[1] > 0 and topology != "keep":
-        part = _largest(morphology(part, spacing, float(always[1]), always[0]))
+    if (always is not None and topology != "keep"
+            and (always[0] == LUMEN or (always[0] in MORPHOLOGY and always[1] > 0))):
+        part = apply_repair(part, spacing, always[0], float(always[1]))
     verts, tris = solid_surface(part, box_affine, smoothing_mm)
     before = euler_characteristic(verts, tris)
     record = {"topology": topology, "euler_before": before, "euler_after": before,
               "voxels_changed": int((part ^ original).sum()),
               "operation": always[0] if part is not original else "none",
               "radius_mm": float(always[1]) if part is not original else 0.0,
-              "largest_change_mm": 0.0}
+              "largest_change_mm": 0.0,
+              "lumen_voxels": int((part & ~original).sum()) if part is not original
+              and always[0] == LUMEN else 0}
     if before >= 2 or topology == "keep":
         return _in_place(solid, box, part, original), (verts, tris), record
     if edge_length_mm <= 0:
