@@ -154,17 +154,21 @@ def test_a_voxel_scale_tunnel_is_closed_and_a_large_hole_kept():
         organ_solid(organ, np.eye(4), smoothing_mm=0.5, topology="genus0", vertices=342)
 
 
-def _porous_tube(n: int = 48) -> tuple[np.ndarray, np.ndarray]:
-    """A tube's wall (radii 8-11 voxels, open at both ends) with four pores through it, and
-    the solid the wall bounds (its lumen filled, the ends capped)."""
+def _porous_shell(n: int = 40) -> tuple[np.ndarray, np.ndarray]:
+    """The 3-voxel wall of a domed ball, open at both ends along z (openings of radius 4, as
+    a stomach's are) with four pores through it, and the solid the wall bounds (its lumen
+    filled, the openings capped: the domed ball)."""
+    from scipy import ndimage
+
+    from tests.conftest import ball
+
+    organ = ball(n, 11.0) | ball(n, 7.0, centre=((n - 1) / 2, (n - 1) / 2, (n - 1) / 2 + 9))
     g = np.indices((n, n, n)).astype(float) - (n - 1) / 2
-    r = np.hypot(g[0], g[1])
-    along = np.abs(g[2]) <= 16
-    wall = (r >= 8) & (r <= 11) & along
-    for z, axis in ((-8, 0), (0, 1), (6, 0), (12, 1)):  # pores of radius 1.5 across the wall
+    wall = organ & ~ndimage.binary_erosion(organ, iterations=3) & (np.hypot(g[0], g[1]) > 4)
+    for z, axis in ((-5, 0), (0, 1), (3, 0), (6, 1)):  # pores of radius 1.5 across the wall
         other = 1 - axis
         wall &= ~((np.hypot(g[other], g[2] - z) <= 1.5) & (g[axis] > 0))
-    return wall, (r <= 11) & along
+    return wall, organ
 
 
 def test_slice_holes_are_filled_as_slice_by_slice_fills():
@@ -188,7 +192,7 @@ def test_a_wall_around_a_lumen_is_meshed_as_the_organ_it_bounds():
     from bladder4d.mesh.topology import LUMEN, describe_repair, is_wall, organ_solid
     from tests.conftest import ball
 
-    wall, organ = _porous_tube()
+    wall, organ = _porous_shell()
     assert _euler(wall) < 0
     assert is_wall(wall, np.ones(3))
     # a torus's hole and a tunnel add no depth: neither is a wall

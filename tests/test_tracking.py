@@ -501,3 +501,37 @@ def test_segments_of_the_anchored_tracking():
     assert segment_jobs(range(6), 2) == [[0, 1, 2], [0, 3, 4], [0, 5]]
     assert segment_jobs(range(6), 0) == [[0, 1, 2, 3, 4, 5]]  # 0: one chain
     assert segment_jobs([3, 5, 7], 10) == [[3, 5, 7]]
+
+
+def test_a_wall_around_a_lumen_is_tracked_as_the_organ_it_bounds(tmp_path):
+    """An open, porous shell (a hollow organ labelled by its wall): the mesh and every
+    frame's target are the wall with its lumen filled, the breathing motion is tracked about
+    as well as that of the solid the wall bounds, and back to rest at the end of the cycle."""
+    import nibabel as nib
+
+    from bladder4d import phantom
+    from bladder4d.io import write_stage
+    from tests.conftest import quick_config
+    from tests.test_mesh import _porous_shell
+
+    worst = {}
+    for name, organ in zip(("wall", "solid"), _porous_shell(), strict=True):
+        affine = np.diag([1.0, -1.0, 1.5, 1.0])
+        motion = phantom.organ_motion(organ, affine, "breathing", 5, 4)
+        frames, out_affine = phantom.moving_frames(organ, affine, motion)
+        seq = tmp_path / f"{name}.nii.gz"
+        nib.save(nib.Nifti1Image(frames, out_affine), str(seq))
+        write_stage(tmp_path / f"{name}_truth.h5", "phantom_truth",
+                    {**motion.to_arrays(), "affine": out_affine}, sources=[seq])
+        pipeline.track_stage(seq, tmp_path / f"{name}.h5", quick_config(), None, None, None,
+                             False, False)
+        stored = read_stage(tmp_path / f"{name}.h5", "track")
+        if name == "wall":  # every frame's lumen filled
+            walls = frames.astype(bool).sum(axis=(0, 1, 2))
+            assert (stored["diagnostics/repair_voxels"] > 0.5 * walls).all()
+        traj = stored["trajectories"]
+        assert np.linalg.norm(traj[4] - traj[0], axis=1).mean() <= 0.05
+        score = pipeline.score_stage(tmp_path / f"{name}.h5", tmp_path / f"{name}_truth.h5",
+                                     None)
+        worst[name] = max(score["per_frame_mean_mm"])
+    assert abs(worst["wall"] - worst["solid"]) <= 0.1
