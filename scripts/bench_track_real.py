@@ -12,7 +12,8 @@ a twist, breathing with a rigid 12-degree tilt), rasterised on a grid of the org
 flipped, anisotropic, oblique (or, with --grid, one grid for all: thick oblique slices of 4 or
 5 mm). The cycle's peak is the last frame (period 2 (frames - 1));
 `still` uses 3 frames. Organs: heart, liver, kidney and brain (defaults chosen on them with
-the eye, ileum, large intestine, lung and spleen), stomach (its mask cannot be made genus 0).
+the eye, ileum, large intestine, lung and spleen), stomach (a wall around its lumen: tracked
+as the organ it bounds, its lumen filled).
 
 Printed per organ and motion: the worst-frame mean and the max vertex error against the
 truth (mm), the mean contour error of the worst frame, seconds per frame (track stage: the
