@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -383,3 +385,34 @@ def test_principal_axis_length_from_projections_equals_a_pca_of_the_points():
     cov = np.cov((world - world.mean(0)).T, bias=True)
     assert length == pytest.approx(2 * np.sqrt(5 * np.linalg.eigvalsh(cov)[-1]), rel=1e-12)
     assert np.allclose(centroid, world.mean(0), atol=1e-10)
+
+
+def test_a_walls_features_are_those_of_the_organ_it_bounds(tmp_path):
+    """A mesh made from a wall around a lumen has the lumen filled; the feature stage fills
+    every frame the same way, so that the feature is that of the organ the mesh bounds."""
+    import nibabel as nib
+
+    from bladder4d import pipeline
+    from bladder4d.io import read_stage
+    from bladder4d.mesh.topology import fill_lumen
+    from tests.test_mesh import _porous_shell
+
+    wall, _ = _porous_shell()
+    affine = np.diag([1.0, -1.0, 1.5, 1.0])
+    nib.save(nib.Nifti1Image(wall.astype(np.uint8), affine), str(tmp_path / "wall.nii.gz"))
+    cfg = config.load()
+    pipeline.mesh_stage(tmp_path / "wall.nii.gz", tmp_path / "mesh.h5", cfg, 0, None, None)
+    pipeline.feature_stage(tmp_path / "wall.nii.gz", tmp_path / "f.h5", cfg, None,
+                           tmp_path / "mesh.h5", None, None, None, progress=False)
+    stored = read_stage(tmp_path / "f.h5", "features")
+    points = stored["vertices"][0]
+    params = config.feature_options(cfg)
+    radius = json.loads(read_stage(tmp_path / "mesh.h5", "mesh").attrs["quality"])[
+        "topology_repair"]["radius_mm"]
+    organ = fill_lumen(wall, affine, radius)
+    assert organ.sum() > 1.5 * wall.sum()
+    expected = geodesic_field(organ, affine, **params).sample(points)["geodesic"]
+    assert np.allclose(stored["geodesic"][0], expected, rtol=1e-5)
+    assert stored["mask_volume"][0] == organ.sum() * 1.5
+    raw = geodesic_field(wall, affine, **params).sample(points)["geodesic"]
+    assert np.abs(raw - expected).mean() > 0.1 * expected.mean()  # the wall alone differs

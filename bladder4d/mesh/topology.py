@@ -124,6 +124,18 @@ def apply_repair(mask: np.ndarray, spacing: np.ndarray, operation: str,
     return _largest(morphology(mask, spacing, radius_mm, operation))
 
 
+def fill_lumen(mask: np.ndarray, affine: np.ndarray, radius_mm: float,
+               name: str = "mask") -> np.ndarray:
+    """A frame of a wall as the organ it bounds: the largest component of ``mask``
+    (X, Y, Z) bool, closed by ``radius_mm`` and its lumen filled (:data:`LUMEN`, the repair
+    the mesh was made with), on the organ's box. Same shape as ``mask``."""
+    solid = largest_component(mask, name)
+    box = bounding_box(solid, pad=1)  # a closing stays within the box
+    out = np.zeros_like(solid)
+    out[box] = apply_repair(solid[box], voxel_sizes(affine), LUMEN, radius_mm)
+    return out
+
+
 def _largest(mask: np.ndarray) -> np.ndarray:
     labels, n = ndimage.label(mask)
     if n <= 1:

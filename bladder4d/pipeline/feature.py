@@ -17,6 +17,7 @@ from bladder4d.io import open_sequence, read_stage, write_stage
 from bladder4d.io.nifti import frame_range
 from bladder4d.mesh import QuadMesh
 from bladder4d.mesh.surface import solid_surface
+from bladder4d.mesh.topology import LUMEN, fill_lumen
 from bladder4d.pipeline.common import (
     Progress,
     check_outputs,
@@ -28,7 +29,8 @@ from bladder4d.pipeline.mesh import read_mesh
 
 
 def _points(source: Path, seq, track_path, mesh_path, points_path):
-    """(trajectories (T, N, 3) mm, frame ids (T,), faces or None, the track file or None)."""
+    """(trajectories (T, N, 3) mm, frame ids (T,), faces or None, the track file or None,
+    the mesh's quality record or {})."""
     if track_path is not None:
         tr = read_stage(track_path, "track")
         traj, frame_ids, faces = tr["trajectories"], tr["frames"].astype(int), tr["faces"]
@@ -39,16 +41,16 @@ def _points(source: Path, seq, track_path, mesh_path, points_path):
         if frame_ids.max() >= seq.n_frames:
             raise BadInput(f"{track_path}: tracks frame {frame_ids.max()}, {source} has "
                            f"{seq.n_frames} frames")
-        return traj, frame_ids, faces, tr
+        return traj, frame_ids, faces, tr, json.loads(tr.attrs.get("mesh_quality", "{}") or "{}")
     if points_path is not None:
         pts = np.loadtxt(points_path, delimiter="," if str(points_path).endswith(".csv")
                          else None, ndmin=2)
         if pts.shape[1] != 3:
             raise BadInput(f"{points_path}: expected 3 columns x y z (mm)")
-        return pts[None], np.array([0]), None, None
+        return pts[None], np.array([0]), None, None, {}
     if mesh_path is not None:
-        mesh = read_mesh(mesh_path)
-        return mesh.vertices[None], np.array([0]), mesh.faces, None
+        mesh, quality = read_mesh(mesh_path, with_quality=True)
+        return mesh.vertices[None], np.array([0]), mesh.faces, None, quality
     raise BadInput("give -t track.h5, or -m mesh.h5 / --points FILE for a single shape")
 
 
@@ -72,7 +74,11 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
     check_outputs([output], [source, track_path, mesh_path, points_path])
     threshold = config["input"]["threshold"]
     seq = open_sequence(source, label=label, threshold=threshold)
-    traj, frame_ids, faces, tr = _points(source, seq, track_path, mesh_path, points_path)
+    traj, frame_ids, faces, tr, quality = _points(source, seq, track_path, mesh_path,
+                                                  points_path)
+    # a wall's features are those of the organ it bounds, as its mesh is: the lumen filled
+    repair = quality.get("topology_repair", {})
+    lumen_mm = float(repair["radius_mm"]) if repair.get("operation") == LUMEN else None
     selected = list(frame_range(frames_text, len(frame_ids)))
     traj, frame_ids = traj[selected], frame_ids[selected]
     rows: dict[int, dict] = {}
@@ -83,7 +89,7 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
         bar.update(int(frame_ids[row[0]]), f_mean=float(row[1]["geodesic"].mean()))
 
     jobs = [(source, label, threshold, config, [(i, int(frame_ids[i]), traj[i]) for i in part],
-             traj[0], faces, device) for part in segments(range(len(frame_ids)),
+             traj[0], faces, device, lumen_mm) for part in segments(range(len(frame_ids)),
                                                           FIELD_SEGMENT_FRAMES)]
     threads = thread_budget() if workers is None else workers
     workers = min(threads, len(jobs)) if device == "cpu" else 1
@@ -130,17 +136,21 @@ def _check_points(seq, t: int, points: np.ndarray) -> None:
 
 
 def segment_features(seq, config: dict, frames: list[tuple[int, int, np.ndarray]],
-                     reference: np.ndarray, faces: np.ndarray | None,
-                     device: str) -> Iterator[tuple[int, dict]]:
+                     reference: np.ndarray, faces: np.ndarray | None, device: str,
+                     lumen_mm: float | None = None) -> Iterator[tuple[int, dict]]:
     """(row, values) for each (row, frame, points (N, 3) mm) of a segment: the features at the
     points, the frame's mask volume and the Laplace diagnostics; the strain against the
     ``reference`` vertices where ``faces`` are given. Each Laplace solve starts from the
-    previous frame's solution (consecutive frames differ little)."""
+    previous frame's solution (consecutive frames differ little). ``lumen_mm``: the mask is
+    a wall whose mesh was made with its lumen filled after a closing of that radius (mm);
+    every frame is filled the same way (:func:`fill_lumen`)."""
     mesh = QuadMesh(reference, faces) if faces is not None else None
     voxel_mm3 = float(np.prod(seq.spacing))
     field = None
     for row, t, points in frames:
         mask = seq.frame(t)
+        if lumen_mm is not None:
+            mask = fill_lumen(mask, seq.affine, lumen_mm, name=f"{seq.name} frame {t}")
         values = {"mask_volume": float(mask.sum()) * voxel_mm3}
         field = geodesic_field(mask, seq.affine, **feature_options(config),
                                name=f"{seq.name} frame {t}", device=device, previous=field)
