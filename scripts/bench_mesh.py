@@ -5,8 +5,11 @@ Prints one line for the 128^3 ellipsoid (marching cubes + Instant Meshes + clean
 3), then one per soft organ of ../shared/data/frog (when present) on its own 1 x 1 x 1.5 mm
 grid and resampled onto an oblique grid of 1.2 x 1.2 x 3 mm slices: seconds of `mesh` from
 the label map's frame (component, topology repair, marching cubes, Instant Meshes, cleanup),
-vertices, Euler characteristic before and after the repair, and the mean distance to the
-mask's marching-cubes surface in voxels (goal <= 0.5 voxel, <= 5 s per organ).
+vertices, Euler characteristic before and after the repair, the mean distance of the mesh's
+vertices from the mask's marching-cubes surface in voxels (goal <= 0.5 voxel, <= 5 s per
+organ), the mean edge, and the distance of that surface from the mesh (mean, 95th percentile,
+max in mm: how much of the organ the mesh follows; lobes and tails thinner than an edge are
+cut off).
 """
 
 import argparse
@@ -92,8 +95,11 @@ def main() -> None:
                 print(f"{organ:16s} {grid:18s} seconds={seconds:.2f}  vertices="
                       f"{record['vertices']}  chi {repair['euler_before']} -> "
                       f"{record['euler_characteristic']}  distance="
-                      f"{record['surface_distance_mean_mm'] / seq.spacing.min():.3f} voxel",
-                      flush=True)
+                      f"{record['surface_distance_mean_mm'] / seq.spacing.min():.3f} voxel  "
+                      f"edge={record['mean_edge_mm']:.1f} mm  surface_to_mesh mean/p95/max="
+                      f"{record['surface_to_mesh_mean_mm']:.2f}/"
+                      f"{record['surface_to_mesh_p95_mm']:.1f}/"
+                      f"{record['surface_to_mesh_max_mm']:.0f} mm", flush=True)
 
 
 if __name__ == "__main__":

@@ -154,6 +154,23 @@ def test_a_voxel_scale_tunnel_is_closed_and_a_large_hole_kept():
         organ_solid(organ, np.eye(4), smoothing_mm=0.5, topology="genus0", vertices=342)
 
 
+def test_the_quality_record_measures_what_the_mesh_cuts_off():
+    from bladder4d.geometry import TriangleSurface
+    from bladder4d.mesh import quality
+    from tests.conftest import ball
+
+    organ = ball(48, 12.0)
+    mesh, _ = quad_remesh(*mask_surface(organ, np.eye(4), 0.5), vertices=342)
+    tailed = organ.copy()
+    tailed[36:46, 22:26, 22:26] = True  # a 4-voxel tail, 10 voxels beyond the ball
+    near = quality(mesh, TriangleSurface(*mask_surface(organ, np.eye(4), 0.5)))
+    far = quality(mesh, TriangleSurface(*mask_surface(tailed, np.eye(4), 0.5)))
+    assert near["surface_to_mesh_max_mm"] < 1.0 and near["surface_to_mesh_mean_mm"] < 0.3
+    assert 9.0 < far["surface_to_mesh_max_mm"] < 11.5  # the tail's tip
+    assert far["surface_distance_mean_mm"] == pytest.approx(near["surface_distance_mean_mm"],
+                                                             abs=0.05)
+
+
 def _porous_shell(n: int = 40) -> tuple[np.ndarray, np.ndarray]:
     """The 3-voxel wall of a domed ball, open at both ends along z (openings of radius 4, as
     a stomach's are) with four pores through it, and the solid the wall bounds (its lumen
@@ -291,6 +308,8 @@ def test_every_soft_frog_organ_meshes_on_its_grid_and_on_oblique_thick_slices(
         assert mesh.signed_volume > 0
         assert (mesh.valence > 2).all()
         assert record["surface_distance_mean_mm"] <= 0.5 * seq.spacing.min()
+        # and the organ's surface from the mesh: 95 % of it within an edge
+        assert record["surface_to_mesh_p95_mm"] <= record["mean_edge_mm"]
 
 
 def test_frames_are_repaired_as_the_reference_and_never_cut():

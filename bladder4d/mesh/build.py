@@ -23,6 +23,9 @@ MAX_KEPT_HANDLES = 2
 # Instant Meshes runs on a marching-cubes surface coarse enough for about this many triangles
 # per vertex asked (input edges ~4x shorter than the mesh's): its cost follows the input's size
 GUIDE_TRIANGLES_PER_VERTEX = 40
+# a part of the organ farther than this many mean edges from the mesh is named in a warning:
+# the mesh cuts it off (a tail or lobe thinner than an edge)
+CUT_OFF_EDGES = 2.0
 
 
 def guide_step(triangles: int, vertices: int) -> int:
@@ -102,7 +105,12 @@ def mesh_mask(
     if smoothing_mm > 0:  # measured against the raw marching-cubes surface of the solid
         raw = TriangleSurface(*solid_surface(solid, affine))
         record.update({k: v for k, v in quality(mesh, raw).items()
-                       if k.startswith("surface_distance")})
+                       if k.startswith("surface_")})
+    if record["surface_to_mesh_max_mm"] > CUT_OFF_EDGES * record["mean_edge_mm"]:
+        log.warning("%s: parts of the organ lie up to %.0f mm from the mesh (95 %% within "
+                    "%.1f mm): thinner than its %.1f mm edges; more vertices follow them",
+                    name, record["surface_to_mesh_max_mm"], record["surface_to_mesh_p95_mm"],
+                    record["mean_edge_mm"])
     record["voxel_size_mm"] = [float(s) for s in voxel_sizes(affine)]
     record["topology_repair"] = repair
     return mesh, record

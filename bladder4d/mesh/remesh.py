@@ -12,7 +12,7 @@ import numpy as np
 
 from bladder4d.config import MAX_VERTICES
 from bladder4d.errors import BadInput
-from bladder4d.geometry import TriangleSurface, surface_area
+from bladder4d.geometry import TriangleSurface, quads_to_triangles, surface_area
 from bladder4d.mesh.quadmesh import QuadMesh, vertex_normals
 
 log = logging.getLogger("bladder4d")
@@ -91,8 +91,16 @@ def relax_on_surface(mesh: QuadMesh, surface: TriangleSurface, iterations: int) 
     return mesh.with_vertices(verts)
 
 
+COVERAGE_POINTS = 5_000  # surface vertices (a fixed random subset) measured from the mesh
+
+
 def quality(mesh: QuadMesh, surface: TriangleSurface) -> dict:
-    """Counts, topology and shape figures of a quad mesh (distances in mm, angles in degrees)."""
+    """Counts, topology and shape figures of a quad mesh (distances in mm, angles in degrees).
+
+    Distances both ways: ``surface_distance_*`` of the mesh's vertices from the organ's
+    surface (how closely the mesh lies on it), and ``surface_to_mesh_*`` of the surface from
+    the mesh (how much of the organ it follows: the flat quads' sagitta everywhere, and parts
+    thinner than an edge, a lobe or a tail, that it cuts off)."""
     v = mesh.vertices[mesh.faces]  # (F, 4, 3)
     angles = []
     for k in range(4):
@@ -102,6 +110,13 @@ def quality(mesh: QuadMesh, surface: TriangleSurface) -> dict:
         angles.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
     lengths = np.linalg.norm(v - np.roll(v, -1, axis=1), axis=-1)
     dist = surface.distance(mesh.vertices)
+    points = surface.vertices
+    if len(points) > COVERAGE_POINTS:
+        points = points[np.random.default_rng(0).choice(len(points), COVERAGE_POINTS,
+                                                        replace=False)]
+    # the mesh's triangles are large: more candidates than for the fine surface's queries
+    coverage = TriangleSurface(mesh.vertices, quads_to_triangles(mesh.faces), k=16
+                               ).distance(points)
     hist = np.bincount(mesh.valence)
     return {
         "vertices": int(len(mesh.vertices)),
@@ -114,6 +129,9 @@ def quality(mesh: QuadMesh, surface: TriangleSurface) -> dict:
         "mean_edge_mm": float(lengths.mean()),
         "surface_distance_mean_mm": float(dist.mean()),
         "surface_distance_max_mm": float(dist.max()),
+        "surface_to_mesh_mean_mm": float(coverage.mean()),
+        "surface_to_mesh_p95_mm": float(np.percentile(coverage, 95)),
+        "surface_to_mesh_max_mm": float(coverage.max()),
         "min_quad_angle_deg": float(np.min(angles)),
         "max_aspect_ratio": float((lengths.max(1) / np.maximum(lengths.min(1), 1e-12)).max()),
     }
