@@ -228,6 +228,14 @@ def test_a_wall_around_a_lumen_is_meshed_as_the_organ_it_bounds():
     kept, record = organ_solid(wall, np.eye(4), smoothing_mm=0.5, topology="keep",
                                vertices=342)
     assert record["operation"] == "none" and (kept == wall).all()
+    # a cup-shaped wall has no handle, and is filled all the same
+    g = np.indices((40, 40, 40)).astype(float) - 19.5
+    r = np.sqrt((g**2).sum(0))
+    cup = (r >= 8) & (r <= 11) & (g[2] <= 2)
+    assert _euler(cup) == 2 and is_wall(cup, np.ones(3))
+    solid, record = organ_solid(cup, np.eye(4), smoothing_mm=0.5, topology="auto",
+                                vertices=342)
+    assert record["operation"] == LUMEN and (solid ^ ((r <= 11) & (g[2] <= 2))).sum() == 0
     # a frame given the reference frame's lumen fill gets the same solid
     solid, record = organ_solid(wall, np.eye(4), smoothing_mm=0.5, topology="sphere",
                                 vertices=342, always=(LUMEN, record["radius_mm"]),

@@ -154,6 +154,7 @@ def repair_topology(
     before: int | None = None,
     first: tuple[str, float] | None = None,
     operations: tuple[str, ...] = MORPHOLOGY,
+    wall: bool | None = None,
 ) -> tuple[np.ndarray, dict]:
     """Close or cut the handles of ``solid`` (X, Y, Z) bool, one filled component.
 
@@ -169,10 +170,13 @@ def repair_topology(
     the change cap: the frames of a sequence then get the same repair as the frame the mesh
     was made from (consistent surfaces, one morphology instead of a search). ``operations``:
     the candidates (closing only adds voxels: it fills tunnels but never cuts the organ's
-    thin parts away). Returns the mask and
+    thin parts away). ``wall``: whether ``solid`` is a wall around a lumen (:func:`is_wall`;
+    None: find out when it has handles). A wall is filled, genus 0 or not, by closings of
+    growing radius from none, each followed by :func:`slice_holes_filled`, until genus 0, in
+    modes ``auto`` and ``sphere``. Returns the mask and
     a record: Euler characteristic before/after, voxels changed, the operation and its
     radius (mm), the largest change (mm from the original surface). Raises BadInput in mode
-    ``sphere`` when no candidate reaches genus 0.
+    ``sphere``, or for a wall, when no candidate reaches genus 0.
     """
     if mode not in TOPOLOGY_MODES:
         raise BadInput(f"mesh.topology must be one of {', '.join(TOPOLOGY_MODES)}, got {mode!r}")
@@ -180,11 +184,12 @@ def repair_topology(
     record = {"topology": mode, "euler_before": before, "euler_after": before,
               "voxels_changed": 0, "operation": "none", "radius_mm": 0.0,
               "largest_change_mm": 0.0, "lumen_voxels": 0}
-    if mode == "keep" or before >= 2:
-        return solid, record
     spacing = voxel_sizes(affine)
+    if mode != "keep" and wall is None:
+        wall = before < 2 and is_wall(solid, spacing)
+    if mode == "keep" or (before >= 2 and not wall):
+        return solid, record
     # a wall around a lumen is meshed as the organ it bounds: its lumen filled, genus 0
-    wall = is_wall(solid, spacing)
     organ = slice_holes_filled(solid) if wall else solid  # what the change is counted against
     if wall:
         operations = (LUMEN,)
@@ -225,7 +230,8 @@ def repair_topology(
                 best = (euler, -changed, float(radius), operation, candidate)
         if len(done) == len(operations) or (best is not None and best[0] >= 2):
             break  # the smallest radius that reaches genus 0: larger ones change more
-    if best is None or best[0] <= before or ((mode == "sphere" or wall) and best[0] < 2):
+    if (best is None or (best[0] <= before and not wall)
+            or ((mode == "sphere" or wall) and best[0] < 2)):
         if mode == "sphere" or wall:
             what = "the wall's lumen filled after closings" if wall else "closing or opening"
             raise BadInput(f"cannot make the mask a sphere topologically (Euler "
@@ -284,8 +290,10 @@ def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, 
     radius mm) applied first whatever the mask's topology, the search continuing from it
     only where it is still needed: tracking gives every frame the reference frame's repair,
     so that all frames are processed alike (a closing that one frame needs and the next does
-    not would otherwise differ between their targets by its filled voxels). Works on the
-    organ's box. Returns (solid, (verts, tris), repair record).
+    not would otherwise differ between their targets by its filled voxels). Where ``always``
+    is None, a wall around a lumen (:func:`is_wall`) is filled whatever its topology (a cup
+    as a porous tube); with ``always`` the frame is taken as the reference frame was. Works
+    on the organ's box. Returns (solid, (verts, tris), repair record).
     """
     solid = largest_component(mask, name)
     spacing = voxel_sizes(affine)
@@ -302,6 +310,9 @@ def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, 
         part = apply_repair(part, spacing, always[0], float(always[1]))
     verts, tris = solid_surface(part, box_affine, smoothing_mm)
     before = euler_characteristic(verts, tris)
+    # a wall is found on the frame a mesh is made from (the others get its repair: a frame
+    # is not a wall when the reference frame was not), also without handles, as a cup is
+    wall = topology != "keep" and is_wall(part, spacing) if always is None else False
     record = {"topology": topology, "euler_before": before, "euler_after": before,
               "voxels_changed": int((part ^ original).sum()),
               "operation": always[0] if part is not original else "none",
@@ -309,14 +320,15 @@ def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, 
               "largest_change_mm": 0.0,
               "lumen_voxels": int((part & ~original).sum()) if part is not original
               and always[0] == LUMEN else 0}
-    if before >= 2 or topology == "keep":
+    if (before >= 2 and not wall) or topology == "keep":
         return _in_place(solid, box, part, original), (verts, tris), record
     if edge_length_mm <= 0:
         edge_length_mm = float(np.sqrt(surface_area(verts, tris) / max(vertices, 1)))
     try:
         repaired, searched = repair_topology(part, box_affine, euler_of, mode=topology,
                                              edge_length_mm=edge_length_mm, before=before,
-                                             first=first, operations=operations)
+                                             first=first, operations=operations,
+                                             wall=wall)
     except BadInput as exc:
         raise BadInput(f"{name}: {exc}") from None
     if searched["voxels_changed"]:
