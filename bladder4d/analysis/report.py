@@ -95,10 +95,16 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
     quality = json.loads(stage.attrs.get("mesh_quality", "{}") or "{}")
     if quality:
         repair = quality.get("topology_repair") or {}
+        cut_off = quality.get("surface_to_mesh_max_mm")
         rows.append(("Mesh quality",
                      f"{quality.get('vertices')} vertices, {quality.get('quads')} quads, "
                      f"{number(quality.get('surface_distance_mean_mm'), 'mm')} mean distance "
                      "to the mask surface"
+                     + (f"; the mask surface within {number(cut_off, 'mm')} of the mesh "
+                        f"(95 % within {number(quality.get('surface_to_mesh_p95_mm'), 'mm')})"
+                        if cut_off is not None else "")
+                     + (f"; a wall: its lumen filled ({repair.get('lumen_voxels')} voxels)"
+                        if repair.get("lumen_voxels") else "")
                      + (f"; topology repaired: {repair.get('voxels_changed')} voxels changed"
                         if repair.get("voxels_changed") else "")))
     rows.append(("Most stable / most deforming vertex",
