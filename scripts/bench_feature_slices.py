@@ -1,12 +1,20 @@
-"""Bias and spread of the geodesic feature of a ball on thick slices.
+"""Bias and spread of the geodesic feature on thick slices: a ball, and real organs.
 
-    python scripts/bench_feature_slices.py
+    python scripts/bench_feature_slices.py [--by-direction] [--organs heart,kidney,...]
 A ball of radius 20 mm rasterised on 1 x 1 x s mm voxels (s = 1, 1.5, 2.5, 3); f sampled at
 400 random points 0.5 mm inside its surface against the analytic f = R / (R - (a - e)) of
 the digital ball (a from its volume, e the 1 mm erosion, R the field's own radius). Prints
 the bias of the mean and the spread (standard deviation / mean) per slice thickness, and
 with --by-direction where the spread comes from: the standard deviation of G, L0 and L1 (mm)
 in bands of the direction's |z| (the poles are where the slices cut the ball flat).
+
+With --organs (frog organs of ../shared/data/frog, made genus 0 as bench_track_real.py
+does): each organ resampled onto a 0.75 mm isotropic grid is the reference (its mesh's
+vertices are the points, its feature the reference value); the same organ resampled onto
+1 mm voxels (the baseline), onto 1 x 1 x 3 mm slices, aligned and turned 25 degrees about
+(1, 1, 0), and onto 1 x 1 x 4 mm slices turned the same way gives the feature at the same
+points. Printed: the mean
+(bias) and standard deviation (spread) of the relative difference, per organ and grid.
 """
 
 import argparse
@@ -30,10 +38,60 @@ def ball_on_grid(radius_mm: float, spacing) -> tuple[np.ndarray, np.ndarray]:
     return sum(o**2 for o in offsets) <= radius_mm**2, affine
 
 
+def _resampled(mask, mask_affine, motion, grid):
+    """Frame 0 of ``motion`` (still) of ``mask`` rasterised on ``grid``: (mask, affine)."""
+    from bladder4d import phantom
+
+    frames, grid_affine = phantom.moving_frames(mask, mask_affine, motion, grid_affine=grid,
+                                                smoothing_mm=0.5)
+    return frames[..., 0] > 0, grid_affine
+
+
+def real_organs(organs: list[str], params: dict) -> None:
+    """The feature of each frog organ on thick slices against its 0.75 mm reference."""
+    import sys
+    from pathlib import Path
+
+    import nibabel as nib
+
+    from bladder4d import phantom
+    from bladder4d.geometry import rotation
+    from bladder4d.mesh.build import mesh_mask
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_track_real import DATA, ORGANS, organ_mask
+
+    if not DATA.exists():
+        raise SystemExit(f"{DATA} not found: --organs needs ../shared/data/frog")
+    cfg = config.load()
+    image = nib.load(str(DATA / "frog_labels.nii.gz"))
+    labels, affine = np.asarray(image.dataobj), np.asarray(image.affine, dtype=np.float64)
+    for organ in organs:
+        mask, mask_affine = organ_mask(labels, affine, ORGANS[organ], cfg)
+        still = phantom.organ_motion(mask, mask_affine, "still", 1, 2)
+
+        reference, reference_affine = _resampled(mask, mask_affine, still,
+                                                 np.diag([0.75, 0.75, 0.75, 1.0]))
+        points = mesh_mask(reference, reference_affine, name=organ)[0].vertices
+        expected = geodesic_field(reference, reference_affine, **params).sample(
+            points)["geodesic"]
+        for thickness, degrees in ((1.0, 0), (3.0, 0), (3.0, 25), (4.0, 25)):
+            grid = np.eye(4)
+            grid[:3, :3] = rotation([1, 1, 0], degrees) @ np.diag([1.0, 1.0, thickness])
+            f = geodesic_field(*_resampled(mask, mask_affine, still, grid),
+                               **params).sample(points)["geodesic"]
+            rel = f / expected - 1
+            print(f"{organ:8s} 1 x 1 x {thickness} mm, turned {degrees:2d} deg: bias "
+                  f"{100 * rel.mean():+.2f} %  spread {100 * rel.std():.2f} %", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--by-direction", action="store_true",
                     help="also the spread of G, L0, L1 by the direction's |z|")
+    ap.add_argument("--organs", default="",
+                    help="also these frog organs against their 0.75 mm reference, e.g. "
+                         "heart,kidney,liver,spleen")
     args = ap.parse_args()
     params = config.feature_options(config.load())
     a = 20.0
@@ -59,6 +117,8 @@ def main() -> None:
                 print(f"    |z| {lo:.2f}-{min(hi, 1):.2f} ({band.sum():3d} points): std G "
                       f"{samples['thickness'][band].std():.3f}, L0 "
                       f"{samples['l0'][band].std():.3f}, L1 {samples['l1'][band].std():.3f} mm")
+    if args.organs:
+        real_organs(args.organs.split(","), params)
 
 
 if __name__ == "__main__":
