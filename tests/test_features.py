@@ -416,3 +416,23 @@ def test_a_walls_features_are_those_of_the_organ_it_bounds(tmp_path):
     assert stored["mask_volume"][0] == organ.sum() * 1.5
     raw = geodesic_field(wall, affine, **params).sample(points)["geodesic"]
     assert np.abs(raw - expected).mean() > 0.1 * expected.mean()  # the wall alone differs
+
+
+def test_the_finer_grid_interpolates_as_map_coordinates():
+    """Axis by axis linear interpolation equals scipy's multilinear map_coordinates (order 1,
+    edges held) at the finer centres, on one and on two split axes."""
+    from scipy import ndimage
+
+    from bladder4d.mesh.surface import _linear_along
+
+    values = np.random.default_rng(5).normal(size=(7, 5, 6))
+    for split in ((1, 1, 3), (1, 4, 3)):
+        axes = [(np.arange(n * k) + 0.5) / k - 0.5
+                for n, k in zip(values.shape, split, strict=True)]
+        grid = np.broadcast_arrays(*np.meshgrid(*axes, indexing="ij", sparse=True))
+        expected = ndimage.map_coordinates(values, grid, order=1, mode="nearest")
+        out = values
+        for axis, k in enumerate(split):
+            if k > 1:
+                out = _linear_along(out, axis, k)
+        assert np.allclose(out, expected, atol=1e-12)

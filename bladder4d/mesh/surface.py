@@ -132,6 +132,20 @@ def finer_split(spacing: np.ndarray, max_ratio: float) -> np.ndarray:
                     np.ceil(spacing / spacing.min() - 1e-9), 1).astype(int)
 
 
+def _linear_along(values: np.ndarray, axis: int, k: int) -> np.ndarray:
+    """``values`` linearly interpolated at ``k`` finer centres per voxel along ``axis``
+    (index i + (j + 0.5) / k - 0.5, j = 0 .. k - 1; the edge values held beyond the first and
+    last centres): one axis at a time is multilinear interpolation, as map_coordinates'
+    order 1 with mode "nearest", without its (3, X, Y, Z) coordinate arrays."""
+    n = values.shape[axis]
+    at = (np.arange(n * k) + 0.5) / k - 0.5
+    below = np.floor(at)
+    weight = (at - below).reshape([-1 if a == axis else 1 for a in range(values.ndim)])
+    lo = np.take(values, np.clip(below, 0, n - 1).astype(int), axis=axis)
+    hi = np.take(values, np.clip(below + 1, 0, n - 1).astype(int), axis=axis)
+    return lo + weight * (hi - lo)
+
+
 def finer_grid(mask: np.ndarray, affine: np.ndarray, *,
                max_ratio: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
     """The mask (X, Y, Z) bool with every axis whose voxels are longer than ``max_ratio``
@@ -152,11 +166,9 @@ def finer_grid(mask: np.ndarray, affine: np.ndarray, *,
     box = bounding_box(mask, pad=2)
     part = mask[box]
     signed = depth_below_surface(part, spacing) - depth_below_surface(~part, spacing)
-    # finer centres in the box's index space: i + (j + 0.5) / k - 0.5, j = 0 .. k - 1
-    axes = [(np.arange(n * k) + 0.5) / k - 0.5 for n, k in zip(part.shape, split, strict=True)]
-    grid = np.meshgrid(*axes, indexing="ij", sparse=True)
-    fine = ndimage.map_coordinates(signed, np.broadcast_arrays(*grid), order=1,
-                                   mode="nearest") > 0
+    for axis in np.nonzero(split > 1)[0]:
+        signed = _linear_along(signed, int(axis), int(split[axis]))
+    fine = signed > 0
     start = np.array([b.start for b in box], dtype=np.float64) + 0.5 / split - 0.5
     out = affine.copy()
     out[:3, :3] = affine[:3, :3] / split
