@@ -260,11 +260,10 @@ def describe_repair(record: dict) -> str:
     if record["operation"] == LUMEN:
         closing = (f" after a closing of {record['radius_mm']:.1f} mm"
                    if record["radius_mm"] else "")
-        what = (f"the mask is a wall around a lumen: its lumen filled ({record['lumen_voxels']} "
-                f"voxels){closing}")
         beyond = record["voxels_changed"] - record["lumen_voxels"]
-        return (f"{what} (Euler characteristic {record['euler_before']} -> "
-                f"{record['euler_after']}, {beyond} more voxels changed, at most "
+        return (f"the mask is a wall around a lumen: its lumen filled{closing} (Euler "
+                f"characteristic {record['euler_before']} -> {record['euler_after']}; "
+                f"{record['lumen_voxels']} voxels of lumen and {beyond} more changed, at most "
                 f"{record['largest_change_mm']:.1f} mm from the wall's outer surface)")
     article = "an" if record["operation"][0] in "aeiou" else "a"
     return (f"topology repaired by {article} {record['operation']} of "
