@@ -170,9 +170,12 @@ def quad_remesh(
     ``guide``: a coarser triangulation (vertices, triangles) of the same surface on which
     Instant Meshes runs (its cost grows with the input's size, and a few hundred quads need
     no 100,000 triangles); the mesh is still relaxed onto and measured against the full
-    surface, and when no extraction from the guide is valid the full surface is tried the
-    same way. Returns the mesh and its quality record. Raises BadInput when no valid mesh
-    comes out, after trying larger vertex goals too when ``other_goals``.
+    surface, and when no extraction from the guide is valid, at the count asked and (with
+    ``other_goals``) at the larger goals, the full surface is tried the same way: the larger
+    goals are a surface's answer to parts as thin as an edge, and on the guide they cost a
+    third as much (the frog's stomach on oblique 3 mm slices: 3.8 s instead of 9.5 s, 348
+    vertices instead of 490). Returns the mesh and its quality record. Raises BadInput when
+    no valid mesh comes out, after trying larger vertex goals too when ``other_goals``.
     """
     started = time.perf_counter()
     surface = TriangleSurface(verts, tris)
@@ -184,8 +187,9 @@ def quad_remesh(
                     "a minute or more)", name, f"{vertices:,}")
     reached: set[int] = set()
     best = None
-    if guide is not None:  # its own goals only: larger ones need the full surface's detail
-        best = _extract(*guide, vertices, expected_chi, reached, other_goals=False, name=name)
+    if guide is not None:
+        best = _extract(*guide, vertices, expected_chi, reached, other_goals=other_goals,
+                        name=name)
     if best is None:
         best = _extract(verts, tris, vertices, expected_chi, reached,
                         other_goals=other_goals, name=name)
