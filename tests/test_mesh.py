@@ -206,17 +206,17 @@ def test_slice_holes_are_filled_as_slice_by_slice_fills():
 
 
 def test_a_wall_around_a_lumen_is_meshed_as_the_organ_it_bounds():
-    from bladder4d.mesh.topology import LUMEN, describe_repair, is_wall, organ_solid
+    from bladder4d.mesh.topology import LUMEN, describe_repair, organ_solid, wall_lumen
     from tests.conftest import ball
 
     wall, organ = _porous_shell()
     assert _euler(wall) < 0
-    assert is_wall(wall, np.ones(3))
+    assert wall_lumen(wall, np.ones(3)) is not None
     # a torus's hole and a tunnel add no depth: neither is a wall
-    assert not is_wall(_torus(48, 13.0, 6.0), np.ones(3))
+    assert wall_lumen(_torus(48, 13.0, 6.0), np.ones(3)) is None
     tunnel = ball(40, 14.0)
     tunnel[19:21, 19:21, :] = False
-    assert not is_wall(tunnel, np.ones(3))
+    assert wall_lumen(tunnel, np.ones(3)) is None
     for topology in ("auto", "sphere"):
         solid, record = organ_solid(wall, np.eye(4), smoothing_mm=0.5, topology=topology,
                                     vertices=342)
@@ -232,7 +232,7 @@ def test_a_wall_around_a_lumen_is_meshed_as_the_organ_it_bounds():
     g = np.indices((40, 40, 40)).astype(float) - 19.5
     r = np.sqrt((g**2).sum(0))
     cup = (r >= 8) & (r <= 11) & (g[2] <= 2)
-    assert _euler(cup) == 2 and is_wall(cup, np.ones(3))
+    assert _euler(cup) == 2 and wall_lumen(cup, np.ones(3)) is not None
     solid, record = organ_solid(cup, np.eye(4), smoothing_mm=0.5, topology="auto",
                                 vertices=342)
     assert record["operation"] == LUMEN and (solid ^ ((r <= 11) & (g[2] <= 2))).sum() == 0

@@ -100,17 +100,18 @@ def slice_holes_filled(mask: np.ndarray, rounds: int = 2) -> np.ndarray:
     return mask
 
 
-def is_wall(solid: np.ndarray, spacing: np.ndarray) -> bool:
-    """Whether ``solid`` (X, Y, Z) bool is a wall around a lumen (a hollow organ labelled by
-    its wall, such as a stomach): filling its slices' holes makes it at least
-    :data:`WALL_DEPTH_RATIO` times deeper (the largest distance from the background, in mm
-    on a grid of ``spacing``). A tunnel or a torus's hole adds no depth."""
+def wall_lumen(solid: np.ndarray, spacing: np.ndarray) -> np.ndarray | None:
+    """``solid`` (X, Y, Z) bool with its slices' holes filled (:func:`slice_holes_filled`)
+    when it is a wall around a lumen (a hollow organ labelled by its wall, such as a stomach),
+    else None. A wall is a mask that the filling makes at least :data:`WALL_DEPTH_RATIO`
+    times deeper (the largest distance from the background, in mm on a grid of
+    ``spacing``); a tunnel or a torus's hole adds no depth."""
     filled = slice_holes_filled(solid)
     if (filled ^ solid).sum() < 0.1 * solid.sum():
-        return False  # no lumen worth the distance transforms
+        return None  # no lumen worth the distance transforms
     pad = np.pad(solid, 1), np.pad(filled, 1)
     depth = [ndimage.distance_transform_edt(m, sampling=spacing).max() for m in pad]
-    return bool(depth[1] >= WALL_DEPTH_RATIO * depth[0])
+    return filled if depth[1] >= WALL_DEPTH_RATIO * depth[0] else None
 
 
 def apply_repair(mask: np.ndarray, spacing: np.ndarray, operation: str,
@@ -154,7 +155,7 @@ def repair_topology(
     before: int | None = None,
     first: tuple[str, float] | None = None,
     operations: tuple[str, ...] = MORPHOLOGY,
-    wall: bool | None = None,
+    lumen: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict]:
     """Close or cut the handles of ``solid`` (X, Y, Z) bool, one filled component.
 
@@ -170,8 +171,8 @@ def repair_topology(
     the change cap: the frames of a sequence then get the same repair as the frame the mesh
     was made from (consistent surfaces, one morphology instead of a search). ``operations``:
     the candidates (closing only adds voxels: it fills tunnels but never cuts the organ's
-    thin parts away). ``wall``: whether ``solid`` is a wall around a lumen (:func:`is_wall`;
-    None: find out when it has handles). A wall is filled, genus 0 or not, by closings of
+    thin parts away). ``lumen``: where ``solid`` is a wall around a lumen, the solid with its
+    lumen filled (:func:`wall_lumen`). A wall is filled, genus 0 or not, by closings of
     growing radius from none, each followed by :func:`slice_holes_filled`, until genus 0, in
     modes ``auto`` and ``sphere``. Returns the mask and
     a record: Euler characteristic before/after, voxels changed, the operation and its
@@ -185,12 +186,11 @@ def repair_topology(
               "voxels_changed": 0, "operation": "none", "radius_mm": 0.0,
               "largest_change_mm": 0.0, "lumen_voxels": 0}
     spacing = voxel_sizes(affine)
-    if mode != "keep" and wall is None:
-        wall = before < 2 and is_wall(solid, spacing)
+    wall = lumen is not None
     if mode == "keep" or (before >= 2 and not wall):
         return solid, record
     # a wall around a lumen is meshed as the organ it bounds: its lumen filled, genus 0
-    organ = slice_holes_filled(solid) if wall else solid  # what the change is counted against
+    organ = lumen if wall else solid  # what the change is counted against
     if wall:
         operations = (LUMEN,)
     extent = np.array([s.stop - s.start for s in ndimage.find_objects(solid.astype(np.uint8))[0]])
@@ -217,7 +217,8 @@ def repair_topology(
         for operation in operations:
             if operation in done:  # a larger radius only changes more
                 continue
-            candidate = apply_repair(solid, spacing, operation, float(radius))
+            candidate = (_largest(organ) if wall and radius == 0  # the fill without closing
+                         else apply_repair(solid, spacing, operation, float(radius)))
             changed = int((candidate ^ organ).sum())
             if not candidate.any() or changed > cap:
                 done.add(operation)
@@ -290,7 +291,7 @@ def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, 
     only where it is still needed: tracking gives every frame the reference frame's repair,
     so that all frames are processed alike (a closing that one frame needs and the next does
     not would otherwise differ between their targets by its filled voxels). Where ``always``
-    is None, a wall around a lumen (:func:`is_wall`) is filled whatever its topology (a cup
+    is None, a wall around a lumen (:func:`wall_lumen`) is filled whatever its topology (a cup
     as a porous tube); with ``always`` the frame is taken as the reference frame was. Works
     on the organ's box. Returns (solid, (verts, tris), repair record).
     """
@@ -311,7 +312,7 @@ def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, 
     before = euler_characteristic(verts, tris)
     # a wall is found on the frame a mesh is made from (the others get its repair: a frame
     # is not a wall when the reference frame was not), also without handles, as a cup is
-    wall = topology != "keep" and is_wall(part, spacing) if always is None else False
+    lumen = wall_lumen(part, spacing) if topology != "keep" and always is None else None
     record = {"topology": topology, "euler_before": before, "euler_after": before,
               "voxels_changed": int((part ^ original).sum()),
               "operation": always[0] if part is not original else "none",
@@ -319,7 +320,7 @@ def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, 
               "largest_change_mm": 0.0,
               "lumen_voxels": int((part & ~original).sum()) if part is not original
               and always[0] == LUMEN else 0}
-    if (before >= 2 and not wall) or topology == "keep":
+    if (before >= 2 and lumen is None) or topology == "keep":
         return _in_place(solid, box, part, original), (verts, tris), record
     if edge_length_mm <= 0:
         edge_length_mm = float(np.sqrt(surface_area(verts, tris) / max(vertices, 1)))
@@ -327,7 +328,7 @@ def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, 
         repaired, searched = repair_topology(part, box_affine, euler_of, mode=topology,
                                              edge_length_mm=edge_length_mm, before=before,
                                              first=first, operations=operations,
-                                             wall=wall)
+                                             lumen=lumen)
     except BadInput as exc:
         raise BadInput(f"{name}: {exc}") from None
     if searched["voxels_changed"]:
