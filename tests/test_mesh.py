@@ -73,11 +73,53 @@ def test_flipped_affine_gives_the_mirrored_mesh(tmp_path):
     assert TriangleSurface(v1, f1).distance(b.vertices).mean() < 0.1
 
 
-def test_open_bunny_gets_a_clear_error():
-    # Its base holes are wider than our morphological closing reaches (see the issue note):
-    # the promise kept here is the clear one-line refusal, not a silent bad mesh.
+def test_capped_faces_close_a_box_with_an_open_side():
+    import trimesh
+
+    from bladder4d.mesh.meshfile import capped_faces
+
+    box = trimesh.creation.box((2.0, 3.0, 4.0))
+    normals = box.face_normals
+    open_box = box.faces[normals[:, 2] < 0.5]  # the top removed: one square hole
+    verts, faces = capped_faces(np.asarray(box.vertices), open_box)
+    capped = trimesh.Trimesh(verts, faces, process=False)
+    assert len(verts) == len(box.vertices) + 1 and len(faces) == len(open_box) + 4
+    assert capped.is_watertight and capped.is_winding_consistent
+    assert capped.volume == pytest.approx(24.0)
+
+
+def test_open_bunny_is_capped_and_meshed_whatever_its_unit(tmp_path):
+    """The scanned bunny (in metres, five holes in its base, the widest a quarter of its
+    length) is closed by capping its holes; the same scan in mm gives the same surface x 1000,
+    and the closed surface lies on the scan."""
+    import trimesh
+
+    from bladder4d.geometry import TriangleSurface
+
+    path = shared_file("meshes/stanford_bunny.ply")
+    verts, tris = load_mesh_file(path)
+    closed = trimesh.Trimesh(verts, tris, process=False)
+    assert closed.is_watertight and closed.euler_number == 2 and closed.volume > 0
+    scan = trimesh.load(path, process=False)
+    pitch = scan.extents.max() / 120  # the voxels the surface is closed on
+    assert TriangleSurface(verts, tris).distance(scan.vertices).mean() < 0.25 * pitch
+    scan.apply_scale(1000.0)
+    scan.export(tmp_path / "bunny_mm.ply")
+    verts_mm, tris_mm = load_mesh_file(tmp_path / "bunny_mm.ply")
+    assert np.array_equal(tris_mm, tris) and np.abs(verts_mm - 1000 * verts).max() < 1e-3
+    mesh, _ = quad_remesh(verts_mm, tris_mm, vertices=342)
+    assert mesh.is_closed_manifold and mesh.euler_characteristic == 2
+    assert mesh.signed_volume > 0 and (mesh.valence > 2).all()
+
+
+def test_an_open_sheet_gets_a_clear_error(tmp_path):
+    import trimesh
+
+    sheet = trimesh.creation.box((10.0, 10.0, 1.0))
+    sheet = trimesh.Trimesh(sheet.vertices, sheet.faces[sheet.face_normals[:, 2] > 0.5])
+    sheet.export(tmp_path / "sheet.ply")
     with pytest.raises(BadInput, match="open and its holes cannot be closed"):
-        load_mesh_file(shared_file("meshes/stanford_bunny.ply"))
+        load_mesh_file(tmp_path / "sheet.ply")
 
 
 def test_watertight_torus_file_remeshes_with_chi_0():

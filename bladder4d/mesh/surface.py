@@ -73,7 +73,8 @@ def solid_surface(
     solid: np.ndarray, affine: np.ndarray, smoothing_mm: float = 0.0, step: int = 1,
     smoothing_voxels: float | np.ndarray = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Marching-cubes surface (world mm) of one solid component (bool, X, Y, Z).
+    """Marching-cubes surface (world mm) of one solid component (bool, X, Y, Z; or values
+    in [0, 1] whose 0.5 level is the surface).
 
     Padded so that an organ touching the border still closes, optionally smoothed (Gaussian,
     sigma ``smoothing_mm`` in mm, and at least ``smoothing_voxels`` grid steps (one number, or
