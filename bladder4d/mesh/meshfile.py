@@ -111,8 +111,8 @@ def surface_voxels(vertices: np.ndarray, faces: np.ndarray, pitch: float,
 
 def _close_by_voxelising(mesh, path: Path):
     """Make a surface one closed surface: voxelise it (1/120 of its extent, whatever its
-    unit), close morphologically, fill, re-contour (smoothed by one voxel). Raises BadInput when no closing up to 12
-    voxels encloses a volume."""
+    unit), close morphologically, fill, re-contour (smoothed by one voxel). Raises BadInput
+    when no closing up to 12 voxels encloses a volume."""
     import trimesh
 
     pitch = float(mesh.extents.max()) / 120.0
