@@ -310,6 +310,26 @@ def test_distance_transform_morphology_equals_a_ball_element_on_thick_slices(mon
             assert (morphology(blob, spacing, radius, operation) == expected).all()
 
 
+def test_fast_distances_and_fills_equal_scipys():
+    """The edt package's distances and the one-labelling fill against scipy's own, on blobs
+    with cavities and thin parts on an anisotropic and an oblique-like grid."""
+    from scipy import ndimage
+
+    from bladder4d.mesh.surface import holes_filled
+    from bladder4d.mesh.topology import distances_inside
+
+    rng = np.random.default_rng(5)
+    for shape, spacing, level in (((40, 36, 16), (1.0, 1.0, 2.5), 0.5),
+                                  ((30, 34, 20), (1.2, 1.2, 3.0), 0.45),
+                                  ((25, 25, 25), (0.8, 1.0, 1.3), 0.55)):
+        blob = ndimage.gaussian_filter(rng.random(shape), 1.5) > level
+        cavities = blob & (rng.random(shape) > 0.02)  # single-voxel holes inside
+        expected = ndimage.distance_transform_edt(cavities, sampling=spacing)
+        assert np.abs(distances_inside(cavities, np.array(spacing)) - expected).max() < 1e-5
+        assert (holes_filled(cavities) == ndimage.binary_fill_holes(cavities)).all()
+        assert (holes_filled(cavities) ^ cavities).any()  # there were holes to fill
+
+
 def test_the_frog_heart_meshes_after_the_repair(tmp_path):
     import nibabel as nib
 

@@ -16,7 +16,7 @@ from scipy import ndimage
 from bladder4d.errors import BadInput
 from bladder4d.geometry import surface_area
 from bladder4d.io.nifti import subgrid_affine, voxel_sizes
-from bladder4d.mesh.surface import bounding_box, largest_component, solid_surface
+from bladder4d.mesh.surface import bounding_box, holes_filled, largest_component, solid_surface
 
 log = logging.getLogger("bladder4d")
 
@@ -37,6 +37,21 @@ LUMEN = "lumen fill"  # a wall's repair: a closing, then the lumen it encloses f
 # deeper (largest distance inside, mm): 2.5-2.7 for the frog's stomach, at most 1.09 for every
 # other soft frog organ and 1.00 for tori, whose filled hole is no thicker than their tube
 WALL_DEPTH_RATIO = 1.5
+
+
+def distances_inside(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+    """(X, Y, Z) float32: the exact Euclidean distance (mm, on a grid of ``spacing``) of each
+    voxel centre of ``mask`` to the nearest centre outside it, 0 outside; beyond the array is
+    not outside (scipy's ``distance_transform_edt``, to round-off; the edt package's
+    separable transform is 10-15x faster on an organ's box)."""
+    import edt
+
+    return edt.edt(np.ascontiguousarray(mask, dtype=bool),
+                   anisotropy=tuple(float(s) for s in spacing), black_border=False, parallel=1)
+
+
+# float32 distances: a centre at exactly the radius stays within the ball
+_TIE = 1.0 + 1e-6
 
 
 # a ball of at most this many voxels is applied as a structuring element (about 10x faster
@@ -71,10 +86,10 @@ def morphology(mask: np.ndarray, spacing: np.ndarray, radius_mm: float,
             return ndimage.binary_erosion(x, element)
     else:
         def dilate(x):
-            return ndimage.distance_transform_edt(~x, sampling=spacing) <= radius_mm
+            return distances_inside(~x, spacing) <= radius_mm * _TIE
 
         def erode(x):
-            return ndimage.distance_transform_edt(x, sampling=spacing) > radius_mm
+            return distances_inside(x, spacing) > radius_mm * _TIE
 
     out = erode(dilate(m)) if operation == "closing" else dilate(erode(m))
     return out[pad:-pad, pad:-pad, pad:-pad]
@@ -110,7 +125,7 @@ def wall_lumen(solid: np.ndarray, spacing: np.ndarray) -> np.ndarray | None:
     if (filled ^ solid).sum() < 0.1 * solid.sum():
         return None  # no lumen worth the distance transforms
     pad = np.pad(solid, 1), np.pad(filled, 1)
-    depth = [ndimage.distance_transform_edt(m, sampling=spacing).max() for m in pad]
+    depth = [float(distances_inside(m, spacing).max()) for m in pad]
     return filled if depth[1] >= WALL_DEPTH_RATIO * depth[0] else None
 
 
@@ -140,9 +155,9 @@ def fill_lumen(mask: np.ndarray, affine: np.ndarray, radius_mm: float,
 def _largest(mask: np.ndarray) -> np.ndarray:
     labels, n = ndimage.label(mask)
     if n <= 1:
-        return ndimage.binary_fill_holes(mask)
+        return holes_filled(mask)
     keep = np.bincount(labels.ravel())[1:].argmax() + 1
-    return ndimage.binary_fill_holes(labels == keep)
+    return holes_filled(labels == keep)
 
 
 def repair_topology(
@@ -248,7 +263,7 @@ def repair_topology(
     largest = 0.0
     for changed_side, side in ((repaired & ~organ, ~organ), (organ & ~repaired, organ)):
         if changed_side.any():
-            depth = ndimage.distance_transform_edt(side, sampling=spacing)
+            depth = distances_inside(side, spacing)
             largest = max(largest, float(depth[changed_side].max()))
     record.update(euler_after=euler, voxels_changed=int((repaired ^ solid).sum()),
                   operation=operation, radius_mm=radius, largest_change_mm=largest,
