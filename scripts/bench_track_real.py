@@ -13,7 +13,8 @@ flipped, anisotropic, oblique (or, with --grid, one grid for all: thick oblique 
 5 mm). The cycle's peak is the last frame (period 2 (frames - 1));
 `still` uses 3 frames. Organs: heart, liver, kidney and brain (defaults chosen on them with
 the eye, ileum, large intestine, lung and spleen), stomach (a wall around its lumen: tracked
-as the organ it bounds, its lumen filled).
+as the organ it bounds, its lumen filled); sphere and ellipsoid: the bladder-like synthetic
+shapes of ../shared/data/dynpelvis (289 and 65 mL, 1 mm), held out of every choice.
 
 Printed per organ and motion: the worst-frame mean and the max vertex error against the
 truth (mm), the mean contour error of the worst frame, seconds per frame (track stage: the
@@ -44,6 +45,8 @@ from bladder4d.mesh.surface import boundary_voxel_centres, bounding_box
 from bladder4d.mesh.topology import organ_solid
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "frog"
+# the paper authors' bladder-like synthetic shapes (../shared/data/dynpelvis, 1 mm)
+DYNPELVIS = {"sphere": "sphere_example.nii.gz", "ellipsoid": "ellipsoid_example.nii.gz"}
 ORGANS = {"heart": 6, "liver": 10, "stomach": 15, "kidney": 8, "spleen": 14, "brain": 2,
           "eye": 5, "ileum": 7, "intestine": 9, "lung": 11}
 
@@ -72,12 +75,19 @@ def lattice(kind: str) -> np.ndarray:
 GRIDS = {"heart": "flipped 1x1x1.5", "liver": "native 1x1x1.5", "brain": "oblique 1.2x1.2x3",
          "kidney": "flipped 1x1x2.5", "spleen": "oblique 1.2x1.2x3",
          "stomach": "oblique 1.2x1.2x3", "eye": "oblique 1.2x1.2x3",
-         "ileum": "flipped 1x1x2.5", "intestine": "oblique 1.2x1.2x3", "lung": "flipped 1x1x1.5"}
+         "ileum": "flipped 1x1x2.5", "intestine": "oblique 1.2x1.2x3", "lung": "flipped 1x1x1.5",
+         "sphere": "oblique 1.2x1.2x3", "ellipsoid": "oblique 1.2x1.2x3"}
 
 
-def organ_mask(labels: np.ndarray, affine: np.ndarray, label: int, cfg: dict):
+def organ_mask(labels: np.ndarray, affine: np.ndarray, label: int | str, cfg: dict):
+    """The organ (a frog label, or a dynPelvis file name) cleaned to genus 0 and cropped."""
     m = cfg["mesh"]
-    solid, _ = organ_solid(labels == label, affine, smoothing_mm=m["smoothing"],
+    if isinstance(label, str):
+        img = nib.load(str(DATA.parent / "dynpelvis" / label))
+        mask, affine = np.asarray(img.dataobj) > 0.5, np.asarray(img.affine, dtype=np.float64)
+    else:
+        mask = labels == label
+    solid, _ = organ_solid(mask, affine, smoothing_mm=m["smoothing"],
                            topology="sphere", vertices=m["vertices"], name=f"label {label}")
     box = bounding_box(solid, pad=2)
     crop = affine.copy()
@@ -130,7 +140,8 @@ def main() -> None:
           "mean / max (s) |")
     print("|---|---|---|---|---|---|---|---|")
     for organ in args.organs.split(","):
-        mask, mask_affine = organ_mask(labels, affine, ORGANS[organ], cfg)
+        mask, mask_affine = organ_mask(labels, affine, DYNPELVIS.get(organ) or ORGANS[organ],
+                                       cfg)
         grid = args.grid or GRIDS[organ]
         for motion in args.motions.split(","):
             n = 3 if motion == "still" else args.frames
