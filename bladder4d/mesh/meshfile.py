@@ -10,7 +10,7 @@ import numpy as np
 from scipy import ndimage
 
 from bladder4d.errors import BadInput
-from bladder4d.mesh.surface import largest_component, solid_surface
+from bladder4d.mesh.surface import holes_filled, largest_component, solid_surface
 
 log = logging.getLogger("bladder4d")
 
@@ -120,7 +120,7 @@ def _close_by_voxelising(mesh, path: Path):
                                    pad=16)
     for iterations in (1, 2, 4, 8, 12):  # the smallest closing that seals the holes
         closed = ndimage.binary_closing(shell, iterations=iterations)
-        filled = ndimage.binary_fill_holes(closed)
+        filled = holes_filled(closed)
         if filled.sum() > 1.2 * closed.sum():
             break
     else:
