@@ -8,10 +8,9 @@ import logging
 import numpy as np
 
 from bladder4d.errors import BadInput
-from bladder4d.geometry import TriangleSurface
 from bladder4d.io.nifti import voxel_sizes
 from bladder4d.mesh.quadmesh import QuadMesh
-from bladder4d.mesh.remesh import quad_remesh, quality, vertex_goal
+from bladder4d.mesh.remesh import quad_remesh, vertex_goal
 from bladder4d.mesh.surface import solid_surface
 from bladder4d.mesh.topology import describe_repair, organ_surface
 
@@ -74,9 +73,11 @@ def mesh_mask(
                             name=name)
         step = guide_step(len(tris), asked)
         guide = solid_surface(solid, affine, smoothing_mm, step) if step > 1 else None
+        # measured against the raw marching-cubes surface of the solid, not the smoothed one
+        raw = solid_surface(solid, affine) if smoothing_mm > 0 else None
         return quad_remesh(verts, tris, vertices=vertices, edge_length=edge_length_mm,
                            relax_iterations=relax_iterations, name=name,
-                           other_goals=other_goals, guide=guide)
+                           other_goals=other_goals, guide=guide, measured_on=raw)
 
     # an edge too short for any mesh is refused here, not taken for a failed extraction
     vertex_goal(verts, tris, vertices=vertices, edge_length=edge_length_mm, name=name)
@@ -102,10 +103,6 @@ def mesh_mask(
             mesh, record = remesh(solid, verts, tris)
     if repair["voxels_changed"]:
         log.warning("%s: %s", name, describe_repair(repair))
-    if smoothing_mm > 0:  # measured against the raw marching-cubes surface of the solid
-        raw = TriangleSurface(*solid_surface(solid, affine))
-        record.update({k: v for k, v in quality(mesh, raw).items()
-                       if k.startswith("surface_")})
     if record["surface_to_mesh_max_mm"] > CUT_OFF_EDGES * record["mean_edge_mm"]:
         log.warning("%s: parts of the organ lie up to %.0f mm from the mesh (95 %% within "
                     "%.1f mm): thinner than its %.1f mm edges; more vertices follow them",

@@ -163,6 +163,7 @@ def quad_remesh(
     name: str = "surface",
     other_goals: bool = True,
     guide: tuple[np.ndarray, np.ndarray] | None = None,
+    measured_on: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[QuadMesh, dict]:
     """Pure-quad, closed, outward mesh of a closed triangle surface (world mm).
 
@@ -174,8 +175,11 @@ def quad_remesh(
     ``other_goals``) at the larger goals, the full surface is tried the same way: the larger
     goals are a surface's answer to parts as thin as an edge, and on the guide they cost a
     third as much (the frog's stomach on oblique 3 mm slices: 3.8 s instead of 9.5 s, 348
-    vertices instead of 490). Returns the mesh and its quality record. Raises BadInput when
-    no valid mesh comes out, after trying larger vertex goals too when ``other_goals``.
+    vertices instead of 490). ``measured_on``: the surface (vertices, triangles) the quality
+    record's distances are measured against (default: the surface meshed), e.g. the
+    unsmoothed marching-cubes surface of a mask. Returns the mesh and its quality record.
+    Raises BadInput when no valid mesh comes out, after trying larger vertex goals too when
+    ``other_goals``.
     """
     started = time.perf_counter()
     surface = TriangleSurface(verts, tris)
@@ -202,7 +206,7 @@ def quad_remesh(
     mesh = relax_on_surface(best, surface, relax_iterations)
     if mesh.signed_volume < 0:
         mesh = QuadMesh(mesh.vertices, mesh.faces[:, ::-1].copy())
-    record = quality(mesh, surface)
+    record = quality(mesh, surface if measured_on is None else TriangleSurface(*measured_on))
     record["expected_euler_characteristic"] = int(expected_chi)
     record["seconds"] = time.perf_counter() - started
     return mesh, record
