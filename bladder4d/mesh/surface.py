@@ -26,17 +26,24 @@ def bounding_box(mask: np.ndarray, pad: int = 0) -> tuple[slice, slice, slice]:
     return tuple(box)
 
 
+def enclosed(background: np.ndarray, edges) -> np.ndarray:
+    """The mask and its holes, from the labels of its background (0 on the mask): True where
+    the label is 0 or one that occurs on none of ``edges`` (arrays of labels: the border the
+    background must reach to be outside)."""
+    outside = np.zeros(int(background.max()) + 1, dtype=bool)
+    for edge in edges:
+        outside[edge] = True
+    outside[0] = False  # the mask itself
+    return ~outside[background]
+
+
 def holes_filled(mask: np.ndarray) -> np.ndarray:
     """``mask`` (X, Y, Z) bool with its cavities filled: the background components (6-connected)
     that do not reach the array's border. ``ndimage.binary_fill_holes``'s result from one
     labelling instead of its repeated dilations (3-5x faster on an organ's box)."""
     background, _ = ndimage.label(~mask)
-    outside = np.zeros(background.max() + 1, dtype=bool)
-    for axis in range(3):
-        for end in (0, -1):
-            outside[np.take(background, end, axis=axis)] = True
-    outside[0] = False  # the mask itself
-    return ~outside[background]
+    return enclosed(background, (np.take(background, end, axis=axis)
+                                 for axis in range(3) for end in (0, -1)))
 
 
 def largest_component(mask: np.ndarray, name: str = "mask") -> np.ndarray:

@@ -16,7 +16,13 @@ from scipy import ndimage
 from bladder4d.errors import BadInput
 from bladder4d.geometry import surface_area
 from bladder4d.io.nifti import subgrid_affine, voxel_sizes
-from bladder4d.mesh.surface import bounding_box, holes_filled, largest_component, solid_surface
+from bladder4d.mesh.surface import (
+    bounding_box,
+    enclosed,
+    holes_filled,
+    largest_component,
+    solid_surface,
+)
 
 log = logging.getLogger("bladder4d")
 
@@ -105,13 +111,10 @@ def slice_holes_filled(mask: np.ndarray, rounds: int = 2) -> np.ndarray:
             plane = np.zeros((3, 3, 3), dtype=bool)
             plane[tuple(1 if a == axis else slice(None) for a in range(3))] = (
                 ndimage.generate_binary_structure(2, 1))
-            labels, n = ndimage.label(~mask, structure=plane)
-            across = np.moveaxis(labels, axis, 0)
-            open_ = np.zeros(n + 1, dtype=bool)  # labels that reach the slice's edge
-            for edge in (across[:, 0], across[:, -1], across[:, :, 0], across[:, :, -1]):
-                open_[edge] = True
-            open_[0] = False  # the mask itself
-            mask = ~open_[labels]
+            labels, _ = ndimage.label(~mask, structure=plane)
+            across = np.moveaxis(labels, axis, 0)  # outside: what reaches its slice's edge
+            mask = enclosed(labels, (across[:, 0], across[:, -1], across[:, :, 0],
+                                     across[:, :, -1]))
     return mask
 
 
