@@ -228,6 +228,22 @@ def test_one_sort_of_h_serves_the_smaller_region_of_l0():
                           ordered_solve(start, h, *table, True))
 
 
+def test_radix_order_of_float32_values_is_increasing():
+    """The two-pass radix order of float32 values sorts them as np.sort does, negatives,
+    signed zeros, ties and subnormals included; float64 values fall back to np.argsort."""
+    from bladder4d.features.lengths import increasing_order
+
+    rng = np.random.default_rng(4)
+    values = np.concatenate([rng.normal(0, 1e3, 5000), rng.random(3000) * 1e-3,
+                             [0.0, -0.0, 1e-42, -1e-42, 1e4, 1e4, -3.5, -3.5]])
+    values = rng.permutation(values)
+    for dtype in (np.float32, np.float64):
+        v = values.astype(dtype)
+        order = increasing_order(v)
+        assert np.array_equal(np.sort(order), np.arange(len(v)))  # a permutation
+        assert np.array_equal(v[order], np.sort(v))
+
+
 def test_the_compiled_passes_work_without_a_writable_cache(monkeypatch):
     import numba.core.caching
 

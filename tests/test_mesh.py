@@ -437,3 +437,25 @@ def test_tracked_contours_are_smoothed_per_axis_up_to_a_share_of_the_attachment(
     assert np.allclose(sigma * [1.0, 1.0, 3.0], [0.75, 0.75, SMOOTHING_PER_WIDTH * 4.0])
     small = contour_smoothing(np.array([1.0, 1.0, 1.0]), voxels=0.75, attachment_width_mm=2.0)
     assert np.allclose(small, SMOOTHING_PER_WIDTH * 2.0)
+
+
+def test_depth_below_surface_equal_and_unequal_voxel_sides():
+    """On equal voxel sides the depth is the distance to the nearest outside centre less half
+    a step in every direction (the fast path); on unequal sides half a step along the
+    direction to it: half a slice straight across thick slices, half a pixel in plane."""
+    from scipy import ndimage
+
+    from bladder4d.mesh.surface import depth_below_surface
+
+    rng = np.random.default_rng(9)
+    blob = ndimage.gaussian_filter(rng.random((30, 28, 26)), 1.5) > 0.5
+    blob[0] = True  # touching the grid's face: beyond it is outside
+    for side in (1.0, 0.7):
+        expected = np.where(blob, ndimage.distance_transform_edt(
+            np.pad(blob, 1), sampling=side)[1:-1, 1:-1, 1:-1] - 0.5 * side, 0.0)
+        assert np.abs(depth_below_surface(blob, np.full(3, side)) - expected).max() < 1e-5
+    slab = np.zeros((17, 17, 9), dtype=bool)
+    slab[2:15, 2:15, 2:7] = True
+    depth = depth_below_surface(slab, np.array([1.0, 1.0, 3.0]))
+    assert depth[8, 8, 2] == pytest.approx(1.5)   # one slice in: 3 mm less half a slice
+    assert depth[2, 8, 4] == pytest.approx(0.5)   # one pixel in: 1 mm less half a pixel

@@ -8,6 +8,20 @@ from bladder4d.io import read_stage
 from bladder4d.tracking import hamiltonian, hamiltonian_rhs, shoot
 
 
+def test_gaussian_kernel_equals_the_direct_exponential():
+    """The base-2 matmul form of the kernel against exp(-|x - y|^2 / sigma^2) from direct
+    differences, in float64 and float32 (organ-sized coordinates), the far pairs at 1e-13."""
+    from bladder4d.tracking.kernels import gaussian
+
+    gen = torch.Generator().manual_seed(1)
+    x, y = (40 * torch.randn(n, 3, dtype=torch.float64, generator=gen) for n in (300, 250))
+    direct = torch.exp(-((x[:, None] - y[None]) ** 2).sum(-1) / 6.0**2).clamp_min(
+        float(np.exp(-30.0)))
+    assert torch.allclose(gaussian(x, y, 6.0), direct, rtol=1e-10, atol=0)
+    single = gaussian(x.float(), y.float(), 6.0).double()
+    assert torch.allclose(single, direct, rtol=1e-4, atol=1e-6)
+
+
 def test_closed_form_hamiltonian_gradient_equals_autograd():
     gen = torch.Generator().manual_seed(0)
     q = (torch.randn(40, 3, generator=gen, dtype=torch.float64) * 10).requires_grad_()
@@ -249,6 +263,12 @@ def test_varifold_product_gradient_equals_autograd():
     with torch.no_grad():
         assert float(VarifoldProduct.apply(*args, 4.0)) == pytest.approx(float(plain(*args)),
                                                                           rel=1e-12)
+    for a, b in zip(ours, reference, strict=True):
+        assert torch.allclose(a, b, rtol=0, atol=1e-10 * float(b.abs().max()))
+    # a fixed target: the one-sided forward, which takes the gradient's products with K
+    fixed = [a.detach() for a in args[2:]]
+    ours = torch.autograd.grad(VarifoldProduct.apply(*args[:2], *fixed, 4.0), args[:2])
+    reference = torch.autograd.grad(plain(*args[:2], *fixed), args[:2])
     for a, b in zip(ours, reference, strict=True):
         assert torch.allclose(a, b, rtol=0, atol=1e-10 * float(b.abs().max()))
     # the self term (one tensor on both sides) sums both sides' gradients

@@ -31,7 +31,13 @@ from scipy.spatial import cKDTree
 
 from bladder4d.errors import BadInput
 from bladder4d.features.laplace import multigrid_size, solve_laplace
-from bladder4d.features.lengths import ordered_solve, relax, sub_order, upwind_table
+from bladder4d.features.lengths import (
+    increasing_order,
+    ordered_solve,
+    relax,
+    sub_order,
+    upwind_table,
+)
 from bladder4d.io.nifti import subgrid_affine, voxel_sizes, world_to_voxel
 from bladder4d.mesh.surface import (
     bounding_box,
@@ -183,7 +189,7 @@ def thickness_between(
     l1_region = shell | rim  # holds L0's region
     if not iterate:  # one sort of h serves both ordered passes
         flat = np.flatnonzero(l1_region)
-        l1_order = np.argsort(h.ravel()[flat])
+        l1_order = increasing_order(h.ravel()[flat])
         orders = {True: sub_order(l1_order, l0_region.ravel()[flat]), False: l1_order}
         del flat
     # one table at a time: L0 on the shell up to the surface level, L1 on the shell and rim

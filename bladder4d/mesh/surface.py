@@ -116,6 +116,17 @@ def solid_surface(
     return world, faces
 
 
+def distances_inside(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+    """(X, Y, Z) float32: the exact Euclidean distance (mm, on a grid of ``spacing``) of each
+    voxel centre of ``mask`` to the nearest centre outside it, 0 outside; beyond the array is
+    not outside (scipy's ``distance_transform_edt``, to round-off; the edt package's
+    separable transform is 10-15x faster on an organ's box)."""
+    import edt
+
+    return edt.edt(np.ascontiguousarray(mask, dtype=bool),
+                   anisotropy=tuple(float(s) for s in spacing), black_border=False, parallel=1)
+
+
 def depth_below_surface(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
     """Depth (mm) of each inside voxel centre below the mask's surface (0 outside), (X, Y, Z).
 
@@ -129,6 +140,13 @@ def depth_below_surface(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
     spacing = np.asarray(spacing, dtype=np.float64)
     box = bounding_box(mask)
     padded = np.pad(mask[box], 1)  # background all round, even where the box is the grid
+    out = np.zeros(mask.shape, dtype=np.float64)
+    if np.ptp(spacing) <= 1e-9 * spacing.max():
+        # equal voxel sides: half a step in every direction, so the distance alone (the
+        # edt package, several times faster than the feature transform) gives the depth
+        dist = distances_inside(padded, spacing)
+        out[box] = np.where(padded, dist - 0.5 * spacing[0], 0.0)[1:-1, 1:-1, 1:-1]
+        return out
     dist, nearest = ndimage.distance_transform_edt(padded, sampling=spacing,
                                                    return_indices=True)
     offsets = [(nearest[d] - np.arange(padded.shape[d]).reshape(
@@ -137,7 +155,6 @@ def depth_below_surface(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
         # (u_i / s_i)^2 = (offset_i s_i / |d|)^2 / s_i^2 = offset_i^2 / |d|^2
         inv = np.sqrt(sum(o.astype(np.float64) ** 2 for o in offsets)) / np.maximum(dist, 1e-12)
         half = np.where(dist > 0, 0.5 / np.maximum(inv, 1e-12), 0.0)
-    out = np.zeros(mask.shape, dtype=np.float64)
     out[box] = np.where(padded, dist - half, 0.0)[1:-1, 1:-1, 1:-1]
     return out
 

@@ -18,6 +18,7 @@ from bladder4d.geometry import surface_area
 from bladder4d.io.nifti import subgrid_affine, voxel_sizes
 from bladder4d.mesh.surface import (
     bounding_box,
+    distances_inside,
     enclosed,
     holes_filled,
     largest_component,
@@ -43,17 +44,6 @@ LUMEN = "lumen fill"  # a wall's repair: a closing, then the lumen it encloses f
 # deeper (largest distance inside, mm): 2.5-2.7 for the frog's stomach, at most 1.09 for every
 # other soft frog organ and 1.00 for tori, whose filled hole is no thicker than their tube
 WALL_DEPTH_RATIO = 1.5
-
-
-def distances_inside(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
-    """(X, Y, Z) float32: the exact Euclidean distance (mm, on a grid of ``spacing``) of each
-    voxel centre of ``mask`` to the nearest centre outside it, 0 outside; beyond the array is
-    not outside (scipy's ``distance_transform_edt``, to round-off; the edt package's
-    separable transform is 10-15x faster on an organ's box)."""
-    import edt
-
-    return edt.edt(np.ascontiguousarray(mask, dtype=bool),
-                   anisotropy=tuple(float(s) for s in spacing), black_border=False, parallel=1)
 
 
 # float32 distances: a centre at exactly the radius stays within the ball

@@ -142,49 +142,65 @@ class VarifoldProduct(torch.autograd.Function):
       (M c2)_i = sum_a (t1 D)_ia (K (t2_a c2))_i,
 
     and the transposed forms for c2, t2. The attachment is the other hot loop of a
-    registration: one kernel matrix and one thin product each way (tests check it against
-    autograd of the plain expression).
+    registration. Where only the first side needs a gradient (the source against a fixed
+    target, or the self term, whose K is symmetric), the forward takes K t2 and K (t2 c2^T)
+    in one product of 24 columns and K is never kept: one pass over it instead of three.
+    Tests check it against autograd of the plain expression.
     """
 
     @staticmethod
     def forward(ctx, c1, t1, c2, t2, width):
         double = torch.tensor([1.0, 1.0, 1.0, 2.0, 2.0, 2.0], dtype=t1.dtype, device=t1.device)
-        k = gaussian(c1, c2, width)
-        kt2 = thin_matmul(k, t2)
-        ctx.save_for_backward(c1, t1, c2, t2, k, kt2, double)
+        need = ctx.needs_input_grad
         ctx.width = width
         ctx.same = c1 is c2 and t1 is t2   # the self term: K is symmetric
+        ctx.one_sided = ctx.same or not (need[2] or need[3])
+        k = gaussian(c1, c2, width)
+        if ctx.one_sided:
+            both = thin_matmul(k, torch.cat([t2, _outer(t2, c2)], 1))
+            kt2, kt2c2 = both[:, :6], both[:, 6:]
+            ctx.save_for_backward(c1, t1, kt2, kt2c2, double)
+        else:
+            kt2 = thin_matmul(k, t2)
+            ctx.save_for_backward(c1, t1, c2, t2, k, kt2, double)
         return (t1 * double * kt2).sum()
 
     @staticmethod
-    def _side(k, c1, t1d, c2, t2, kt2, s):
-        """Gradient of sum K F w.r.t. c1 (times ``s``), from K t2 = ``kt2`` and K (t2 c2^T);
-        ``t1d`` = t1 D."""
-        kt2c2 = thin_matmul(k, (t2[:, :, None] * c2[:, None, :]).reshape(len(c2), 18))
+    def _side(c1, t1d, kt2, kt2c2, s):
+        """Gradient of sum K F w.r.t. c1 (times ``s``), from K t2 = ``kt2`` and K (t2 c2^T) =
+        ``kt2c2`` (n, 18); ``t1d`` = t1 D."""
         row_sums = (t1d * kt2).sum(1, keepdim=True)
         m_c2 = (t1d[:, :, None] * kt2c2.reshape(len(c1), 6, 3)).sum(1)
         return s * (row_sums * c1 - m_c2)
 
     @staticmethod
     def backward(ctx, grad):
-        c1, t1, c2, t2, k, kt2, double = ctx.saved_tensors
         s = -2.0 / ctx.width**2 * grad
+        if ctx.one_sided:
+            c1, t1, kt2, kt2c2, double = ctx.saved_tensors
+            factor = 2 if ctx.same else 1  # the self term: both sides give the same
+            return (factor * VarifoldProduct._side(c1, t1 * double, kt2, kt2c2, s),
+                    factor * grad * kt2 * double, None, None, None)
+        c1, t1, c2, t2, k, kt2, double = ctx.saved_tensors
         need = ctx.needs_input_grad
         grads = [None] * 5
-        t1d = t1 * double
-        if ctx.same or need[0]:
-            grads[0] = VarifoldProduct._side(k, c1, t1d, c2, t2, kt2, s)
-        if ctx.same or need[1]:
+        if need[0]:
+            grads[0] = VarifoldProduct._side(c1, t1 * double, kt2,
+                                             thin_matmul(k, _outer(t2, c2)), s)
+        if need[1]:
             grads[1] = grad * kt2 * double
-        if ctx.same:  # one tensor on both sides: K is symmetric, both sides give the same
-            return 2 * grads[0], 2 * grads[1], None, None, None
-        if need[2] or need[3]:
-            kt1 = thin_matmul(k.T, t1)
-            if need[2]:
-                grads[2] = VarifoldProduct._side(k.T, c2, t2 * double, c1, t1, kt1, s)
-            if need[3]:
-                grads[3] = grad * kt1 * double
+        kt1 = thin_matmul(k.T, t1)
+        if need[2]:
+            grads[2] = VarifoldProduct._side(c2, t2 * double, kt1,
+                                             thin_matmul(k.T, _outer(t1, c1)), s)
+        if need[3]:
+            grads[3] = grad * kt1 * double
         return tuple(grads)
+
+
+def _outer(t: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    """(n, 18): the products t_a c_b of tensors (n, 6) and centres (n, 3), a-major."""
+    return (t[:, :, None] * c[:, None, :]).reshape(len(c), 18)
 
 
 def pointcloud(centres: torch.Tensor, tensors: torch.Tensor, target: Target,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 
@@ -41,17 +43,20 @@ def sq_distances(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 # exp of arguments below this is < 1e-13: set to it, since the vectorised exp of CPUs takes
 # its slow path on underflowing arguments (10x the time on a kernel matrix of far pairs)
 _EXP_FLOOR = -30.0
+_LOG2_E = 1.0 / math.log(2.0)
 
 
 def gaussian(x: torch.Tensor, y: torch.Tensor, sigma: float) -> torch.Tensor:
     """(N, M) Gaussian kernel matrix, exp(-|x_i - y_j|^2 / sigma^2) (Deformetrica's convention).
 
     The exponent is one matmul of the augmented coordinates [2 x / sigma^2, -|x|^2 / sigma^2,
-    -1 / sigma^2] and [y, 1, |y|^2] (no (N, M) temporaries besides the result); entries below
-    exp(-30) ~ 1e-13 are 1e-13. A distance a hair below 0 (round-off) moves K by ~1e-7.
+    -1 / sigma^2] and [y, 1, |y|^2] (no (N, M) temporaries besides the result), taken in base
+    2 (the factors times log2 e): torch's exp2 is 2.5x faster than its exp on a CPU, and the
+    exp is a third of the kernel's time. Entries below exp(-30) ~ 1e-13 are 1e-13. Round-off:
+    a distance a hair below 0 moves K by ~1e-7; the exponent's by ~1e-5 relative at most.
     """
-    inv = 1.0 / sigma**2
+    inv = _LOG2_E / sigma**2
     ones = x.new_ones((len(x), 1))
     left = torch.cat([x * (2 * inv), -inv * x.pow(2).sum(1, keepdim=True), -inv * ones], 1)
     right = torch.cat([y, y.new_ones((len(y), 1)), y.pow(2).sum(1, keepdim=True)], 1)
-    return (left @ right.T).clamp_(min=_EXP_FLOOR).exp_()
+    return (left @ right.T).clamp_(min=_EXP_FLOOR * _LOG2_E).exp2_()
