@@ -72,6 +72,12 @@ def test_bad_inputs_give_one_line_and_exit_1(tmp_path):
     _one_line_error(invoke("mesh", _save(tmp_path, "torus.nii.gz", torus.astype(np.uint8)),
                            "--edge-length", 0.001), "give a longer edge")
     assert not list(tmp_path.glob("*_mesh.h5"))
+    (tmp_path / "empty.txt").write_text("")
+    (tmp_path / "words.txt").write_text("a b c\n")
+    for points, needle in (("empty.txt", "3 columns"), ("words.txt", "not a table")):
+        _one_line_error(invoke("feature", good, "--points", tmp_path / points,
+                               "-o", tmp_path / "f.h5"), needle)
+    assert not (tmp_path / "f.h5").exists()
 
 
 def test_json_summary_is_the_only_stdout(tmp_path):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -28,6 +29,20 @@ from bladder4d.pipeline.common import (
 from bladder4d.pipeline.mesh import read_mesh
 
 
+def _read_points(path: Path) -> np.ndarray:
+    """(N, 3) world mm from a text file of x y z rows (comma-separated for .csv)."""
+    try:
+        with warnings.catch_warnings():  # an empty file: numpy warns, then we refuse it
+            warnings.simplefilter("ignore", UserWarning)
+            pts = np.loadtxt(path, delimiter="," if str(path).endswith(".csv") else None,
+                             ndmin=2)
+    except ValueError as exc:
+        raise BadInput(f"{path}: not a table of numbers ({exc})") from None
+    if pts.shape[1] != 3 or len(pts) == 0:
+        raise BadInput(f"{path}: expected rows of 3 columns x y z (mm)")
+    return pts
+
+
 def _points(source: Path, seq, track_path, mesh_path, points_path):
     """(trajectories (T, N, 3) mm, frame ids (T,), faces or None, the track file or None,
     the mesh's quality record or {})."""
@@ -43,11 +58,7 @@ def _points(source: Path, seq, track_path, mesh_path, points_path):
                            f"{seq.n_frames} frames")
         return traj, frame_ids, faces, tr, json.loads(tr.attrs.get("mesh_quality", "{}") or "{}")
     if points_path is not None:
-        pts = np.loadtxt(points_path, delimiter="," if str(points_path).endswith(".csv")
-                         else None, ndmin=2)
-        if pts.shape[1] != 3:
-            raise BadInput(f"{points_path}: expected 3 columns x y z (mm)")
-        return pts[None], np.array([0]), None, None, {}
+        return _read_points(points_path)[None], np.array([0]), None, None, {}
     if mesh_path is not None:
         mesh, quality = read_mesh(mesh_path, with_quality=True)
         return mesh.vertices[None], np.array([0]), mesh.faces, None, quality
