@@ -114,7 +114,10 @@ def track(source, mesh_path, frames_text, label, resume, mode, attachment, devic
 @click.argument("truth_path", metavar="TRUTH", type=click.Path(path_type=Path))
 @common
 def score(track_path, truth_path, output, **_):
-    """Per-frame vertex error (mm) of a track.h5 against a phantom's truth.h5."""
+    """Per-frame vertex error (mm) of a track.h5 (or a `run` folder) against a phantom's
+    truth.h5."""
+    if track_path.is_dir():  # the output folder of `run`
+        track_path = track_path / "track.h5"
     output = Path(output) if output else default_output(track_path, "_score.h5")
     return pipeline.score_stage(track_path, truth_path, output)
 

@@ -66,6 +66,21 @@ def test_working_grids_are_padded_to_sizes_that_coarsen_fully():
     assert all(multigrid_size(n) == n for n in field.diagnostics["grid"])
 
 
+def test_the_margin_gives_way_where_it_would_step_the_grid_size_up():
+    # a ball whose sphere (R = 1.6 a = 29.6 mm) needs 63 voxels: the 2-voxel margin would make
+    # it 67, padded to 73; one voxel of margin fits in 65
+    a, n = 18.5, 80
+    mask, c = ball(n, a), (n - 1) / 2
+    field = geodesic_field(mask, np.eye(4), **P)
+    assert field.diagnostics["grid"] == [65, 65, 65]
+    # the same G as with the full margin (plain CG works on the unpadded 67 grid)
+    full = geodesic_field(mask, np.eye(4), **dict(P, laplace_solver="cg"))
+    assert full.diagnostics["grid"] == [67, 67, 67]
+    points = _sphere_points(400, a - 0.5, c)
+    g, g_full = field.sample(points)["thickness"], full.sample(points)["thickness"]
+    assert np.abs(g - g_full).max() < 1e-3 * g_full.mean()
+
+
 def test_axis_aligned_slab_thickness_is_exact():
     n, x_in, x_out = 30, 4, 25
     x = np.broadcast_to(np.arange(n, dtype=float)[:, None, None], (n, n, n))

@@ -1,6 +1,7 @@
 """What a researcher reads: units in every file, a time axis that says what it is, phases
 from the masks, a readable report, stable dataset names, and logs that work off a terminal."""
 
+import json
 import re
 import shutil
 
@@ -125,3 +126,12 @@ def test_a_truth_file_adds_the_vertex_error_to_the_report(tracked, tmp_path):
     assert np.allclose(corr["truth_error"], score["per_frame_mean_mm"], atol=1e-4)
     assert "Vertex error against the known motion" in (tmp_path / "c" / "report.html"
                                                         ).read_text()
+
+
+def test_score_takes_a_run_folder_for_its_track(tracked, tmp_path):
+    out, _, _, truth, _ = tracked
+    by_folder = invoke("score", out, truth, "-o", tmp_path / "a.h5", "--json")
+    by_file = invoke("score", out / "track.h5", truth, "-o", tmp_path / "b.h5", "--json")
+    assert by_folder.exit_code == 0, by_folder.output
+    assert json.loads(by_folder.output) == {**json.loads(by_file.output),
+                                            "output": str(tmp_path / "a.h5")}

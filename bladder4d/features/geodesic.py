@@ -287,7 +287,8 @@ def geodesic_field(
     laplace_solver, laplace_tolerance : ``multigrid`` | ``cg`` | ``jacobi``; relative residual.
     length_solver, length_tolerance_mm : ``ordered`` | ``relaxation``; its stopping change.
     max_iterations : cap of every iterative solve.
-    margin_voxels : (margin) padding of the working grid around the sphere.
+    margin_voxels : (margin) padding of the working grid around the sphere (multigrid: at
+        most; less where the grid size that the V-cycle halves would step up for it).
     resample_ratio : (resample_ratio) axes whose voxels are longer than this times the
         smallest voxel size are split first (:func:`finer_grid`); 0 works on the image's own
         grid.
@@ -309,13 +310,22 @@ def geodesic_field(
     solid = largest_component(mask[box], name)  # warns when it drops other components
     length, centre = principal_axis_length(solid, subgrid_affine(affine, offset))
     radius = radius_factor * length
-    # working grid: the sphere's bounding box plus a margin, in the image's index space
+    # working grid, in the image's index space: the sphere's bounding box, one fixed voxel
+    # beyond it and a margin
     centre_idx = world_to_voxel(affine, centre)
-    half = np.ceil(radius / spacing).astype(int) + margin_voxels + 1
-    lo = np.floor(centre_idx).astype(int) - half
+    half = np.ceil(radius / spacing).astype(int) + 1
     shape = 2 * half + 1
-    if laplace_solver == "multigrid":  # padded at the far side (outside the sphere)
-        shape = np.array([multigrid_size(int(n)) for n in shape])
+    margin = np.full(3, margin_voxels)
+    if laplace_solver == "multigrid":
+        # padded at the far side (outside the sphere) to a size the V-cycle halves; the margin
+        # shrinks where it alone would push that size up a step (145 -> 161 voxels, +40 % of
+        # the solve, for a sphere 2 voxels wider)
+        sized = np.array([multigrid_size(int(n)) for n in shape])
+        margin = np.minimum(margin, (sized - shape) // 2)
+        shape = sized
+    else:
+        shape = shape + 2 * margin
+    lo = np.floor(centre_idx).astype(int) - half - margin
     work = np.zeros(shape, dtype=bool)
     src_lo, src_hi = np.maximum(lo, offset), np.minimum(lo + shape, offset + solid.shape)
     work[tuple(slice(a - o, b - o) for a, b, o in zip(src_lo, src_hi, lo, strict=True))] = \
