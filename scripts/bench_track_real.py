@@ -88,7 +88,8 @@ def organ_mask(labels: np.ndarray, affine: np.ndarray, label: int | str, cfg: di
     else:
         mask = labels == label
     solid, _ = organ_solid(mask, affine, smoothing_mm=m["smoothing"],
-                           topology="sphere", vertices=m["vertices"], name=f"label {label}")
+                           topology="sphere", vertices=m["vertices"],
+                           name=label if isinstance(label, str) else f"label {label}")
     box = bounding_box(solid, pad=2)
     crop = affine.copy()
     crop[:3, 3] = affine[:3, :3] @ np.array([b.start for b in box]) + affine[:3, 3]
