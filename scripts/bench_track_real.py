@@ -14,7 +14,10 @@ flipped, anisotropic, oblique (or, with --grid, one grid for all: thick oblique 
 `still` uses 3 frames. Organs: heart, liver, kidney and brain (defaults chosen on them with
 the eye, ileum, large intestine, lung and spleen), stomach (a wall around its lumen: tracked
 as the organ it bounds, its lumen filled); sphere and ellipsoid: the bladder-like synthetic
-shapes of ../shared/data/dynpelvis (289 and 65 mL, 1 mm), held out of every choice.
+shapes of ../shared/data/dynpelvis (289 and 65 mL, 1 mm), held out of every choice. Also held
+out: two genus-1 shapes kept genus 1 (`mesh.topology = "auto"`), the frog's duodenum (a loop,
+label 3) and the dynPelvis torus (44 mL), and the Stanford bunny (../shared/data/meshes,
+scaled to 75 mm, capped and voxelised at 1 mm as `bladder4d mesh` reads a surface file).
 
 Printed per organ and motion: the worst-frame mean and the max vertex error against the
 truth (mm), the mean contour error of the worst frame, seconds per frame (track stage: the
@@ -41,14 +44,21 @@ import torch
 from bladder4d import config, phantom, pipeline
 from bladder4d.geometry import rotation
 from bladder4d.io import read_stage, write_stage
-from bladder4d.mesh.surface import boundary_voxel_centres, bounding_box
+from bladder4d.mesh.meshfile import load_mesh_file, surface_voxels
+from bladder4d.mesh.surface import boundary_voxel_centres, bounding_box, holes_filled
 from bladder4d.mesh.topology import organ_solid
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "frog"
 # the paper authors' bladder-like synthetic shapes (../shared/data/dynpelvis, 1 mm)
-DYNPELVIS = {"sphere": "sphere_example.nii.gz", "ellipsoid": "ellipsoid_example.nii.gz"}
+DYNPELVIS = {"sphere": "sphere_example.nii.gz", "ellipsoid": "ellipsoid_example.nii.gz",
+             "torus": "torus2.nii.gz"}
+# held-out shapes with a handle: meshed and tracked with it
+GENUS_ONE = {"duodenum", "torus"}
+# a scanned surface (metres), scaled to an organ's size in mm
+BUNNY = DATA.parent / "meshes" / "stanford_bunny.ply"
+BUNNY_MM = 500.0
 ORGANS = {"heart": 6, "liver": 10, "stomach": 15, "kidney": 8, "spleen": 14, "brain": 2,
-          "eye": 5, "ileum": 7, "intestine": 9, "lung": 11}
+          "eye": 5, "ileum": 7, "intestine": 9, "lung": 11, "duodenum": 3}
 
 
 def lattice(kind: str) -> np.ndarray:
@@ -76,19 +86,32 @@ GRIDS = {"heart": "flipped 1x1x1.5", "liver": "native 1x1x1.5", "brain": "obliqu
          "kidney": "flipped 1x1x2.5", "spleen": "oblique 1.2x1.2x3",
          "stomach": "oblique 1.2x1.2x3", "eye": "oblique 1.2x1.2x3",
          "ileum": "flipped 1x1x2.5", "intestine": "oblique 1.2x1.2x3", "lung": "flipped 1x1x1.5",
-         "sphere": "oblique 1.2x1.2x3", "ellipsoid": "oblique 1.2x1.2x3"}
+         "sphere": "oblique 1.2x1.2x3", "ellipsoid": "oblique 1.2x1.2x3",
+         "duodenum": "oblique 0.9x0.9x4", "torus": "flipped 1x1x2.5",
+         "bunny": "oblique 1.2x1.2x3"}
 
 
-def organ_mask(labels: np.ndarray, affine: np.ndarray, label: int | str, cfg: dict):
-    """The organ (a frog label, or a dynPelvis file name) cleaned to genus 0 and cropped."""
+def bunny_mask() -> tuple[np.ndarray, np.ndarray]:
+    """The bunny's capped scan, scaled to mm, voxelised at 1 mm: a mask and its affine."""
+    vertices, faces = load_mesh_file(BUNNY)
+    shell, affine = surface_voxels(vertices * BUNNY_MM, faces, pitch=1.0, pad=4)
+    return holes_filled(shell), affine
+
+
+def organ_mask(labels: np.ndarray, affine: np.ndarray, label: int | str, cfg: dict,
+               topology: str = "sphere"):
+    """The organ (a frog label, a dynPelvis file name, or "bunny") cleaned to ``topology``
+    (genus 0 by default) and cropped."""
     m = cfg["mesh"]
-    if isinstance(label, str):
+    if label == "bunny":
+        mask, affine = bunny_mask()
+    elif isinstance(label, str):
         img = nib.load(str(DATA.parent / "dynpelvis" / label))
         mask, affine = np.asarray(img.dataobj) > 0.5, np.asarray(img.affine, dtype=np.float64)
     else:
         mask = labels == label
     solid, _ = organ_solid(mask, affine, smoothing_mm=m["smoothing"],
-                           topology="sphere", vertices=m["vertices"],
+                           topology=topology, vertices=m["vertices"],
                            name=label if isinstance(label, str) else f"label {label}")
     box = bounding_box(solid, pad=2)
     crop = affine.copy()
@@ -141,8 +164,9 @@ def main() -> None:
           "mean / max (s) |")
     print("|---|---|---|---|---|---|---|---|")
     for organ in args.organs.split(","):
-        mask, mask_affine = organ_mask(labels, affine, DYNPELVIS.get(organ) or ORGANS[organ],
-                                       cfg)
+        label = "bunny" if organ == "bunny" else DYNPELVIS.get(organ) or ORGANS[organ]
+        mask, mask_affine = organ_mask(labels, affine, label, cfg,
+                                       topology="auto" if organ in GENUS_ONE else "sphere")
         grid = args.grid or GRIDS[organ]
         for motion in args.motions.split(","):
             n = 3 if motion == "still" else args.frames
