@@ -50,12 +50,13 @@ ATTEMPTS = (("lbfgs", 1.0), ("lbfgs", 0.1), ("adam", 0.05))
 
 def minimise(objective: Callable[[torch.Tensor], torch.Tensor], start: torch.Tensor, *,
              max_iterations: int, tolerance: float, optimizer: str = "lbfgs",
-             step: float = 1.0, chunk: int = 5,
-             floor: float = 1e-5) -> tuple[torch.Tensor, int]:
+             step: float = 1.0, chunk: int = 5, floor: float = 1e-5,
+             first: float | None = None) -> tuple[torch.Tensor, int]:
     """Minimise a scalar ``objective(x)`` from ``start`` until its relative decrease over
     ``chunk`` iterations is below ``tolerance`` or ``max_iterations`` are spent; a start
     whose objective is below ``floor`` (mm^2: the round-off of an exact match, an offset of
-    ~0.003 mm) is returned as it is.
+    ~0.003 mm) is returned as it is. ``first``: the objective at ``start``, where the caller
+    has it already.
 
     ``optimizer`` "lbfgs" (strong-Wolfe line search whose first trial step is ``step``) or
     "adam" (learning rate ``step``, in the units of x). Returns (x, iterations). Raises
@@ -75,8 +76,9 @@ def minimise(objective: Callable[[torch.Tensor], torch.Tensor], start: torch.Ten
         loss.backward()
         return loss
 
-    with torch.no_grad():
-        first = float(objective(x))
+    if first is None:
+        with torch.no_grad():
+            first = float(objective(x))
     if not math.isfinite(first):
         raise FloatingPointError
     if first < floor:
@@ -104,11 +106,11 @@ def _solve(objective: Callable[[torch.Tensor], torch.Tensor],
            candidates: Sequence[torch.Tensor], what: str, **options) -> tuple:
     """:func:`minimise` from the best of the ``candidates`` starts, retried with the next of
     :data:`ATTEMPTS` on a divergence. Returns (x, iterations, retries)."""
-    start = _best_start(objective, candidates)
+    start, first = _best_start(objective, candidates)
     for retry, (optimizer, step) in enumerate(ATTEMPTS):
         try:
-            return (*minimise(objective, start, optimizer=optimizer, step=step, **options),
-                    retry)
+            return (*minimise(objective, start, optimizer=optimizer, step=step, first=first,
+                              **options), retry)
         except FloatingPointError:
             continue
     raise RunFailed(f"{what} diverged (NaN or exploding loss) with every optimiser tried "
@@ -129,13 +131,15 @@ def _as_params(matrix: torch.Tensor, radius: float) -> torch.Tensor:
     return torch.cat([((matrix[:3, :3] - eye) * radius).reshape(9), matrix[:3, 3]])
 
 
-def _best_start(objective, candidates: Sequence[torch.Tensor]) -> torch.Tensor:
-    """The candidate start with the lowest objective: a warm start is used only where it beats
-    the identity, so that a frame equal to the reference comes back to rest exactly."""
+def _best_start(objective, candidates: Sequence[torch.Tensor]) -> tuple[torch.Tensor, float]:
+    """The candidate start with the lowest objective, and that objective: a warm start is used
+    only where it beats the identity, so that a frame equal to the reference comes back to
+    rest exactly."""
     with torch.no_grad():
         losses = [float(objective(c)) for c in candidates]
     finite = [(v, i) for i, v in enumerate(losses) if math.isfinite(v)]
-    return candidates[min(finite)[1] if finite else 0]
+    best = min(finite)[1] if finite else 0
+    return candidates[best], losses[best]
 
 
 def register(
