@@ -101,3 +101,12 @@ def test_feature_segments_in_worker_processes_give_the_numbers_of_one(tracked, t
     assert np.allclose(a["geodesic"], b["geodesic"], rtol=1e-4, atol=0)
     assert np.array_equal(a["covariance/anisotropy"], b["covariance/anisotropy"])
     assert np.array_equal(a["mask_volume"], b["mask_volume"])
+
+
+def test_the_reference_frame_correlates_to_exactly_one():
+    rng = np.random.default_rng(1)
+    for n in (7, 342, 1001):
+        maps = rng.normal(size=(4, n)) * 3.7 + 1.2
+        r = pearson_over_time(maps, reference=2)
+        assert r[2] == 1.0
+        assert np.allclose(r, [np.corrcoef(m, maps[2])[0, 1] for m in maps], atol=1e-12)

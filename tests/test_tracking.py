@@ -223,6 +223,33 @@ def test_an_affine_motion_is_found_by_the_affine_start():
     assert (result.points - truth).norm(dim=1).mean() < 0.5
 
 
+def test_the_robust_affine_is_not_bent_by_a_local_change_of_shape():
+    """A ball scaled anisotropically and shifted, its top flattened by 5 mm (a local change):
+    the least-squares affine trades the flat top against a shorter, lower ball; the robust
+    refit finds the affine of the rest (measured: 0.13 against 0.69 mm on the surface)."""
+    from bladder4d.mesh import mask_surface
+    from bladder4d.tracking.attachments import Target
+    from bladder4d.tracking.register import register
+
+    n, a = 72, 20.0
+    c0 = np.full(3, (n - 1) / 2)
+    scale, shift = np.diag([1.08, 1.0, 0.92]), np.array([1.5, -1.0, 2.0])
+    g = np.indices((n, n, n)).reshape(3, -1).T.astype(float)
+    u = (g - c0 - shift) @ np.linalg.inv(scale).T + c0  # in the reference ball's frame
+    moved = (np.linalg.norm(u - c0, axis=1) <= a) & (u[:, 2] - c0[2] < a - 5.0)
+    ball = np.linalg.norm(g - c0, axis=1) <= a
+    source, target = [Target.from_surface(v - c0, f, torch.float64, cell=3.0) for v, f in
+                      (mask_surface(m.reshape(n, n, n), np.eye(4), 0.5) for m in (ball, moved))]
+    x = source.cell_centres
+    truth = x @ torch.as_tensor(scale).T + torch.as_tensor(shift)
+    errors = []
+    for robust in (False, True):
+        matrix = register(source, target, controls=x, regularity=1e3,
+                          affine_robust=robust).affine
+        errors.append(float((x @ matrix[:3, :3].T + matrix[:3, 3] - truth).norm(dim=1).mean()))
+    assert errors[1] < 0.25 and errors[1] < 0.3 * errors[0]
+
+
 def test_a_diverging_optimiser_is_retried_with_another_step(monkeypatch):
     import importlib
 

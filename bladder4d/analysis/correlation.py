@@ -13,8 +13,11 @@ def pearson_over_time(maps: np.ndarray, reference: int = 0) -> np.ndarray:
     maps = np.asarray(maps, dtype=np.float64)
     centred = maps - maps.mean(1, keepdims=True)
     ref = centred[reference]
-    num = centred @ ref
-    den = np.sqrt((centred**2).sum(1) * (ref**2).sum())
+    # the same products and sums in the numerator as in the norms, so that the reference
+    # frame's r is exactly 1 (a BLAS dot product rounds differently)
+    num = (centred * ref).sum(1)
+    squares = (centred * centred).sum(1)
+    den = np.sqrt(squares * squares[reference])
     with np.errstate(divide="ignore", invalid="ignore"):
         r = num / den
     r[den <= 1e-300] = np.nan

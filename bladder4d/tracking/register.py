@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from bladder4d.errors import RunFailed
 from bladder4d.tracking.attachments import ATTACHMENTS, Target, transported
@@ -131,6 +132,75 @@ def _as_params(matrix: torch.Tensor, radius: float) -> torch.Tensor:
     return torch.cat([((matrix[:3, :3] - eye) * radius).reshape(9), matrix[:3, 3]])
 
 
+# Tukey's biweight of the robust affine refinement: the residual scale is this many times the
+# median absolute point-to-plane distance (4.685 for a normal error's MAD, x 1.4826), and at
+# least ROBUST_FLOOR_MM, so that a contour's staircase is never taken for an outlier
+ROBUST_MADS = 6.9
+ROBUST_FLOOR_MM = 1.0
+# the refit's prior on scaling, shear and translation, relative to the rotation's: nearly
+# free, as the contours settle them (a strong prior shrinks a real scaling)
+ROBUST_PRIOR = 0.01
+
+
+def robust_affine(source: Target, target: Target, params: torch.Tensor, *, radius: float,
+                  rotation_prior: float, prior: float, rounds: int = 40,
+                  tolerance_mm: float = 1e-3) -> torch.Tensor:
+    """Refit the affine ``params`` (12: :func:`_as_matrix` at ``radius`` mm) of ``source``'s
+    cells onto ``target``'s so that a local change of shape does not bend it.
+
+    A least-squares fit of the contours trades a local push against the whole organ (a
+    sphere pushed in at one end comes out shorter and shifted, which on a round organ is an
+    error along its surface that no later step sees). Here each source cell's distance to
+    the plane of its nearest target cell is weighted by Tukey's biweight (scale
+    :data:`ROBUST_MADS` median distances, at least :data:`ROBUST_FLOOR_MM`), so that where
+    the organ changed shape counts little, and the affine is solved in closed form, then
+    the cells matched again (iteratively reweighted least squares, until no number changes
+    by ``tolerance_mm`` or after ``rounds``; the scale shrinks as the fit settles). The
+    prior: ``rotation_prior`` times the mean square of the rotation's change from ``params``
+    (what a round organ's contours cannot settle is kept as the first fit found it) and
+    ``prior`` times the mean square of the other numbers (mm, as in :func:`_as_matrix`).
+    """
+    dtype = torch.float64  # 12 x 12 normal equations
+    x = source.cell_centres.to(dtype)
+    area = source.cell_normals.to(dtype).norm(dim=1)
+    area = area / area.sum()
+    c_t = target.cell_centres.to(dtype)
+    n_t = target.cell_normals.to(dtype)
+    n_t = n_t / n_t.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    tree = cKDTree(c_t.cpu().numpy())
+    eye = torch.eye(9, dtype=dtype, device=x.device)
+    swap = eye[[3 * (k % 3) + k // 3 for k in range(9)]]  # vec(P) -> vec(P^T)
+    rot = (eye - swap) / 2  # projector on the antisymmetric part
+    penalty = torch.zeros((12, 12), dtype=dtype, device=x.device)
+    penalty[:9, :9] = rotation_prior / 12 * rot + prior / 12 * (eye - rot)
+    penalty[9:, 9:] = prior / 12 * torch.eye(3, dtype=dtype, device=x.device)
+    start = params.detach().to(dtype)
+    pull = torch.zeros(12, dtype=dtype, device=x.device)
+    pull[:9] = rotation_prior / 12 * (rot @ start[:9])
+    theta = start.clone()
+    for _ in range(rounds):
+        matrix = _as_matrix(theta, radius)
+        moved = x @ matrix[:3, :3].T + matrix[:3, 3]
+        nearest = torch.as_tensor(tree.query(moved.cpu().numpy())[1], device=x.device)
+        normal = n_t[nearest]
+        residual = (normal * (moved - c_t[nearest])).sum(1)
+        scale = max(ROBUST_FLOOR_MM, ROBUST_MADS * float(residual.abs().median()))
+        weight = area * (1 - (residual / scale) ** 2).clamp_min(0) ** 2
+        weight = weight / weight.sum().clamp_min(1e-300)
+        # r = n . (x - c) + n . (P x) / radius + n . b, linear in theta = [vec P, b]
+        rows = torch.cat([(normal[:, :, None] * x[:, None, :]).reshape(-1, 9) / radius,
+                          normal], 1)
+        offset = (normal * (x - c_t[nearest])).sum(1)
+        lhs = rows.T @ (weight[:, None] * rows) + penalty
+        rhs = pull - rows.T @ (weight * offset)
+        new = torch.linalg.solve(lhs, rhs)
+        done = float((new - theta).abs().max()) < tolerance_mm
+        theta = new
+        if done:
+            break
+    return theta.to(params.dtype)
+
+
 def _best_start(objective, candidates: Sequence[torch.Tensor]) -> tuple[torch.Tensor, float]:
     """The candidate start with the lowest objective, and that objective: a warm start is used
     only where it beats the identity, so that a frame equal to the reference comes back to
@@ -156,6 +226,7 @@ def register(
     attachment_widths_mm: Sequence[float] = (8.0, 4.0),
     affine_start: bool = True,
     affine_regularity: float = 0.1,
+    affine_robust: bool = True,
     max_iterations: int = 10,
     tolerance: float = 1e-3,
     momenta: torch.Tensor | None = None,
@@ -169,7 +240,8 @@ def register(
        ``affine_regularity`` times the mean square of its twelve numbers in mm (the columns of
        A - I scaled by the organ's rms radius, and b): the prior that settles what the
        attachment cannot see, such as a rotation of a nearly round organ. From the identity or
-       the warm start ``affine`` (4, 4), whichever fits better.
+       the warm start ``affine`` (4, 4), whichever fits better. With ``affine_robust``, then
+       refit so that a local change of shape does not bend it (:func:`robust_affine`).
     2. LDDMM: momenta at the moved ``controls`` (C, 3) mm minimising
        attachment(flow(A source + b), target) + ``regularity`` * mu^T K(q, q) mu / C, with the
        Gaussian deformation kernel of ``kernel_width_mm`` (K = exp(-|x-y|^2 / sigma^2)) and the
@@ -213,6 +285,10 @@ def register(
                 [_as_params(affine.to(dtype), radius)] if affine is not None else [])
             params, its, tries = _solve(fit, candidates, "the affine start", **stop)
             iterations, retries = iterations + its, retries + tries
+        if affine_robust:
+            params = robust_affine(sources[-1], targets[-1], params, radius=radius,
+                                   rotation_prior=affine_regularity,
+                                   prior=ROBUST_PRIOR * affine_regularity)
     with torch.no_grad():
         matrix = _as_matrix(params, radius)
         moved_sources = [affinely(params, lv) for lv in range(n_levels)]

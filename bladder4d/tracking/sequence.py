@@ -161,6 +161,7 @@ def track_frames(
     attachment_max_cells: int = 1500,
     affine_start: bool = True,
     affine_regularity: float = 0.1,
+    affine_robust: bool = True,
     regularity: float = 3e-2,
     controls: str = "vertices",
     control_spacing_mm: float = 8.0,
@@ -198,7 +199,8 @@ def track_frames(
         width, the number of levels (widths x 2 per coarser level), the cell size the
         contours are summed over, and the cell count above which width and cell grow
         (:func:`tracking_scales`).
-    affine_start, affine_regularity : fit an affine first, with this prior weight.
+    affine_start, affine_regularity, affine_robust : fit an affine first, with this prior
+        weight, and refit it robustly (:func:`bladder4d.tracking.register.robust_affine`).
     regularity : weight of the deformation energy.
     contour_step_voxels, contour_smoothing_voxels : marching-cubes step of the contours, and
         the Gaussian sigma they are smoothed with, in grid steps along each axis (at least
@@ -234,7 +236,8 @@ def track_frames(
     options = {"kernel_width_mm": scales["kernel_width_mm"], "regularity": regularity,
                "time_points": time_points, "method": method, "attachment": attachment,
                "attachment_widths_mm": widths, "affine_start": affine_start,
-               "affine_regularity": affine_regularity, "max_iterations": max_iterations,
+               "affine_regularity": affine_regularity, "affine_robust": affine_robust,
+               "max_iterations": max_iterations,
                "tolerance": tolerance}
 
     contour_sigma = contour_smoothing(seq.spacing, voxels=contour_smoothing_voxels,
