@@ -237,8 +237,7 @@ def track_frames(
                "time_points": time_points, "method": method, "attachment": attachment,
                "attachment_widths_mm": widths, "affine_start": affine_start,
                "affine_regularity": affine_regularity, "affine_robust": affine_robust,
-               "max_iterations": max_iterations,
-               "tolerance": tolerance}
+               "max_iterations": max_iterations, "tolerance": tolerance}
 
     contour_sigma = contour_smoothing(seq.spacing, voxels=contour_smoothing_voxels,
                                       attachment_width_mm=scales["attachment_width_mm"])
