@@ -104,7 +104,8 @@ SCHEMA: dict[str, dict[str, Domain]] = {
     "feature": {
         "erosion": _choice("euclidean", "cross"), "erosion_depth": _positive(),
         "erosion_iterations": _range(0, 100),
-        "erosion_fraction": _range(0, 0.5, open_high=True), "radius_factor": _positive(),
+        "erosion_fraction": _range(0, 0.5, open_high=True), "surface_smoothing": _range(0, 10),
+        "radius_factor": _positive(),
         "outer_value": _positive(), "laplace_solver": _choice("multigrid", "cg", "jacobi"),
         "laplace_tolerance": _positive(1), "length_solver": _choice("ordered", "relaxation"),
         "length_tolerance": _positive(), "max_iterations": _range(1),
@@ -139,7 +140,8 @@ def feature_options(config: dict) -> dict[str, Any]:
     f = config["feature"]
     return {"erosion": f["erosion"], "erosion_depth_mm": f["erosion_depth"],
             "erosion_iterations": f["erosion_iterations"],
-            "erosion_fraction": f["erosion_fraction"], "radius_factor": f["radius_factor"],
+            "erosion_fraction": f["erosion_fraction"],
+            "surface_smoothing": f["surface_smoothing"], "radius_factor": f["radius_factor"],
             "outer_value": f["outer_value"], "laplace_solver": f["laplace_solver"],
             "laplace_tolerance": f["laplace_tolerance"], "length_solver": f["length_solver"],
             "length_tolerance_mm": f["length_tolerance"],

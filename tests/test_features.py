@@ -133,21 +133,23 @@ def test_ball_feature_matches_the_analytic_value():
     assert f.mean() == pytest.approx(1.6 * a_digital / (0.6 * a_digital + e), rel=0.025)
 
 
-def _assert_ball_feature_unbiased(mask, affine, a: float, spacing: np.ndarray) -> None:
+def _assert_ball_feature_unbiased(mask, affine, a: float, spacing: np.ndarray,
+                                  spread: float = 0.015) -> None:
     """Mean f of a digital ball of radius ``a`` mm 0.5 mm inside its surface within 0.5 % of
-    R / (R - a + e), a from its volume; spread at most 1.5 %."""
+    R / (R - a + e), a from its volume; spread (std / mean) at most ``spread``."""
     field = geodesic_field(mask, affine, **P)
     f = field.sample(_sphere_points(400, a - 0.5, 0.0))["geodesic"]
     a_digital = np.cbrt(mask.sum() * spacing.prod() * 3 / (4 * np.pi))
     expected = field.radius / (field.radius - a_digital + P["erosion_depth_mm"])
     assert f.mean() == pytest.approx(expected, rel=0.005)
-    assert f.std() / f.mean() <= 0.015
+    assert f.std() / f.mean() <= spread
 
 
 def test_ball_feature_on_thick_slices_is_unbiased():
     # 1 x 1 x 1.5 mm: the erosion depth is measured from the surface half a voxel beyond the
     # last inside centre along the direction to it (half a slice along z); measured -0.03 %
-    # bias and 1.1 % spread (with half the smallest step everywhere: +0.65 %)
+    # bias and 0.78 % spread with the depth smoothed (1.11 % without; with half the smallest
+    # step everywhere: +0.65 % bias)
     import sys
     from pathlib import Path
 
@@ -183,9 +185,37 @@ def test_thick_slices_are_resampled_with_a_surface_between_the_slices():
     # the surface moves between the slices: the finer ball is rounder than the staircase
     assert fine.sum() * 1.0 == pytest.approx(4 / 3 * np.pi * a**3, rel=0.01)  # mm^3
     assert finer_grid(mask, np.diag([1.0, 1.0, 1.5, 1.0]))[0] is mask  # not thick enough
-    # the feature of the ball at 1 x 1 x 3 mm (measured: bias -0.45 %, spread 1.35 %; on
-    # the 3 mm grid itself +2.2 % and 2.1 %)
-    _assert_ball_feature_unbiased(mask, affine, a, spacing)
+    # the feature of the ball at 1 x 1 x 3 mm (measured: bias -0.38 %, spread 0.83 % with the
+    # depth smoothed, 1.35 % without; on the 3 mm grid itself +2.2 % and 2.1 %)
+    _assert_ball_feature_unbiased(mask, affine, a, spacing, spread=0.01)
+
+
+def test_smoothed_depth_removes_the_staircase_and_keeps_the_radius():
+    """On a digital ball the smoothed signed depth is closer to the analytic a - |x| than the
+    raw depth near the surface, and (its shrinkage sigma^2 / a undone) far less biased
+    inward than a plain Gaussian of the same sigma."""
+    from scipy import ndimage
+
+    from bladder4d.mesh.surface import depth_below_surface, smoothed_depth
+
+    sigma = 1.5
+    for a, spacing in ((12.0, np.array([1.0, 1.0, 1.0])), (14.0, np.array([0.8, 1.0, 1.2]))):
+        n = np.ceil(2 * (a + 12) / spacing).astype(int)
+        x = [(np.arange(k) - (k - 1) / 2) * s for k, s in zip(n, spacing, strict=True)]
+        radius = np.sqrt(x[0][:, None, None] ** 2 + x[1][None, :, None] ** 2
+                         + x[2][None, None, :] ** 2)
+        mask = radius <= a
+        truth = a - radius
+        band = np.abs(truth) < 1.5
+        raw = depth_below_surface(mask, spacing) - depth_below_surface(~mask, spacing)
+        smooth = smoothed_depth(mask, spacing, sigma_mm=sigma)
+        plain = ndimage.gaussian_filter(raw, sigma / spacing)
+        raw_error, error = (raw - truth)[band], (smooth - truth)[band]
+        # measured: rms 0.09 against 0.21-0.24 mm raw; mean -0.05 to -0.06 mm against
+        # -0.16 to -0.20 for the plain Gaussian (sigma^2 / a = 0.16-0.19)
+        assert np.sqrt((error**2).mean()) < 0.6 * np.sqrt((raw_error**2).mean())
+        assert abs(error.mean()) < min(0.1, 0.5 * abs((plain - truth)[band].mean()))
+        assert smooth[0, 0, 0] == -np.inf  # beyond the box of the mask plus 4 sigma
 
 
 def test_ball_feature_with_the_papers_cross_erosion():

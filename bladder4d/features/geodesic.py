@@ -44,6 +44,7 @@ from bladder4d.mesh.surface import (
     depth_below_surface,
     finer_grid,
     largest_component,
+    smoothed_depth,
 )
 
 log = logging.getLogger("bladder4d")
@@ -212,12 +213,14 @@ def thickness_between(
 
 
 def _inner_boundary(work: np.ndarray, spacing: np.ndarray, length: float, *, erosion: str,
-                    depth_mm: float, iterations: int, fraction: float,
+                    depth_mm: float, iterations: int, fraction: float, smoothing: float,
                     name: str) -> tuple[np.ndarray, np.ndarray, float]:
     """S_in and the L0 start values on it (<= 0 mm: minus the depth below the inner surface).
 
     ``erosion = "euclidean"``: the voxels deeper than ``depth_mm`` (or ``fraction`` * l when
-    that is > 0: scale-invariant) below the mask surface, with sub-voxel start values.
+    that is > 0: scale-invariant) below the mask surface, with sub-voxel start values; the
+    depth is first smoothed with sigma = ``smoothing`` x that depth when ``smoothing`` > 0
+    (:func:`smoothed_depth`; relative to the depth, so a scale-invariant erosion stays so).
     ``erosion = "cross"``: ``iterations`` of the 6-connected cross (the paper), shrunk with a
     warning if it would leave nothing. Returns (inner, l0_start, the depth in mm for
     euclidean or the iterations for cross).
@@ -226,8 +229,16 @@ def _inner_boundary(work: np.ndarray, spacing: np.ndarray, length: float, *, ero
         raise BadInput(f"feature.erosion must be euclidean or cross, got {erosion!r}")
     if erosion == "euclidean":
         depth = fraction * length if fraction > 0 else depth_mm
-        below = depth_below_surface(work, spacing)
-        box = bounding_box(work)
+        below = None
+        if smoothing > 0:
+            below = smoothed_depth(work, spacing, sigma_mm=smoothing * depth)
+            if not (below > depth).any():  # a wall or sheet thinner than the smoothing
+                log.warning("%s: thinner than the depth smoothing (sigma %.2f mm); the raw "
+                            "depth is used", name, smoothing * depth)
+                below = None
+        if below is None:
+            below = depth_below_surface(work, spacing)
+        box = bounding_box(work, pad=1)
         below = below[box]
         inner = np.zeros_like(work)
         inner[box] = below > depth
@@ -260,6 +271,7 @@ def geodesic_field(
     erosion_depth_mm: float = 1.0,
     erosion_iterations: int = 1,
     erosion_fraction: float = 0.0,
+    surface_smoothing: float = 1.5,
     radius_factor: float = 0.8,
     outer_value: float = 1e4,
     laplace_solver: str = "multigrid",
@@ -282,6 +294,10 @@ def geodesic_field(
     erosion : ``euclidean`` (the voxels deeper than ``erosion_depth_mm`` below the surface,
         or ``erosion_fraction`` * l when that is > 0) | ``cross`` (``erosion_iterations`` of
         the 6-connected cross, the paper).
+    surface_smoothing : euclidean erosion: the mask's signed depth is smoothed by a Gaussian
+        of sigma = this x the erosion depth (1.5 mm by default), its shrinkage of curved
+        surfaces undone, before S_in and the L0 start values are read from it; the voxel
+        staircase (thick slices most) then no longer shows in f. 0: the raw depth.
     radius_factor : R = radius_factor * l, l the principal-axis length (mm).
     outer_value : h outside the sphere (h = 0 on S_in).
     laplace_solver, laplace_tolerance : ``multigrid`` | ``cg`` | ``jacobi``; relative residual.
@@ -333,7 +349,8 @@ def geodesic_field(
 
     inner, l0_start, erosion_done = _inner_boundary(
         work, spacing, length, erosion=erosion, depth_mm=erosion_depth_mm,
-        iterations=erosion_iterations, fraction=erosion_fraction, name=name)
+        iterations=erosion_iterations, fraction=erosion_fraction,
+        smoothing=surface_smoothing, name=name)
 
     # mm from the sphere's centre on the working grid (orthogonal axes), by broadcasting
     real = np.float64 if dtype == "float64" else np.float32

@@ -159,6 +159,33 @@ def depth_below_surface(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
     return out
 
 
+def smoothed_depth(mask: np.ndarray, spacing: np.ndarray, *, sigma_mm: float) -> np.ndarray:
+    """The signed depth below the mask's surface (mm, > 0 inside, :func:`depth_below_surface`
+    on both sides), smoothed by a Gaussian of ``sigma_mm`` with its shrinkage undone; (X, Y, Z).
+
+    A voxelised surface is a staircase: its depth values carry ~0.2 mm of noise at 1 mm
+    voxels, more across thick slices, which the feature's inner boundary and start values would
+    inherit. Smoothing removes it but moves a curved surface inward: for a smooth depth d,
+    G_sigma * d = d + sigma^2 / 2 Laplacian(d) + O(sigma^4), -sigma / r on a sphere of radius r.
+    That term is subtracted, its Laplacian taken on the field smoothed once more (finite
+    differences amplify what noise is left). Beyond the mask's bounding box plus 4 sigma the
+    value is -inf (outside).
+    """
+    spacing = np.asarray(spacing, dtype=np.float64)
+    sigma = sigma_mm / spacing  # voxels per axis
+    box = bounding_box(mask, pad=int(np.ceil(4 * sigma.max())) + 2)
+    part = mask[box]
+    signed = (depth_below_surface(part, spacing)
+              - depth_below_surface(~part, spacing)).astype(np.float32)
+    smooth = ndimage.gaussian_filter(signed, sigma, mode="nearest")
+    twice = ndimage.gaussian_filter(smooth, sigma, mode="nearest")
+    laplacian = sum(np.gradient(np.gradient(twice, spacing[d], axis=d), spacing[d], axis=d)
+                    for d in range(3))
+    out = np.full(mask.shape, -np.inf, dtype=np.float32)
+    out[box] = smooth - 0.5 * sigma_mm**2 * laplacian
+    return out
+
+
 def finer_split(spacing: np.ndarray, max_ratio: float) -> np.ndarray:
     """(3,) int: how many finer steps :func:`finer_grid` splits each axis's voxels into (1
     where the axis is no longer than ``max_ratio`` times the smallest voxel size; all 1 when
