@@ -8,11 +8,14 @@ with upwind differences (Yezzi & Prince 2003); G = L0 + L1.
 
 Erosion: by default Euclidean (the voxels deeper than 1 mm below the mask surface, which at
 1 mm voxels is the depth of the paper's one-voxel cross, with sub-voxel start values); the
-paper's cross is ``erosion = "cross"``. L0 starts at minus each S_in voxel's depth below the
-inner surface and L1 is exact outside the sphere (R - |x - c| <= 0), so neither boundary adds
-a staircase bias. In upwind order the L0/L1 equations are triangular: they are solved exactly
-by one pass in that order (the ordered traversal, features/lengths.py), or by relaxation sweeps
-(``length_solver = "relaxation"``, the same fixed point). Thick slices are first resampled
+paper's cross is ``erosion = "cross"``. The Euclidean erosion reads the signed depth smoothed
+over ``surface_smoothing`` erosion depths, its shrinkage of curved surfaces undone
+(:func:`~bladder4d.mesh.surface.smoothed_depth`), so the voxel staircase does not show in
+f. L0 starts at minus each S_in voxel's depth below the inner surface and L1 is exact outside
+the sphere (R - |x - c| <= 0), so neither boundary adds a staircase bias. In upwind order
+the L0/L1 equations are triangular: they are solved exactly by one pass in that order (the
+ordered traversal, features/lengths.py), or by relaxation sweeps (``length_solver =
+"relaxation"``, the same fixed point). Thick slices are first resampled
 onto a finer grid of nearly cubic voxels (:func:`finer_grid`: the signed depth below the
 surface interpolated, so that the surface between slices is no longer a staircase); the
 anisotropic stencil handles what remains. Distances are in mm.
