@@ -335,6 +335,34 @@ def test_a_sequence_that_comes_back_to_rest_returns_the_vertices(tmp_path):
     assert moved > 1.0  # it did move in between
 
 
+def test_a_frame_whose_segmentation_failed_is_named(tmp_path, caplog):
+    """A frame with only part of the organ segmented is tracked onto what it shows; the volume
+    jump into and out of it is named in a warning."""
+    import nibabel as nib
+
+    from bladder4d import phantom
+    from bladder4d.tracking.sequence import volume_jumps
+    from tests.conftest import ball, quick_config
+
+    assert volume_jumps([0, 1, 2, 3], [100.0, 120.0, 40.0, 90.0]) == [2, 3]
+    assert volume_jumps([0, 2, 4], [100.0, 51.0, 101.0]) == []  # within 2x either way
+    organ = ball(36, 11.0) | ball(36, 7.0, centre=(17.5, 17.5, 26.0))
+    affine = np.diag([1.0, -1.0, 1.5, 1.0])
+    frames, out_affine = phantom.moving_frames(
+        organ, affine, phantom.organ_motion(organ, affine, "breathing", 5, 4))
+    kept = frames[..., 2].copy()
+    kept[..., :kept.shape[2] * 2 // 3] = 0  # only the top third of the organ segmented
+    frames[..., 2] = kept
+    nib.save(nib.Nifti1Image(frames, out_affine), str(tmp_path / "seq.nii.gz"))
+    with caplog.at_level("WARNING", logger="bladder4d"):
+        pipeline.track_stage(tmp_path / "seq.nii.gz", tmp_path / "t.h5", quick_config(), None,
+                             None, None, False, False)
+    assert "more than 2x from the frame before at frame(s) 2, 3" in caplog.text
+    volume = read_stage(tmp_path / "t.h5", "track")["diagnostics/mask_volume"]
+    assert volume[0] == pytest.approx(organ.sum() * 1.5, rel=0.02)
+    assert volume[2] < volume[1] / 2 and volume[3] > 2 * volume[2]
+
+
 def test_a_resumed_run_repairs_its_frames_as_an_uninterrupted_one(tmp_path):
     """Frames of a thick-slice kidney need closings of their own; a resumed run must give
     them the same repair (the first frame's tried first, closings only) as a run that was

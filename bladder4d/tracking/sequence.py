@@ -119,6 +119,9 @@ def tracking_scales(mesh: QuadMesh, *, kernel_width: float, attachment_width: fl
 # contours are smoothed by at most this fraction of the finest attachment width: a small
 # organ's attachment looks at the voxel scale, where voxel-scale smoothing removes its detail
 SMOOTHING_PER_WIDTH = 0.3
+# a frame whose mask volume is this many times (or 1 / this) the frame's before is named in a
+# warning: breathing, filling and a heartbeat change an organ's volume far less per frame
+VOLUME_JUMP = 2.0
 
 
 def contour_smoothing(spacing: np.ndarray, *, voxels: float,
@@ -285,6 +288,7 @@ def track_frames(
         return solid, surface, record["voxels_changed"]
 
     as_t = lambda a: torch.as_tensor(a, dtype=torch_dtype, device=device)  # noqa: E731
+    voxel_mm3 = float(np.prod(seq.spacing))
 
     def control_points(start):
         if controls == "grid":
@@ -320,7 +324,8 @@ def track_frames(
                       np.zeros((len(control_points(mesh.vertices)), 3)), error=dist.mean(),
                       error_max=dist.max(), error_p95=np.percentile(dist, 95), loss=0.0,
                       attachment=0.0, iterations=0, seconds=time.perf_counter() - started,
-                      retries=0, inverted_quads=0, repair_voxels=repair)
+                      retries=0, inverted_quads=0, repair_voxels=repair,
+                      mask_volume=solid.sum() * voxel_mm3)
             if on_frame:
                 on_frame(state)
             continue
@@ -354,7 +359,8 @@ def track_frames(
                   error_p95=np.percentile(dist, 95), loss=result.loss,
                   attachment=result.attachment, iterations=result.iterations,
                   seconds=time.perf_counter() - started, retries=result.retries,
-                  inverted_quads=len(inverted), repair_voxels=repair)
+                  inverted_quads=len(inverted), repair_voxels=repair,
+                  mask_volume=solid.sum() * voxel_mm3)
         if not anchored:
             reference, reference_frame = target, t
         if on_frame:
@@ -362,9 +368,22 @@ def track_frames(
     return state
 
 
+def volume_jumps(frames: list[int], volumes: list[float],
+                 factor: float = VOLUME_JUMP) -> list[int]:
+    """The frames (of ``frames``, in order) whose mask volume is more than ``factor`` times, or
+    less than 1 / ``factor`` times, the frame's before: an organ does not do that between two
+    frames, a failed segmentation does (the organ missing or cut, a speck left)."""
+    v = np.asarray(volumes, dtype=np.float64)
+    ratio = v[1:] / np.maximum(v[:-1], 1e-12)
+    return [int(t) for t, r in zip(frames[1:], ratio, strict=True)
+            if r > factor or r < 1 / factor]
+
+
 def warn_frames(state: TrackState, seq: Sequence) -> None:
-    """One warning line for the frames whose topology was repaired and one naming the frames
-    whose mean contour error is above :func:`contour_tolerance`."""
+    """One warning line for the frames whose topology was repaired, one naming the frames
+    whose mean contour error is above :func:`contour_tolerance`, and one naming the frames
+    whose mask volume jumps (:func:`volume_jumps`): the mesh follows the masks, so a frame
+    segmented wrongly is tracked wrongly with a small contour error. ``state`` ordered."""
     repaired = sum(1 for v in state.diagnostics.get("repair_voxels", []) if v)
     if repaired:
         log.warning("%s: topology repaired below the mesh's resolution on %d frame(s), as for "
@@ -376,6 +395,14 @@ def warn_frames(state: TrackState, seq: Sequence) -> None:
         shown = ", ".join(map(str, far[:10])) + (" ..." if len(far) > 10 else "")
         log.warning("%s: %d frame(s) with a mean contour error above %.2f mm (half a voxel): "
                     "%s", seq.name, len(far), limit, shown)
+    volumes = state.diagnostics.get("mask_volume", [])
+    if len(volumes) == len(state.frames):  # a checkpoint of an older version lacks them
+        jumps = volume_jumps(state.frames, volumes)
+        if jumps:
+            shown = ", ".join(map(str, jumps[:10])) + (" ..." if len(jumps) > 10 else "")
+            log.warning("%s: the mask's volume changes more than %gx from the frame before at "
+                        "frame(s) %s: check their segmentation (the mesh follows the masks)",
+                        seq.name, VOLUME_JUMP, shown)
 
 
 def segment_jobs(frames: Iterable[int], segment_frames: int) -> list[list[int]]:
