@@ -1,12 +1,14 @@
 """Bias and spread of the geodesic feature on thick slices: a ball, and real organs.
 
-    python scripts/bench_feature_slices.py [--by-direction] [--organs heart,kidney,...]
-A ball of radius 20 mm rasterised on 1 x 1 x s mm voxels (s = 1, 1.5, 2.5, 3); f sampled at
-400 random points 0.5 mm inside its surface against the analytic f = R / (R - (a - e)) of
-the digital ball (a from its volume, e the 1 mm erosion, R the field's own radius). Prints
-the bias of the mean and the spread (standard deviation / mean) per slice thickness, and
-with --by-direction where the spread comes from: the standard deviation of G, L0 and L1 (mm)
-in bands of the direction's |z| (the poles are where the slices cut the ball flat).
+    python scripts/bench_feature_slices.py [--by-direction] [--radii 10,20,30] [--smoothing S]
+                                           [--organs heart,kidney,...]
+A ball of radius 20 mm (or each of --radii) rasterised on 1 x 1 x s mm voxels (s = 1, 1.5,
+2.5, 3); f sampled at 400 random points 0.5 mm inside its surface against the analytic
+f = R / (R - (a - e)) of the digital ball (a from its volume, e the 1 mm erosion, R the
+field's own radius). Prints the bias of the mean and the spread (standard deviation / mean)
+per slice thickness, and with --by-direction where the spread comes from: the standard
+deviation of G, L0 and L1 (mm) in bands of the direction's |z| (the poles are where the
+slices cut the ball flat). --smoothing sets feature.surface_smoothing (0: the raw depth).
 
 With --organs (frog organs of ../shared/data/frog, made genus 0 as bench_track_real.py
 does): each organ resampled onto a 0.75 mm isotropic grid is the reference (its mesh's
@@ -89,12 +91,26 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--by-direction", action="store_true",
                     help="also the spread of G, L0, L1 by the direction's |z|")
+    ap.add_argument("--radii", default="20",
+                    help="ball radii in mm, e.g. 10,20,30 (default 20)")
+    ap.add_argument("--smoothing", type=float, default=None,
+                    help="feature.surface_smoothing instead of the configured one (0: the "
+                         "raw depth)")
     ap.add_argument("--organs", default="",
                     help="also these frog organs against their 0.75 mm reference, e.g. "
                          "heart,kidney,liver,spleen")
     args = ap.parse_args()
     params = config.feature_options(config.load())
-    a = 20.0
+    if args.smoothing is not None:
+        params["surface_smoothing"] = args.smoothing
+    for a in map(float, args.radii.split(",")):
+        ball_bench(a, params, args.by_direction)
+    if args.organs:
+        real_organs(args.organs.split(","), params)
+
+
+def ball_bench(a: float, params: dict, by_direction: bool) -> None:
+    """Bias and spread of f on a ball of radius ``a`` mm at each slice thickness."""
     rng = np.random.default_rng(0)
     for thickness in (1.0, 1.5, 2.5, 3.0):
         spacing = np.array([1.0, 1.0, thickness])
@@ -107,18 +123,17 @@ def main() -> None:
         f = samples["geodesic"]
         a_digital = np.cbrt(mask.sum() * spacing.prod() * 3 / (4 * np.pi))
         expected = field.radius / (field.radius - a_digital + params["erosion_depth_mm"])
-        print(f"1 x 1 x {thickness} mm: bias {100 * (f.mean() / expected - 1):+.2f} %  "
+        print(f"ball {a:g} mm, 1 x 1 x {thickness} mm: bias "
+              f"{100 * (f.mean() / expected - 1):+.2f} %  "
               f"spread {100 * f.std() / f.mean():.2f} %  "
               f"({time.perf_counter() - started:.1f} s)")
-        if args.by_direction:
+        if by_direction:
             uz = np.abs(u[:, 2])
             for lo, hi in ((0, 0.3), (0.3, 0.6), (0.6, 0.8), (0.8, 0.95), (0.95, 1.01)):
                 band = (uz >= lo) & (uz < hi)
                 print(f"    |z| {lo:.2f}-{min(hi, 1):.2f} ({band.sum():3d} points): std G "
                       f"{samples['thickness'][band].std():.3f}, L0 "
                       f"{samples['l0'][band].std():.3f}, L1 {samples['l1'][band].std():.3f} mm")
-    if args.organs:
-        real_organs(args.organs.split(","), params)
 
 
 if __name__ == "__main__":

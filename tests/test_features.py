@@ -128,7 +128,7 @@ def test_ball_feature_matches_the_analytic_value():
     a_digital = np.cbrt(mask.sum() * 3 / (4 * np.pi))  # the digital ball's radius
     e = P["erosion_depth_mm"]
     assert field.radius == pytest.approx(1.6 * a, rel=0.02)
-    # f = R / (R - (a - e)) = 1.6a / (0.6a + e); measured 0.17 % off
+    # f = R / (R - (a - e)) = 1.6a / (0.6a + e); measured 0.02 % off (0.17 % with the raw depth)
     assert f.mean() == pytest.approx(field.radius / (field.radius - a_digital + e), rel=0.01)
     assert f.mean() == pytest.approx(1.6 * a_digital / (0.6 * a_digital + e), rel=0.025)
 
@@ -329,7 +329,7 @@ def test_dynpelvis_sphere_feature_is_uniform():
     v, t = mask_surface(mask, seq.affine, 0.5)
     mesh, _ = quad_remesh(v, t, vertices=342)
     f = field.sample(mesh.vertices)["geodesic"]
-    assert f.std() / f.mean() <= 0.005  # measured 0.40 %
+    assert f.std() / f.mean() <= 0.005  # measured 0.43 % (0.45 % with the raw depth)
     cross = geodesic_field(mask, seq.affine, **dict(P, erosion="cross", erosion_iterations=1))
     fc = cross.sample(mesh.vertices)["geodesic"]
     assert fc.std() / fc.mean() <= 0.008  # the paper's cross: measured 0.64 %
