@@ -218,6 +218,18 @@ def test_smoothed_depth_removes_the_staircase_and_keeps_the_radius():
         assert smooth[0, 0, 0] == -np.inf  # beyond the box of the mask plus 4 sigma
 
 
+def test_a_sheet_thinner_than_the_depth_smoothing_reads_the_raw_depth(caplog):
+    """A 3-voxel plate has no voxel deeper than 1 mm once its depth is smoothed over 1.5 mm:
+    the raw depth is used instead, with a warning, and f is that of surface_smoothing = 0."""
+    plate = np.pad(np.ones((20, 20, 3), dtype=bool), 10)
+    with caplog.at_level("WARNING", logger="bladder4d"):
+        field = geodesic_field(plate, np.eye(4), **P)
+    assert "thinner than the depth smoothing" in caplog.text
+    raw = geodesic_field(plate, np.eye(4), **dict(P, surface_smoothing=0.0))
+    points = np.array([[19.5, 19.5, 11.0], [15.0, 22.0, 10.5]])
+    assert np.array_equal(field.sample(points)["geodesic"], raw.sample(points)["geodesic"])
+
+
 def test_ball_feature_with_the_papers_cross_erosion():
     a, n = 20.0, 80
     mask = ball(n, a)
