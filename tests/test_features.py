@@ -509,3 +509,34 @@ def test_the_finer_grid_interpolates_as_map_coordinates():
             if k > 1:
                 out = _linear_along(out, axis, k)
         assert np.allclose(out, expected, atol=1e-12)
+
+
+def test_features_of_a_mesh_are_computed_against_the_frame_it_was_made_from(phantom_files,
+                                                                           tmp_path, caplog):
+    """`mesh --frame K` then `feature -m`: the features are those of frame K at the mesh's
+    vertices, and the file says frame K."""
+    from bladder4d import pipeline
+    from bladder4d.io import open_sequence, read_stage
+
+    seq_path, _, cfg = phantom_files
+    pipeline.mesh_stage(seq_path, tmp_path / "m.h5", cfg, 3, None, None)
+    assert list(read_stage(tmp_path / "m.h5", "mesh")["frames"]) == [3]
+    pipeline.feature_stage(seq_path, tmp_path / "f.h5", cfg, None, tmp_path / "m.h5", None,
+                           None, None, progress=False)
+    stored = read_stage(tmp_path / "f.h5", "features")
+    assert list(stored["frames"]) == [3]
+    seq = open_sequence(seq_path)
+    vertices = read_stage(tmp_path / "m.h5", "mesh")["vertices"]
+    expected = geodesic_field(seq.frame(3), seq.affine, **config.feature_options(cfg)).sample(
+        vertices)["geodesic"]
+    assert np.allclose(stored["geodesic"][0], expected, rtol=1e-6)
+    other = geodesic_field(seq.frame(0), seq.affine, **config.feature_options(cfg)).sample(
+        vertices)["geodesic"]
+    assert np.abs(other - expected).max() > 1e-3  # frame 0 would have given other values
+    with caplog.at_level("WARNING", logger="bladder4d"):  # tracking from frame 0 says so
+        pipeline.track_stage(seq_path, tmp_path / "t.h5", cfg, tmp_path / "m.h5", "3:5", None,
+                             False, False)
+        assert "made from frame" not in caplog.text  # from its own frame: no warning
+        pipeline.track_stage(seq_path, tmp_path / "t0.h5", cfg, tmp_path / "m.h5", "0:2",
+                             None, False, False)
+    assert "made from frame 3, but the tracking starts at frame 0" in caplog.text

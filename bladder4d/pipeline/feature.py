@@ -26,7 +26,7 @@ from bladder4d.pipeline.common import (
     time_unit,
     warnings_once,
 )
-from bladder4d.pipeline.mesh import read_mesh
+from bladder4d.pipeline.mesh import mesh_frame, read_mesh
 
 
 def _read_points(path: Path) -> np.ndarray:
@@ -59,9 +59,13 @@ def _points(source: Path, seq, track_path, mesh_path, points_path):
         return traj, frame_ids, faces, tr, json.loads(tr.attrs.get("mesh_quality", "{}") or "{}")
     if points_path is not None:
         return _read_points(points_path)[None], np.array([0]), None, None, {}
-    if mesh_path is not None:
+    if mesh_path is not None:  # on the frame it was made from (mesh --frame K)
         mesh, quality = read_mesh(mesh_path, with_quality=True)
-        return mesh.vertices[None], np.array([0]), mesh.faces, None, quality
+        frame = mesh_frame(mesh_path)
+        if frame >= seq.n_frames:
+            raise BadInput(f"{mesh_path}: made from frame {frame}, {source} has "
+                           f"{seq.n_frames} frames")
+        return mesh.vertices[None], np.array([frame]), mesh.faces, None, quality
     raise BadInput("give -t track.h5, or -m mesh.h5 / --points FILE for a single shape")
 
 

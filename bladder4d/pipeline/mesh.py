@@ -55,15 +55,19 @@ def mesh_from(source: Path, config: dict, frame: int = 0, label: int | None = No
     return mesh, record, seq
 
 
-def write_mesh(path: Path, mesh: QuadMesh, record: dict, config: dict, sources, seq=None):
-    extra = {"affine": seq.affine, "grid_shape": np.array(seq.shape)} if seq is not None else {}
+def write_mesh(path: Path, mesh: QuadMesh, record: dict, config: dict, sources, seq=None,
+               frame: int = 0):
+    """The mesh file; made from a mask sequence, it also holds the sequence's grid and the
+    frame the mesh was made from (``/frames``: what ``feature -m`` computes against)."""
+    extra = ({"affine": seq.affine, "grid_shape": np.array(seq.shape),
+              "frames": np.array([frame], dtype=np.int64)} if seq is not None else {})
     write_stage(path, "mesh", {"vertices": mesh.vertices, "faces": mesh.faces, **extra},
                 config=config, sources=sources, attrs={"quality": record})
 
 
 def read_mesh(path: Path, with_quality: bool = False):
-    """The frame-0 quad mesh of a mesh.h5 (or a track.h5's first frame); with
-    ``with_quality``, also its quality record (the mesh stage's, {} when absent)."""
+    """The quad mesh of a mesh.h5 (or a track.h5's first frame); with ``with_quality``, also
+    its quality record (the mesh stage's, {} when absent)."""
     stage = read_stage(path, ("mesh", "track"))
     if stage.stage == "track":
         mesh = QuadMesh(stage["trajectories"][0], stage["faces"])
@@ -72,6 +76,13 @@ def read_mesh(path: Path, with_quality: bool = False):
         mesh = QuadMesh(stage["vertices"], stage["faces"])
         quality = stage.attrs.get("quality", "{}")
     return (mesh, json.loads(quality)) if with_quality else mesh
+
+
+def mesh_frame(path: Path) -> int:
+    """The frame a mesh file's mesh lies on: the frame it was made from (a track.h5: its
+    first frame); 0 for a mesh made from a surface file or by an older version."""
+    stage = read_stage(path, ("mesh", "track"))
+    return int(stage["frames"][0]) if "frames" in stage.data else 0
 
 
 def mesh_stage(source: Path, output: Path, config: dict, frame: int, label: int | None,
@@ -83,7 +94,7 @@ def mesh_stage(source: Path, output: Path, config: dict, frame: int, label: int 
         raise BadInput(f"{export}: unknown export format (use {', '.join(EXPORT_FORMATS)})")
     check_outputs([output, export], [source])
     mesh, record, seq = mesh_from(source, config, frame, label)
-    write_mesh(output, mesh, record, config, [source], seq)
+    write_mesh(output, mesh, record, config, [source], seq, frame)
     if export is not None:
         from bladder4d.io.export import export_mesh
 

@@ -21,7 +21,7 @@ from bladder4d.pipeline.common import (
     time_unit,
     warnings_once,
 )
-from bladder4d.pipeline.mesh import mesh_from, read_mesh
+from bladder4d.pipeline.mesh import mesh_frame, mesh_from, read_mesh
 
 log = logging.getLogger("bladder4d")
 
@@ -75,6 +75,10 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
     elif checkpoint.exists() and not resume:
         log.warning("%s: an unfinished run exists; --resume continues it", checkpoint)
 
+    if mesh_path is not None and state is None and mesh_frame(mesh_path) != frames[0]:
+        log.warning("%s: made from frame %d, but the tracking starts at frame %d, where its "
+                    "vertices are taken to lie (--frames %d: to start there)", mesh_path,
+                    mesh_frame(mesh_path), frames[0], mesh_frame(mesh_path))
     bar = Progress(len(frames), "track", progress, done=len(state.frames) if state else 0)
 
     def on_frame(st: TrackState) -> None:
