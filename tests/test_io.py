@@ -109,3 +109,22 @@ def test_frames_of_a_compressed_4d_file_read_in_any_order(tmp_path):
     seq = open_sequence(path)
     for t in (0, 1, 5, 2, 5, 0, 3):
         assert np.array_equal(seq.raw_frame(t), data[..., t])
+
+
+def test_a_label_map_is_recognised_by_every_voxel(tmp_path):
+    """A third label in a few voxels makes a label map, even where a 1-in-8 sample of the
+    grid misses them; a binary or probability mask does not."""
+    big = np.zeros((140, 140, 140), dtype=np.uint8)  # above the size once sampled
+    big[20:100, 20:100, 20:100] = 1
+    big[51, 51, 51] = 7  # one voxel at odd indices
+    nib.save(nib.Nifti1Image(big, np.eye(4)), str(tmp_path / "labels.nii.gz"))
+    with pytest.raises(BadInput, match=r"looks like a label map \(values 0, 1, 7\)"):
+        open_sequence(tmp_path / "labels.nii.gz").frame(0)
+    assert open_sequence(tmp_path / "labels.nii.gz", label=7).frame(0).sum() == 1
+    big[51, 51, 51] = 1
+    nib.save(nib.Nifti1Image(big, np.eye(4)), str(tmp_path / "binary.nii.gz"))
+    assert open_sequence(tmp_path / "binary.nii.gz").frame(0).sum() == 80**3
+    soft = np.where(big > 0, 0.9, 0.0).astype(np.float32)
+    soft[20, 20:100, 20:100] = 0.3  # a probability map: thresholded, not a label map
+    nib.save(nib.Nifti1Image(soft, np.eye(4)), str(tmp_path / "soft.nii.gz"))
+    assert open_sequence(tmp_path / "soft.nii.gz").frame(0).sum() == 79 * 80**2

@@ -141,18 +141,22 @@ class Sequence:
             if not mask.any():
                 raise BadInput(f"{self.name}: label {self.label} not found in frame {t}")
             return mask
-        values = np.unique(data) if data.size <= 64**3 * 8 else np.unique(data[::2, ::2, ::2])
-        if len(values) > 2 and (np.issubdtype(data.dtype, np.integer) or values.max() > 1):
+        # a third value anywhere (every voxel, in three passes and no sort: a label present
+        # in a few voxels counts, and a 400-frame sequence pays milliseconds a frame)
+        low, high = data.min(), data.max()
+        several = bool(((data != low) & (data != high)).any())
+        if several and (np.issubdtype(data.dtype, np.integer) or high > 1):
+            values = np.unique(data)  # for the message only
             shown = ", ".join(str(v) for v in values[:8]) + (" ..." if len(values) > 8 else "")
             raise BadInput(
                 f"{self.name}: frame {t} looks like a label map (values {shown}); "
                 "choose an organ with --label N"
             )
-        mask = data > (0 if len(values) <= 2 else self.threshold)
+        mask = data > (self.threshold if several else 0)
         if not mask.any():
-            if values.min() < 0:
+            if low < 0:
                 raise BadInput(f"{self.name}: frame {t} has no positive voxel (values "
-                               f"{values.min():g} to {values.max():g}); the organ must be "
+                               f"{low:g} to {high:g}); the organ must be "
                                "marked by values above 0")
             raise BadInput(f"{self.name}: frame {t} is empty (no voxel inside the mask)")
         return mask
