@@ -232,14 +232,11 @@ def _inner_boundary(work: np.ndarray, spacing: np.ndarray, length: float, *, ero
         raise BadInput(f"feature.erosion must be euclidean or cross, got {erosion!r}")
     if erosion == "euclidean":
         depth = fraction * length if fraction > 0 else depth_mm
-        below = None
-        if smoothing > 0:
-            below = smoothed_depth(work, spacing, sigma_mm=smoothing * depth)
-            if not (below > depth).any():  # a wall or sheet thinner than the smoothing
-                log.warning("%s: thinner than the depth smoothing (sigma %.2f mm); the raw "
-                            "depth is used", name, smoothing * depth)
-                below = None
-        if below is None:
+        below = (smoothed_depth(work, spacing, sigma_mm=smoothing * depth) if smoothing > 0
+                 else depth_below_surface(work, spacing))
+        if smoothing > 0 and not (below > depth).any():  # a wall thinner than the smoothing
+            log.warning("%s: thinner than the depth smoothing (sigma %.2f mm); the raw depth "
+                        "is used", name, smoothing * depth)
             below = depth_below_surface(work, spacing)
         box = bounding_box(work, pad=1)
         below = below[box]

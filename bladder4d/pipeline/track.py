@@ -75,10 +75,11 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
     elif checkpoint.exists() and not resume:
         log.warning("%s: an unfinished run exists; --resume continues it", checkpoint)
 
-    if mesh_path is not None and state is None and mesh_frame(mesh_path) != frames[0]:
+    made_from = mesh_frame(mesh_path) if mesh_path is not None and state is None else frames[0]
+    if made_from != frames[0]:
         log.warning("%s: made from frame %d, but the tracking starts at frame %d, where its "
                     "vertices are taken to lie (--frames %d: to start there)", mesh_path,
-                    mesh_frame(mesh_path), frames[0], mesh_frame(mesh_path))
+                    made_from, frames[0], made_from)
     bar = Progress(len(frames), "track", progress, done=len(state.frames) if state else 0)
 
     def on_frame(st: TrackState) -> None:

@@ -392,17 +392,20 @@ def warn_frames(state: TrackState, seq: Sequence) -> None:
     far = sorted(f for f, e in zip(state.frames, state.diagnostics["error"], strict=True)
                  if e > limit)
     if far:
-        shown = ", ".join(map(str, far[:10])) + (" ..." if len(far) > 10 else "")
         log.warning("%s: %d frame(s) with a mean contour error above %.2f mm (half a voxel): "
-                    "%s", seq.name, len(far), limit, shown)
+                    "%s", seq.name, len(far), limit, _listed(far))
     volumes = state.diagnostics.get("mask_volume", [])
     if len(volumes) == len(state.frames):  # a checkpoint of an older version lacks them
         jumps = volume_jumps(state.frames, volumes)
         if jumps:
-            shown = ", ".join(map(str, jumps[:10])) + (" ..." if len(jumps) > 10 else "")
             log.warning("%s: the mask's volume changes more than %gx from the frame before at "
                         "frame(s) %s: check their segmentation (the mesh follows the masks)",
-                        seq.name, VOLUME_JUMP, shown)
+                        seq.name, VOLUME_JUMP, _listed(jumps))
+
+
+def _listed(frames: list[int], most: int = 10) -> str:
+    """Frame numbers for a warning line: the first ``most``, then "..."."""
+    return ", ".join(map(str, frames[:most])) + (" ..." if len(frames) > most else "")
 
 
 def segment_jobs(frames: Iterable[int], segment_frames: int) -> list[list[int]]:
