@@ -280,3 +280,24 @@ def test_worker_processes_are_bounded_by_the_available_memory(tmp_path):
     meminfo.write_text("MemAvailable:   10 kB\n")
     assert worker_count(8, str(meminfo)) == 1
     assert worker_count(8, str(tmp_path / "absent")) == 8
+
+
+def test_thread_bounds_set_twice_leave_numba_compiling():
+    """``limit_threads`` after numba was imported, and again with another count (an API user's
+    second stage, a worker forked from a parent that used numba): numba still compiles, its
+    pool bounded by the first count. Numba reads NUMBA_NUM_THREADS again at each compile and
+    refuses a value other than its running pool's. In a fresh interpreter, so that numba's
+    pool starts within the test."""
+    code = (
+        "import os, numba\n"
+        "from bladder4d.pipeline.parallel import limit_threads\n"
+        "limit_threads(1)\n"
+        "numba.njit(lambda x: x + 1)(1)\n"
+        "limit_threads(2)\n"
+        "numba.njit(lambda x: x * 2)(2)\n"
+        "print(numba.get_num_threads(), os.environ['NUMBA_NUM_THREADS'])\n")
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_NUM_THREADS"}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env=env, timeout=120)
+    assert done.returncode == 0, done.stderr.strip().splitlines()[-1]
+    assert done.stdout.split() == ["1", "1"]

@@ -30,10 +30,19 @@ def limit_threads(n: int) -> None:
     """Bound every thread pool to ``n``: torch's intra-op pool, numba's, and the BLAS/OpenMP
     pools (through threadpoolctl, which reaches libraries already loaded), and the environment
     for any started later. Oversubscribed pools on a shared node cost more than they give."""
-    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-                 "NUMBA_NUM_THREADS"):
+    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[name] = str(n)
     import numba
+    from numba.np.ufunc import parallel as numba_parallel
+
+    # numba reads NUMBA_NUM_THREADS again at each compile and refuses a value other than its
+    # running pool's: before the pool starts, the pool is made n threads; once it runs (a
+    # second call, a forked worker), the variable keeps its size and the pool is bounded
+    if numba_parallel._is_initialized:
+        os.environ["NUMBA_NUM_THREADS"] = str(numba.config.NUMBA_NUM_THREADS)
+    else:
+        os.environ["NUMBA_NUM_THREADS"] = str(n)
+        numba.config.reload_config()
     import torch
     from threadpoolctl import threadpool_limits
 
