@@ -273,6 +273,27 @@ def test_a_diverging_optimiser_is_retried_with_another_step(monkeypatch):
     assert torch.isfinite(result.points).all()
 
 
+def test_the_optimiser_evaluates_no_point_twice():
+    """L-BFGS takes up each step at the point its last line search accepted, and the
+    convergence check reads it too: those are served from the evaluations already made, so
+    that no point is evaluated twice, and the minimum of Rosenbrock's function is reached."""
+    import importlib
+
+    minimise = importlib.import_module("bladder4d.tracking.register").minimise
+    points = []
+
+    def rosenbrock(x):
+        points.append(x.detach().clone())
+        return (1 - x[0]) ** 2 + 100 * (x[1] - x[0] ** 2) ** 2
+
+    x, iterations = minimise(rosenbrock, torch.tensor([-1.2, 1.0], dtype=torch.float64),
+                             max_iterations=60, tolerance=1e-12)
+    assert torch.allclose(x, torch.ones(2, dtype=torch.float64), atol=1e-4)
+    assert iterations > 5  # several steps, each taken up where the last one stopped
+    distinct = {tuple(p.tolist()) for p in points}
+    assert len(distinct) == len(points)
+
+
 def test_varifold_product_gradient_equals_autograd():
     from bladder4d.tracking.attachments import VarifoldProduct
     from bladder4d.tracking.kernels import gaussian

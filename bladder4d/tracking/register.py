@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -61,7 +62,7 @@ def minimise(objective: Callable[[torch.Tensor], torch.Tensor], start: torch.Ten
 
     ``optimizer`` "lbfgs" (strong-Wolfe line search whose first trial step is ``step``) or
     "adam" (learning rate ``step``, in the units of x). Returns (x, iterations). Raises
-    FloatingPointError on a non-finite or exploding loss.
+    FloatingPointError on a non-finite or exploding loss. No point is evaluated twice.
     """
     x = start.detach().clone().requires_grad_(True)
     if optimizer == "lbfgs":
@@ -71,15 +72,32 @@ def minimise(objective: Callable[[torch.Tensor], torch.Tensor], start: torch.Ten
     else:
         opt = torch.optim.Adam([x], lr=step)
 
+    # L-BFGS evaluates the point that its previous line search accepted again at the start of
+    # each step, and the convergence check reads it once more: the latest evaluations are kept
+    # and served as they were (the same numbers; two to three fewer evaluations a level)
+    seen: deque[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = deque(maxlen=32)
+
     def closure():
         opt.zero_grad()
+        for point, value, grad in seen:
+            if torch.equal(point, x):
+                x.grad = grad.clone()
+                return value
         loss = objective(x)
         loss.backward()
+        seen.append((x.detach().clone(), loss.detach(), x.grad.detach().clone()))
         return loss
 
-    if first is None:
+    def value_at(point: torch.Tensor) -> float:
+        for seen_point, value, _ in seen:
+            if torch.equal(seen_point, point):
+                return float(value)
         with torch.no_grad():
-            first = float(objective(x))
+            return float(objective(point))
+
+    if first is None:  # with its gradient, which the first step then reads from `seen`
+        with torch.enable_grad():
+            first = float(closure().detach())
     if not math.isfinite(first):
         raise FloatingPointError
     if first < floor:
@@ -93,8 +111,7 @@ def minimise(objective: Callable[[torch.Tensor], torch.Tensor], start: torch.Ten
             for _ in range(chunk):
                 opt.step(closure)
             done += chunk
-        with torch.no_grad():
-            loss = float(objective(x))
+        loss = value_at(x.detach())
         if not math.isfinite(loss) or loss > 1e3 * max(first, 1e-12):
             raise FloatingPointError
         if previous - loss <= tolerance * abs(previous):
@@ -107,7 +124,8 @@ def _solve(objective: Callable[[torch.Tensor], torch.Tensor],
            candidates: Sequence[torch.Tensor], what: str, **options) -> tuple:
     """:func:`minimise` from the best of the ``candidates`` starts, retried with the next of
     :data:`ATTEMPTS` on a divergence. Returns (x, iterations, retries)."""
-    start, first = _best_start(objective, candidates)
+    start, first = (_best_start(objective, candidates) if len(candidates) > 1
+                    else (candidates[0], None))
     for retry, (optimizer, step) in enumerate(ATTEMPTS):
         try:
             return (*minimise(objective, start, optimizer=optimizer, step=step, first=first,
