@@ -77,21 +77,23 @@ def minimise(objective: Callable[[torch.Tensor], torch.Tensor], start: torch.Ten
     # and served as they were (the same numbers; two to three fewer evaluations a level)
     seen: deque[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = deque(maxlen=32)
 
+    def evaluated(point: torch.Tensor):
+        """(loss, gradient) of an evaluation made at ``point``, or None."""
+        return next(((value, grad) for p, value, grad in seen if torch.equal(p, point)), None)
+
     def closure():
         opt.zero_grad()
-        for point, value, grad in seen:
-            if torch.equal(point, x):
-                x.grad = grad.clone()
-                return value
+        if (known := evaluated(x)) is not None:
+            x.grad = known[1].clone()
+            return known[0]
         loss = objective(x)
         loss.backward()
         seen.append((x.detach().clone(), loss.detach(), x.grad.detach().clone()))
         return loss
 
     def value_at(point: torch.Tensor) -> float:
-        for seen_point, value, _ in seen:
-            if torch.equal(seen_point, point):
-                return float(value)
+        if (known := evaluated(point)) is not None:
+            return float(known[0])
         with torch.no_grad():
             return float(objective(point))
 
