@@ -459,3 +459,60 @@ def test_depth_below_surface_equal_and_unequal_voxel_sides():
     depth = depth_below_surface(slab, np.array([1.0, 1.0, 3.0]))
     assert depth[8, 8, 2] == pytest.approx(1.5)   # one slice in: 3 mm less half a slice
     assert depth[2, 8, 4] == pytest.approx(0.5)   # one pixel in: 1 mm less half a pixel
+
+
+def test_distinct_values_are_counted_as_numpy_counts_them():
+    from bladder4d.geometry import count_distinct
+
+    rng = np.random.default_rng(2)
+    for size, high in ((0, 5), (1, 5), (1000, 30), (5000, 10**12)):
+        keys = rng.integers(0, high, size=size)
+        assert count_distinct(keys) == len(np.unique(keys))
+
+
+def test_finer_grid_reads_the_exact_depth_only_where_the_interpolation_needs_it():
+    """The finer grid from the depth at the voxels whose value the interpolation reads equals
+    the one from the full depth fields (two exact distance transforms) on thick and doubly
+    thick slices; on 1 x 1 x 3 mm voxels, where centres across the slices and in plane can be
+    equally near, the depth is the smallest that the equidistant nearest centres give."""
+    from scipy import ndimage
+
+    from bladder4d.mesh.surface import (
+        _linear_along,
+        _signed_depth_where_interpolated,
+        bounding_box,
+        depth_below_surface,
+        finer_grid,
+        finer_split,
+    )
+
+    rng = np.random.default_rng(4)
+    field = ndimage.gaussian_filter(rng.random((34, 30, 26)), 2.5)
+    blob = field > np.quantile(field, 0.6)
+    turn = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    for sides in ((0.9, 0.9, 4.0), (0.8, 0.8, 5.0), (1.2, 2.9, 3.7)):
+        affine = np.eye(4)
+        affine[:3, :3] = turn * sides
+        fine, fine_affine = finer_grid(blob, affine)
+        spacing = np.array(sides)
+        split = finer_split(spacing, 2.0)
+        part = blob[bounding_box(blob, pad=2)]
+        full = depth_below_surface(part, spacing) - depth_below_surface(~part, spacing)
+        for axis in np.nonzero(split > 1)[0]:
+            full = _linear_along(full, int(axis), int(split[axis]))
+        assert fine.shape == full.shape and (fine == (full > 0)).all()
+        assert abs(fine.sum() * abs(np.linalg.det(fine_affine[:3, :3]))
+                   - blob.sum() * np.prod(sides)) < 0.05 * blob.sum() * np.prod(sides)
+    spacing = np.array([1.0, 1.0, 3.0])
+    part = np.pad(blob[:16, :14, :12], 2)
+    signed = _signed_depth_where_interpolated(part, spacing, np.array([False, False, True]))
+    read = np.argwhere(np.abs(signed) != 1.0)
+    assert len(read) > 100
+    everywhere = np.argwhere(np.ones(part.shape, dtype=bool))
+    for voxel in read[::7]:
+        offsets = everywhere[part[tuple(everywhere.T)] != part[tuple(voxel)]] - voxel
+        dist = np.sqrt(((offsets * spacing) ** 2).sum(1))
+        tied = offsets[dist < dist.min() + 1e-9]
+        expected = min(dist.min() * (1 - 0.5 / np.sqrt((t**2).sum())) for t in tied)
+        assert abs(signed[tuple(voxel)]) == pytest.approx(expected, abs=1e-9)
+        assert (signed[tuple(voxel)] > 0) == part[tuple(voxel)]

@@ -12,7 +12,12 @@ import numpy as np
 
 from bladder4d.config import MAX_VERTICES
 from bladder4d.errors import BadInput
-from bladder4d.geometry import TriangleSurface, quads_to_triangles, surface_area
+from bladder4d.geometry import (
+    TriangleSurface,
+    euler_characteristic,
+    quads_to_triangles,
+    surface_area,
+)
 from bladder4d.mesh.quadmesh import QuadMesh, vertex_normals
 
 log = logging.getLogger("bladder4d")
@@ -183,8 +188,7 @@ def quad_remesh(
     """
     started = time.perf_counter()
     surface = TriangleSurface(verts, tris)
-    expected_chi = len(verts) - len(np.unique(np.sort(np.concatenate(
-        [tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1), axis=0)) + len(tris)
+    expected_chi = euler_characteristic(verts, tris)
     vertices = vertex_goal(verts, tris, vertices=vertices, edge_length=edge_length, name=name)
     if vertices > 20_000:
         log.warning("%s: remeshing to about %s vertices (Instant Meshes; a large mesh takes "

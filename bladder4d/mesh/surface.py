@@ -211,6 +211,65 @@ def _linear_along(values: np.ndarray, axis: int, k: int) -> np.ndarray:
     return lo + weight * (hi - lo)
 
 
+def _signed_depth_where_interpolated(part: np.ndarray, spacing: np.ndarray,
+                                     split: np.ndarray) -> np.ndarray:
+    """The signed depth below the surface of ``part`` (X, Y, Z) bool (mm, > 0 inside: as
+    :func:`depth_below_surface` inside minus the same outside, the array's surroundings taken
+    as outside for the inside and as inside for the outside) where :func:`finer_grid` needs
+    its value, and +-1 elsewhere (float64).
+
+    Multilinear interpolation along the ``split`` axes (3,) bool followed by a threshold at 0
+    reads a voxel's value only where one of the cells of 2^k voxels it belongs to (k split
+    axes) holds both signs; elsewhere the sign alone decides. Those voxels have an opposite
+    voxel within R = the norm of the split axes' voxel sides, so each one's nearest opposite
+    voxel centre is found among the offsets within R: tens of vectorised comparisons instead
+    of two exact distance transforms of the box (several times the cost on thick slices).
+    """
+    spacing = np.asarray(spacing, dtype=np.float64)
+    padded = np.pad(part, 1)
+    shape = part.shape
+    # the voxels with an opposite neighbour among the 3^k - 1 of the split axes
+    needed = np.zeros(shape, dtype=bool)
+    steps = [(-1, 0, 1) if s else (0,) for s in split]
+    for offset in np.stack(np.meshgrid(*steps, indexing="ij"), -1).reshape(-1, 3):
+        if not offset.any():
+            continue
+        window = tuple(slice(1 + o, 1 + o + n) for o, n in zip(offset, shape, strict=True))
+        needed |= padded[window] != part
+    # beyond the box: the border layer counts as opposite on both sides (the distance
+    # transforms' padding), positions further out are never within R of a needed voxel
+    inside_side = np.pad(part, 1, constant_values=False)
+    outside_side = np.pad(part, 1, constant_values=True)
+    index = np.nonzero(needed)
+    is_in = part[index]
+    radius = float(np.sqrt((spacing[np.asarray(split)] ** 2).sum()))
+    reach = np.floor(radius / spacing + 1e-9).astype(int)
+    grid = np.stack(np.meshgrid(*[np.arange(-r, r + 1) for r in reach], indexing="ij"),
+                    -1).reshape(-1, 3)
+    length = np.sqrt(((grid * spacing) ** 2).sum(1))
+    steps = (grid**2).sum(1)
+    within = (length <= radius * (1 + 1e-9)) & (steps > 0)
+    grid, length, steps = grid[within], length[within], steps[within]
+    # nearest first, and of equidistant centres the one fewest steps away (the largest half
+    # step, the smallest depth: on 1 x 1 x 3 mm voxels a centre 3 mm across the slices and one
+    # 3 mm in plane are equally near, the surface 1.5 and 2.5 mm away): the first one wins
+    order = np.lexsort((steps, np.round(length / radius, 9)))
+    best = np.full(len(is_in), np.inf)
+    steps_sq = np.zeros(len(is_in))
+    for offset, dist, count in zip(grid[order], length[order], steps[order], strict=True):
+        at = tuple(np.clip(index[d] + 1 + offset[d], 0, shape[d] + 1) for d in range(3))
+        opposite = np.where(is_in, ~inside_side[at], outside_side[at])
+        new = opposite & (dist < best * (1 - 1e-9))
+        best[new] = dist
+        steps_sq[new] = float(count)
+    # as depth_below_surface: the half step towards the nearest opposite centre taken off
+    inv = np.sqrt(steps_sq) / np.maximum(best, 1e-12)
+    depth = best - 0.5 / np.maximum(inv, 1e-12)
+    signed = np.where(part, 1.0, -1.0)
+    signed[index] = np.where(is_in, depth, -depth)
+    return signed
+
+
 def finer_grid(mask: np.ndarray, affine: np.ndarray, *,
                max_ratio: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
     """The mask (X, Y, Z) bool with every axis whose voxels are longer than ``max_ratio``
@@ -222,7 +281,9 @@ def finer_grid(mask: np.ndarray, affine: np.ndarray, *,
     interpolated linearly at the finer centres and thresholded at 0: between two thick slices
     the surface moves continuously instead of by whole slices (shape-based interpolation),
     which is what the feature's erosion and streamlines and the tracking's contours then see.
-    Works on the mask's bounding box (two voxels around).
+    The depth is found only at the voxels that the interpolation reads
+    (:func:`_signed_depth_where_interpolated`). Works on the mask's bounding box (two voxels
+    around).
     """
     spacing = voxel_sizes(affine)
     split = finer_split(spacing, max_ratio)
@@ -230,7 +291,7 @@ def finer_grid(mask: np.ndarray, affine: np.ndarray, *,
         return mask, affine
     box = bounding_box(mask, pad=2)
     part = mask[box]
-    signed = depth_below_surface(part, spacing) - depth_below_surface(~part, spacing)
+    signed = _signed_depth_where_interpolated(part, spacing, split > 1)
     for axis in np.nonzero(split > 1)[0]:
         signed = _linear_along(signed, int(axis), int(split[axis]))
     fine = signed > 0

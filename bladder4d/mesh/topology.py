@@ -14,7 +14,7 @@ import numpy as np
 from scipy import ndimage
 
 from bladder4d.errors import BadInput
-from bladder4d.geometry import surface_area
+from bladder4d.geometry import euler_characteristic, surface_area
 from bladder4d.io.nifti import subgrid_affine, voxel_sizes
 from bladder4d.mesh.surface import (
     bounding_box,
@@ -28,13 +28,6 @@ from bladder4d.mesh.surface import (
 log = logging.getLogger("bladder4d")
 
 TOPOLOGY_MODES = ("auto", "sphere", "keep")
-
-
-def euler_characteristic(verts: np.ndarray, tris: np.ndarray) -> int:
-    """V - E + F of a triangle surface (2 for a sphere, 0 for a torus, 2 - 2g for genus g)."""
-    edges = np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1)
-    n_edges = len(np.unique(edges[:, 0].astype(np.int64) * len(verts) + edges[:, 1]))
-    return int(len(verts) - n_edges + len(tris))
 
 
 MAX_CHANGE = 0.2  # a repair may change at most this fraction of the organ's voxels
