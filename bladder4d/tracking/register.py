@@ -256,10 +256,11 @@ def register(
     same mm coordinates and on the same absolute cells (:class:`Target`); or one pair of
     summaries per attachment width (coarser cells for the wider kernels).
 
-    1. Affine start (``affine_start``): x -> A x + b minimising the attachment plus
-       ``affine_regularity`` times the mean square of its twelve numbers in mm (the columns of
-       A - I scaled by the organ's rms radius, and b): the prior that settles what the
-       attachment cannot see, such as a rotation of a nearly round organ. From the identity or
+    1. Affine start (``affine_start``): x -> A x + b minimising the attachment at the widest
+       of ``attachment_widths_mm`` plus ``affine_regularity`` times the mean square of its
+       twelve numbers in mm (the columns of A - I scaled by the organ's rms radius, and b):
+       the prior that settles what the attachment cannot see, such as a rotation of a nearly
+       round organ. From the identity or
        the warm start ``affine`` (4, 4), whichever fits better. With ``affine_robust``, then
        refit so that a local change of shape does not bend it (:func:`robust_affine`).
     2. LDDMM: momenta at the moved ``controls`` (C, 3) mm minimising
@@ -269,9 +270,9 @@ def register(
        ``momenta`` (C, 3), whichever fits better. The source's cells ride on the flow, their
        varifold tensors carried by its Jacobians (:func:`transported`).
 
-    Each stage runs over ``attachment_widths_mm``, coarse to fine, each until the relative
-    decrease of the loss is below ``tolerance`` or after ``max_iterations`` L-BFGS
-    iterations. ``points`` (N, 3) mm (default: the controls) are carried by the final flow.
+    The LDDMM runs over ``attachment_widths_mm``, coarse to fine; each stage and level until
+    the relative decrease of the loss is below ``tolerance`` or after ``max_iterations``
+    L-BFGS iterations. ``points`` (N, 3) mm (default: the controls) are carried by the final flow.
     When the two contours are equal, the identity is the optimum, and the result.
     """
     attach = ATTACHMENTS[attachment]
@@ -295,16 +296,17 @@ def register(
                              matrix[:3, :3].expand(len(c0), 3, 3)))
 
     if affine_start:
-        for level, width in enumerate(attachment_widths_mm):
-            def fit(p, w=width, lv=level):
-                centres, tensors, _ = affinely(p, lv)
-                return (attach(centres, tensors, targets[lv], w)
-                        + affine_regularity * p.pow(2).mean())
+        # at the widest attachment only: the global motion; at the finest (the voxel scale of
+        # a small organ) twelve numbers would also follow the contour's staircase, a shear or
+        # turn along the surface (README: measured on 50 cases)
+        def fit(p):
+            centres, tensors, _ = affinely(p, 0)
+            return (attach(centres, tensors, targets[0], attachment_widths_mm[0])
+                    + affine_regularity * p.pow(2).mean())
 
-            candidates = [params] if level else [identity] + (
-                [_as_params(affine.to(dtype), radius)] if affine is not None else [])
-            params, its, tries = _solve(fit, candidates, "the affine start", **stop)
-            iterations, retries = iterations + its, retries + tries
+        candidates = [identity] + ([_as_params(affine.to(dtype), radius)]
+                                   if affine is not None else [])
+        params, iterations, retries = _solve(fit, candidates, "the affine start", **stop)
         if affine_robust:
             params = robust_affine(sources[-1], targets[-1], params, radius=radius,
                                    rotation_prior=affine_regularity,
