@@ -64,24 +64,37 @@ class ShootingRHS(torch.autograd.Function):
     @staticmethod
     def backward(ctx, a, b, c):
         q, mu, x, k, w, g = ctx.saved_tensors
-        return (*_geodesic_backward(q, mu, x, k, w, g, a, b, g * (c @ mu.T), c, ctx.s), None)
+        return (*_geodesic_backward(q, mu, x, k, w, a, b, g * (c @ mu.T), thin_matmul(g.T, c),
+                                    ctx.s), None)
 
 
-def _geodesic_backward(q, mu, x, k, w, g, a, b, r, c, s):
-    """(d/dq, d/dmu, d/dx) of :class:`ShootingRHS` for cotangents a, b, c of dq, dmu, dx, with
-    R = ``r`` the factor of the derivative of G = K(x, q) (G * (c mu^T) there; the Jacobians
-    of :class:`JacobianRHS` add their own term to it), s = 1 / sigma^2."""
+def _with_ones(t: torch.Tensor) -> torch.Tensor:
+    """[t, 1] (n, k + 1): one product with it gives a matrix's product with t and its row sums."""
+    return torch.cat([t, t.new_ones((len(t), 1))], 1)
+
+
+def _geodesic_backward(q, mu, x, k, w, a, b, r, g_t_c, s):
+    """(d/dq, d/dmu, d/dx) of :class:`ShootingRHS` for cotangents a, b of dq, dmu, with
+    R = ``r`` the factor of the derivative of G = K(x, q) (G * (c mu^T) for the cotangent c of
+    dx; the Jacobians of :class:`JacobianRHS` add their own term to it), ``g_t_c`` = G^T c,
+    s = 1 / sigma^2. Each (M, N) and (N, N) matrix is read by as few products as can be (one
+    with [t, 1] gives M t and the row sums together): the passes over those matrices, not
+    the arithmetic, are the time."""
     s2 = 2 * s
     d = (b * q).sum(1, keepdim=True) - b @ q.T          # D_ij = b_i.q_i - b_i.q_j
     kd = k * d
-    grad_mu = k @ a + s2 * ((kd + kd.T) @ mu) + thin_matmul(g.T, c)
+    grad_mu = k @ a + s2 * ((kd + kd.T) @ mu) + g_t_c
     p = k * (a @ mu.T)
     wd = w * d
     sym = p + p.T + s2 * (wd + wd.T)
-    grad_q = (s2 * (w.sum(1, keepdim=True) * b - w @ b)
-              - s2 * (sym.sum(1, keepdim=True) * q - sym @ q)
-              + s2 * (thin_matmul(r.T, x) - r.sum(0)[:, None] * q))
-    grad_x = -s2 * (r.sum(1, keepdim=True) * x - thin_matmul(r, q))
+    w_b = w @ _with_ones(b)                             # W b and W 1
+    sym_q = sym @ _with_ones(q)
+    r_t_x = thin_matmul(r.T, _with_ones(x))             # R^T x and R^T 1
+    r_q = thin_matmul(r, _with_ones(q))                 # R q and R 1
+    grad_q = (s2 * (w_b[:, 3:] * b - w_b[:, :3])
+              - s2 * (sym_q[:, 3:] * q - sym_q[:, :3])
+              + s2 * (r_t_x[:, :3] - r_t_x[:, 3:] * q))
+    grad_x = -s2 * (r_q[:, 3:] * x - r_q[:, :3])
     return grad_q, grad_mu, grad_x
 
 
@@ -143,8 +156,9 @@ class JacobianRHS(torch.autograd.Function):
         n, m = len(q), len(x)
         k, w, dq, dmu = _rhs_terms(q, mu, sigma)
         g = gaussian(x, q, sigma)
-        dx = thin_matmul(g, mu)
-        moments = thin_matmul(g, (mu[:, :, None] * q[:, None, :]).reshape(n, 9))  # G mu q^T
+        # G mu and G (mu q^T) in one product
+        both = thin_matmul(g, torch.cat([mu, (mu[:, :, None] * q[:, None, :]).reshape(n, 9)], 1))
+        dx, moments = both[:, :3], both[:, 3:]
         grad_v = (-2.0 / sigma**2) * (dx[:, :, None] * x[:, None, :] - moments.view(m, 3, 3))
         ctx.save_for_backward(q, mu, x, jac, k, w, g, dx, grad_v)
         ctx.s = 1.0 / sigma**2
@@ -160,11 +174,15 @@ class JacobianRHS(torch.autograd.Function):
         big_e = cj @ jac.transpose(-1, -2)                                  # (M, 3, 3)
         e = (big_e @ x[:, :, None]).squeeze(-1)                             # (M, 3)
         mq = (mu[:, :, None] * q[:, None, :]).reshape(n, 9)
-        h = e @ mu.T - big_e.reshape(m, 9) @ mq.T                           # (M, N)
-        ge = thin_matmul(g.T, big_e.reshape(m, 9)).reshape(n, 3, 3)         # sum_m G_mi E_m
-        grad_q, grad_mu, grad_x = _geodesic_backward(q, mu, x, k, w, g, a, b,
-                                                     g * (c @ mu.T - s2 * h), c, ctx.s)
-        grad_mu = grad_mu - s2 * (thin_matmul(g.T, e) - (ge @ q[:, :, None]).squeeze(-1))
+        # R = G * (c mu^T - 2s H) = G * ([c - 2s e, 2s E] [mu, mu q^T]^T): one product
+        r = g * (torch.cat([c - s2 * e, s2 * big_e.reshape(m, 9)], 1)
+                 @ torch.cat([mu, mq], 1).T)
+        # G^T c, G^T e and sum_m G_mi E_m in one product
+        g_t = thin_matmul(g.T, torch.cat([c, e, big_e.reshape(m, 9)], 1))
+        ge = g_t[:, 6:].reshape(n, 3, 3)
+        grad_q, grad_mu, grad_x = _geodesic_backward(q, mu, x, k, w, a, b, r, g_t[:, :3],
+                                                     ctx.s)
+        grad_mu = grad_mu - s2 * (g_t[:, 3:6] - (ge @ q[:, :, None]).squeeze(-1))
         grad_q = grad_q + s2 * (ge.transpose(-1, -2) @ mu[:, :, None]).squeeze(-1)
         grad_x = grad_x - s2 * (big_e.transpose(-1, -2) @ dx[:, :, None]).squeeze(-1)
         return grad_q, grad_mu, grad_x, grad_v.transpose(-1, -2) @ cj, None
