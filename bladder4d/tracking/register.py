@@ -260,9 +260,9 @@ def register(
        of ``attachment_widths_mm`` plus ``affine_regularity`` times the mean square of its
        twelve numbers in mm (the columns of A - I scaled by the organ's rms radius, and b):
        the prior that settles what the attachment cannot see, such as a rotation of a nearly
-       round organ. From the identity or
-       the warm start ``affine`` (4, 4), whichever fits better. With ``affine_robust``, then
-       refit so that a local change of shape does not bend it (:func:`robust_affine`).
+       round organ. From the identity or the warm start ``affine`` (4, 4), whichever fits
+       better. With ``affine_robust``, then refit so that a local change of shape does not
+       bend it (:func:`robust_affine`).
     2. LDDMM: momenta at the moved ``controls`` (C, 3) mm minimising
        attachment(flow(A source + b), target) + ``regularity`` * mu^T K(q, q) mu / C, with the
        Gaussian deformation kernel of ``kernel_width_mm`` (K = exp(-|x-y|^2 / sigma^2)) and the
@@ -272,7 +272,8 @@ def register(
 
     The LDDMM runs over ``attachment_widths_mm``, coarse to fine; each stage and level until
     the relative decrease of the loss is below ``tolerance`` or after ``max_iterations``
-    L-BFGS iterations. ``points`` (N, 3) mm (default: the controls) are carried by the final flow.
+    L-BFGS iterations. ``points`` (N, 3) mm (default: the controls) are carried by the final
+    flow.
     When the two contours are equal, the identity is the optimum, and the result.
     """
     attach = ATTACHMENTS[attachment]
