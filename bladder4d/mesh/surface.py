@@ -226,20 +226,19 @@ def _signed_depth_where_interpolated(part: np.ndarray, spacing: np.ndarray,
     of two exact distance transforms of the box (several times the cost on thick slices).
     """
     spacing = np.asarray(spacing, dtype=np.float64)
-    padded = np.pad(part, 1)
     shape = part.shape
-    # the voxels with an opposite neighbour among the 3^k - 1 of the split axes
-    needed = np.zeros(shape, dtype=bool)
-    steps = [(-1, 0, 1) if s else (0,) for s in split]
-    for offset in np.stack(np.meshgrid(*steps, indexing="ij"), -1).reshape(-1, 3):
-        if not offset.any():
-            continue
-        window = tuple(slice(1 + o, 1 + o + n) for o, n in zip(offset, shape, strict=True))
-        needed |= padded[window] != part
     # beyond the box: the border layer counts as opposite on both sides (the distance
     # transforms' padding), positions further out are never within R of a needed voxel
     inside_side = np.pad(part, 1, constant_values=False)
     outside_side = np.pad(part, 1, constant_values=True)
+    # the voxels with an opposite neighbour among the 3^k - 1 of the split axes
+    needed = np.zeros(shape, dtype=bool)
+    around = [(-1, 0, 1) if s else (0,) for s in split]
+    for offset in np.stack(np.meshgrid(*around, indexing="ij"), -1).reshape(-1, 3):
+        if not offset.any():
+            continue
+        window = tuple(slice(1 + o, 1 + o + n) for o, n in zip(offset, shape, strict=True))
+        needed |= inside_side[window] != part
     index = np.nonzero(needed)
     is_in = part[index]
     radius = float(np.sqrt((spacing[np.asarray(split)] ** 2).sum()))
