@@ -36,6 +36,9 @@ def main() -> None:
 @click.option("--voxel-size", type=(float, float, float), default=None, help="Voxel size in mm.")
 @click.option("--noise", type=click.FloatRange(0, 1), default=None,
               help="Probability of flipping a voxel near the boundary.")
+@click.option("--jitter", type=click.FloatRange(0), default=None,
+              help="Segmentation noise: rms mm of a smooth random offset of each frame's "
+                   "boundary (correlation length: phantom.jitter_length).")
 @click.option("--seed", type=int, default=None, help="Random seed of the noise.")
 @click.option("--from", "source", type=click.Path(path_type=Path), default=None,
               help="Move this organ mask (frame 0; --label of a label map) instead.")
@@ -43,8 +46,8 @@ def main() -> None:
               show_default=True, help="Known motion of --from (README: the presets).")
 @click.option("--label", type=int, default=None, help="Organ label of --from's label map.")
 @common
-def phantom(destination, truth, frames, period, shape, voxel_size, noise, seed, source, motion,
-            label, config_path, output, **_):
+def phantom(destination, truth, frames, period, shape, voxel_size, noise, jitter, seed, source,
+            motion, label, config_path, output, **_):
     """Write a 4D mask sequence with known motion (OUTPUT.nii.gz) and its truth file.
 
     By default a synthetic bladder-like organ; with --from, your own organ mask moved by a
@@ -52,7 +55,8 @@ def phantom(destination, truth, frames, period, shape, voxel_size, noise, seed, 
     """
     cfg = config_mod.load(config_path, {"phantom": {
         "frames": frames, "period": period, "shape": list(shape) if shape else None,
-        "voxel_size": list(voxel_size) if voxel_size else None, "noise": noise, "seed": seed}})
+        "voxel_size": list(voxel_size) if voxel_size else None, "noise": noise,
+        "jitter": jitter, "seed": seed}})
     target = Path(output) if output else destination
     if not str(target).endswith((".nii", ".nii.gz")):
         raise click.BadParameter("must end in .nii or .nii.gz", param_hint="OUTPUT")

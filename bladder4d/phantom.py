@@ -169,6 +169,12 @@ def make_frames(p: dict) -> tuple[np.ndarray, np.ndarray, Motion]:
     for t in range(motion.n_frames):
         level = reference_level(motion.inverse(world, t), p).reshape(shape)
         inside = level < 0
+        if p.get("jitter", 0.0) > 0:
+            # the quadric's level over its gradient's length: the depth below the surface
+            slope = np.linalg.norm(np.gradient(level, *p["voxel_size"]), axis=0)
+            inside = boundary_jitter(-level / np.maximum(slope, 1e-12), p["voxel_size"],
+                                     rms_mm=p["jitter"], length_mm=p["jitter_length"],
+                                     rng=rng)
         if p["noise"] > 0:
             # flip voxels whose centre lies within about one voxel of the surface
             near = np.abs(level) < 0.08
@@ -239,7 +245,9 @@ def organ_motion(mask: np.ndarray, affine: np.ndarray, preset: str, frames: int,
 
 def moving_frames(mask: np.ndarray, affine: np.ndarray, motion: Motion, *,
                   grid_affine: np.ndarray | None = None, smoothing_mm: float = 0.7,
-                  margin_mm: float = 6.0) -> tuple[np.ndarray, np.ndarray]:
+                  margin_mm: float = 6.0, jitter_mm: float = 0.0,
+                  jitter_length_mm: float = 5.0, flips: float = 0.0,
+                  seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Rasterise ``mask`` (X, Y, Z) on ``affine`` moved by every frame of ``motion``.
 
     Frame t is {x : m(Phi_t^-1(x)) > 0.5}, m the mask smoothed by a Gaussian of
@@ -248,6 +256,14 @@ def moving_frames(mask: np.ndarray, affine: np.ndarray, motion: Motion, *,
     (default ``affine``: the input's own grid, anisotropic or oblique as it is), cropped to
     the organ's extent over all frames plus ``margin_mm``. Returns (X', Y', Z', T) uint8
     frames and their (4, 4) affine.
+
+    Segmentation noise, drawn afresh for every frame (seeded by ``seed``: same seed, same
+    frames), as a segmentation's frame-to-frame variation: ``jitter_mm`` > 0 moves the
+    boundary along its normal by a smooth random offset of that rms (a Gaussian random field
+    of correlation length ``jitter_length_mm``; :func:`boundary_jitter` of
+    :func:`depth_from_smoothed`), and ``flips`` > 0 then
+    flips each voxel of the boundary layers with that probability (:func:`boundary_flips`).
+    The truth stays the motion: the noise is what tracking must not follow.
     """
     lattice = np.asarray(affine if grid_affine is None else grid_affine, dtype=np.float64)
     spacing = voxel_sizes(affine)
@@ -257,7 +273,7 @@ def moving_frames(mask: np.ndarray, affine: np.ndarray, motion: Motion, *,
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
                          for z in (lo[2], hi[2])])
     reach = np.concatenate([motion.forward(corners, t) for t in range(motion.n_frames)])
-    grow = margin_mm + float(np.abs(motion.amplitude).max())
+    grow = margin_mm + float(np.abs(motion.amplitude).max()) + 3 * jitter_mm
     ijk = apply_affine(np.linalg.inv(lattice), reach)
     steps = grow / np.sqrt((lattice[:3, :3] ** 2).sum(0))
     start = np.floor(ijk.min(0) - steps).astype(int)
@@ -267,9 +283,68 @@ def moving_frames(mask: np.ndarray, affine: np.ndarray, motion: Motion, *,
     grid = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
     world = apply_affine(out_affine, grid.reshape(-1, 3).astype(np.float64))
     to_source = np.linalg.inv(affine)
+    rng = np.random.default_rng(seed)
+    out_spacing = voxel_sizes(out_affine)
     frames = np.zeros((*shape, motion.n_frames), dtype=np.uint8)
     for t in range(motion.n_frames):
         source = apply_affine(to_source, motion.inverse(world, t))
-        values = ndimage.map_coordinates(field, source.T, order=1, cval=0.0)
-        frames[..., t] = (values > 0.5).reshape(shape)
+        values = ndimage.map_coordinates(field, source.T, order=1, cval=0.0).reshape(shape)
+        if jitter_mm > 0:
+            depth = depth_from_smoothed(values, smoothing_mm, out_spacing)
+            frame = boundary_jitter(depth, out_spacing, rms_mm=jitter_mm,
+                                    length_mm=jitter_length_mm, rng=rng)
+        else:
+            frame = values > 0.5
+        if flips > 0:
+            frame = boundary_flips(frame, flips, rng)
+        frames[..., t] = frame
     return frames, out_affine
+
+
+# the smoothed mask is read as a depth only this close to 0 and 1 (a depth of 3.7 sigmas)
+_DEPTH_CLIP = 1e-4
+
+
+def depth_from_smoothed(values: np.ndarray, smoothing_mm: float,
+                        spacing: np.ndarray) -> np.ndarray:
+    """Depth below the surface (mm, < 0 outside) of the 0.5 level of a mask smoothed by a
+    Gaussian of ``smoothing_mm``, sampled on a grid of ``spacing`` mm: sigma * Phi^-1(value)
+    near it (exact for a plane), farther than that 3.7 sigmas at least the distance to the
+    nearest grid point on the other side, so that no offset of a few sigmas lifts a speck
+    far from the organ."""
+    from scipy.special import ndtri
+
+    depth = smoothing_mm * ndtri(np.clip(values, _DEPTH_CLIP, 1 - _DEPTH_CLIP))
+    inside = values > 0.5
+    far = np.where(inside, ndimage.distance_transform_edt(inside, sampling=spacing),
+                   -ndimage.distance_transform_edt(~inside, sampling=spacing))
+    clipped = (values <= _DEPTH_CLIP) | (values >= 1 - _DEPTH_CLIP)
+    return np.where(clipped & (np.abs(far) > np.abs(depth)), far, depth)
+
+
+def boundary_jitter(depth_mm: np.ndarray, spacing: np.ndarray, *, rms_mm: float,
+                    length_mm: float, rng: np.random.Generator) -> np.ndarray:
+    """The mask (X, Y, Z) bool of a surface moved along its normal by a smooth random offset:
+    where the depth below the surface ``depth_mm`` (sampled on a grid of ``spacing`` mm) plus
+    the offset is positive. The offset is white noise smoothed by a Gaussian of ``length_mm``
+    (its correlation length), scaled to an rms of ``rms_mm``."""
+    sigma = length_mm / np.asarray(spacing, dtype=np.float64)
+    # periodic, so that the field's variance is the same everywhere: that of one filtered
+    # impulse's sum of squares, along each axis (the sample's own std would count the box's
+    # edges, and wander with the box's size)
+    noise = ndimage.gaussian_filter(rng.standard_normal(depth_mm.shape), sigma, mode="wrap")
+    variance = 1.0
+    for s in sigma:
+        impulse = np.zeros(2 * int(np.ceil(4 * s)) + 1)
+        impulse[len(impulse) // 2] = 1.0
+        variance *= float((ndimage.gaussian_filter1d(impulse, s, mode="constant") ** 2).sum())
+    return depth_mm + noise * (rms_mm / np.sqrt(variance)) > 0
+
+
+def boundary_flips(mask: np.ndarray, probability: float,
+                   rng: np.random.Generator) -> np.ndarray:
+    """``mask`` (X, Y, Z) bool with each voxel of its two boundary layers (inside voxels with
+    an outside face neighbour, and the outside voxels next to them) flipped with
+    ``probability``."""
+    layer = mask ^ ndimage.binary_erosion(mask) | (ndimage.binary_dilation(mask) & ~mask)
+    return mask ^ (layer & (rng.random(mask.shape) < probability))

@@ -2,7 +2,8 @@
 
     python scripts/bench_track_real.py [--organs heart,liver,brain,kidney]
         [--motions still,breathing,large,contraction,twist] [--frames 5] [--threads 2]
-        [--config FILE] [--ants ~/ants-env/bin/python] [--deformetrica ~/dfca-env/bin/python]
+        [--config FILE] [--jitter MM] [--ants ~/ants-env/bin/python]
+        [--deformetrica ~/dfca-env/bin/python]
 
 Each organ of the frog label map (../shared/data/frog, 1 x 1 x 1.5 mm) is cleaned (largest
 component, topology repair as `bladder4d mesh` does it) and moved by each preset of
@@ -27,7 +28,9 @@ at the peak. With
 --ants / --deformetrica (their own virtual environments, ../shared/peers), the same mesh
 vertices are carried by ANTs SyN and by Deformetrica (the authors' settings, kernel width 8,
 15 time points, PointCloud on at most 4000 boundary voxel centres) on the pair 0 -> peak, scored
-against the same truth, with their seconds per pair.
+against the same truth, with their seconds per pair. With --jitter, every frame (frame 0, which
+the mesh is made from, included) carries segmentation noise, which the truth does not: the
+still frames then differ, and the peers run on them too.
 """
 
 import argparse
@@ -146,6 +149,9 @@ def main() -> None:
     ap.add_argument("--grid", default=None,
                     help="one grid for every organ instead of its own, e.g. 'oblique "
                          "0.9x0.9x4' or 'oblique 0.8x0.8x5' (thick slices)")
+    ap.add_argument("--jitter", type=float, default=0.0,
+                    help="segmentation noise: each frame's boundary moved by a smooth random "
+                         "offset of this rms, mm (`phantom --jitter`; correlation length 5 mm)")
     ap.add_argument("--config", default=None)
     ap.add_argument("--ants", default=None, help="python of ANTs' venv (antspyx)")
     ap.add_argument("--deformetrica", default=None, help="python of Deformetrica's venv")
@@ -172,7 +178,8 @@ def main() -> None:
             n = 3 if motion == "still" else args.frames
             known = phantom.organ_motion(mask, mask_affine, motion, n, 2 * (n - 1))
             frames, out_affine = phantom.moving_frames(mask, mask_affine, known,
-                                                       grid_affine=lattice(grid))
+                                                       grid_affine=lattice(grid),
+                                                       jitter_mm=args.jitter)
             with tempfile.TemporaryDirectory() as tmp:
                 tmp = Path(tmp)
                 nib.save(nib.Nifti1Image(frames, out_affine), str(tmp / "seq.nii.gz"))
@@ -206,7 +213,7 @@ def main() -> None:
                             "max_iterations": 100,
                             "target_1": subsample(boundary_voxel_centres(
                                 frames[..., peak] > 0, out_affine), args.deformetrica_points)})):
-                    if python is None or motion == "still":
+                    if python is None or (motion == "still" and not args.jitter):
                         row += " – |"
                         continue
                     moved, seconds = run_peer(python, script, arrays, tmp, args.threads)

@@ -213,6 +213,22 @@ def test_the_quality_record_measures_what_the_mesh_cuts_off():
                                                              abs=0.05)
 
 
+def test_an_organ_cut_by_the_field_of_view_is_meshed_and_named(caplog):
+    """A ball whose top the image's last slices cut off: meshed closed (flat there), counted
+    in the quality record and named in a warning; the whole ball is not."""
+    from bladder4d.mesh.build import mesh_mask
+    from tests.conftest import ball
+
+    organ = ball(32, 11.0)
+    whole, whole_record = mesh_mask(organ, np.eye(4), vertices=200, name="whole")
+    with caplog.at_level("WARNING", logger="bladder4d"):
+        cut, record = mesh_mask(organ[:, :, :24], np.eye(4), vertices=200, name="cut")
+    assert whole_record["border_voxels"] == 0 and "whole: the organ reaches" not in caplog.text
+    assert record["border_voxels"] == int(organ[:, :, 23].sum())
+    assert "cut: the organ reaches the image border" in caplog.text
+    assert cut.euler_characteristic == 2 and cut.vertices[:, 2].max() <= 23.5
+
+
 def _porous_shell(n: int = 40) -> tuple[np.ndarray, np.ndarray]:
     """The 3-voxel wall of a domed ball, open at both ends along z (openings of radius 4, as
     a stomach's are) with four pores through it, and the solid the wall bounds (its lumen

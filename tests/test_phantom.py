@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from scipy import ndimage
 from scipy.linalg import polar
 
 from bladder4d import phantom
@@ -93,7 +94,54 @@ def test_phantom_from_a_users_mask_on_the_command_line(tmp_path):
     assert seq.n_frames == 3 and np.allclose(seq.spacing, [1.0, 1.0, 2.0])
     truth = read_stage(tmp_path / "seq_truth.h5", "phantom_truth")
     assert np.abs(truth["motion/drift"][2]).max() > 3.0
+    # segmentation noise on the user's mask: smooth jitter and flips, the truth unchanged
+    noisy = CliRunner().invoke(main, ["phantom", str(tmp_path / "noisy.nii.gz"), "--from",
+                                      str(tmp_path / "organ.nii.gz"), "--motion", "large",
+                                      "--frames", "3", "--period", "4", "--jitter", "0.5",
+                                      "--noise", "0.1", "--seed", "2", "-q"])
+    assert noisy.exit_code == 0, noisy.output
+    noisy_truth = read_stage(tmp_path / "noisy_truth.h5", "phantom_truth")
+    assert np.array_equal(noisy_truth["motion/drift"], truth["motion/drift"])
+    rough = open_sequence(tmp_path / "noisy.nii.gz")
+    clean_surface = TriangleSurface(*mask_surface(seq.frame(2), seq.affine))
+    offset = clean_surface.distance(mask_surface(rough.frame(2), rough.affine)[0]).mean()
+    assert 0.2 < offset < 1.0  # moved, by about the jitter's rms and the flips
     bad = CliRunner().invoke(main, ["phantom", str(tmp_path / "x.nii.gz"), "--from",
                                     str(tmp_path / "missing.nii.gz")])
     assert bad.exit_code == 1 and "file not found" in bad.output
     assert not (tmp_path / "x.nii.gz").exists()
+
+
+def test_segmentation_jitter_moves_the_boundary_by_its_rms_and_nothing_else():
+    """`phantom --jitter`: each frame's boundary moved along its normal by a smooth random
+    offset of the given rms (measured radially on a ball at 0.6 mm voxels, where the binary
+    surface alone is within ~0.1 mm), different in every frame, the same for the same seed,
+    and no speck away from the organ."""
+    from bladder4d.mesh import mask_surface
+
+    h, radius = 0.6, 20.0
+    n = int(2 * (radius + 6) / h)
+    centred = (np.indices((n, n, n)) + 0.5) * h - n * h / 2
+    ball = (centred**2).sum(0) <= radius**2
+    affine = np.diag([h, h, h, 1.0])
+    affine[:3, 3] = h / 2 - n * h / 2
+    still = phantom.organ_motion(ball, affine, "still", 3, 4)
+    plain, plain_affine = phantom.moving_frames(ball, affine, still)
+    rms = {}
+    for jitter in (0.0, 0.6):
+        frames, out_affine = phantom.moving_frames(ball, affine, still, jitter_mm=jitter, seed=3)
+        again, _ = phantom.moving_frames(ball, affine, still, jitter_mm=jitter, seed=3)
+        assert np.array_equal(frames, again)
+        offsets = []
+        for t in range(3):
+            mask = frames[..., t] > 0
+            assert ndimage.label(mask)[1] == 1  # one component: no speck lifted far away
+            vertices, _ = mask_surface(mask, out_affine)
+            offsets.append(np.linalg.norm(vertices, axis=1) - radius)  # centred at 0
+        rms[jitter] = float(np.sqrt(np.mean(np.concatenate(offsets) ** 2)))
+        if jitter == 0:
+            assert np.array_equal(frames, plain) and np.allclose(out_affine, plain_affine)
+        else:
+            assert not np.array_equal(frames[..., 0], frames[..., 1])
+    assert rms[0.0] < 0.15
+    assert 0.48 < np.sqrt(rms[0.6] ** 2 - rms[0.0] ** 2) < 0.72

@@ -384,6 +384,35 @@ def test_a_frame_whose_segmentation_failed_is_named(tmp_path, caplog):
     assert volume[2] < volume[1] / 2 and volume[3] > 2 * volume[2]
 
 
+def test_frames_where_the_organ_leaves_the_field_of_view_are_named(tmp_path, caplog):
+    """An organ that drifts out through the image's top face is cut there: those frames (and
+    no others) are named in one warning and counted in the track file."""
+    import nibabel as nib
+
+    from bladder4d import phantom
+    from bladder4d.mesh.surface import border_voxels
+    from tests.conftest import ball, quick_config
+
+    assert border_voxels(ball(12, 4.0)) == 0 and border_voxels(np.ones((3, 4, 5), bool)) == 54
+    organ = ball(36, 11.0)
+    affine = np.diag([1.0, 1.0, 1.5, 1.0])
+    frames, out_affine = phantom.moving_frames(
+        organ, affine, phantom.organ_motion(organ, affine, "large", 5, 8))
+    top = [int(np.nonzero(frames[..., t].any((0, 1)))[0].max()) for t in range(5)]
+    assert top[0] < top[-1]  # the drift lifts it
+    frames = frames[:, :, : top[0] + 2]  # the field of view ends a slice above frame 0
+    cut = [t for t in range(5) if frames[:, :, -1, t].any()]
+    assert 0 not in cut and 4 in cut
+    nib.save(nib.Nifti1Image(frames, out_affine), str(tmp_path / "seq.nii.gz"))
+    with caplog.at_level("WARNING", logger="bladder4d"):
+        pipeline.track_stage(tmp_path / "seq.nii.gz", tmp_path / "t.h5", quick_config(), None,
+                             None, None, False, False)
+    listed = ", ".join(map(str, cut))
+    assert f"reaches the image border on {len(cut)} frame(s): {listed}: cut" in caplog.text
+    counted = read_stage(tmp_path / "t.h5", "track")["diagnostics/border_voxels"]
+    assert [t for t in range(5) if counted[t] > 0] == cut
+
+
 def test_a_resumed_run_repairs_its_frames_as_an_uninterrupted_one(tmp_path):
     """Frames of a thick-slice kidney need closings of their own; a resumed run must give
     them the same repair (the first frame's tried first, closings only) as a run that was

@@ -11,7 +11,7 @@ from bladder4d.errors import BadInput
 from bladder4d.io.nifti import voxel_sizes
 from bladder4d.mesh.quadmesh import QuadMesh
 from bladder4d.mesh.remesh import quad_remesh, vertex_goal
-from bladder4d.mesh.surface import solid_surface
+from bladder4d.mesh.surface import border_voxels, solid_surface
 from bladder4d.mesh.topology import describe_repair, organ_surface
 
 log = logging.getLogger("bladder4d")
@@ -60,7 +60,8 @@ def mesh_mask(
     Returns
     -------
     (mesh, record): the record holds the mesh quality (vertices, quads, valences, distance
-    to the unsmoothed marching-cubes surface in mm, seconds), the voxel size and the
+    to the unsmoothed marching-cubes surface in mm, seconds), the voxel size, the organ's
+    voxels on the image border (``border_voxels``: cut by the field of view) and the
     topology repair (``topology_repair``: voxels changed, Euler characteristic before and
     after, largest change in mm). Raises BadInput when no valid mesh can be made.
     """
@@ -103,6 +104,10 @@ def mesh_mask(
             mesh, record = remesh(solid, verts, tris)
     if repair["voxels_changed"]:
         log.warning("%s: %s", name, describe_repair(repair))
+    record["border_voxels"] = border_voxels(solid)
+    if record["border_voxels"]:
+        log.warning("%s: the organ reaches the image border (%d voxels): cut by the field of "
+                    "view, its surface there is the border's", name, record["border_voxels"])
     if record["surface_to_mesh_max_mm"] > CUT_OFF_EDGES * record["mean_edge_mm"]:
         log.warning("%s: parts of the organ lie up to %.0f mm from the mesh (95 %% within "
                     "%.1f mm): thinner than its %.1f mm edges; more vertices follow them",

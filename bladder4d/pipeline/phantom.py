@@ -20,7 +20,8 @@ def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = 
     Without ``source``: the analytic bladder-like phantom of ``[phantom]``. With ``source`` (a
     mask, frame 0 of it, or ``label`` of a label map): that organ moved by the ``motion``
     preset of :data:`bladder4d.phantom.MOTIONS`, on the source's own grid (cropped to the
-    organ's reach), for ``[phantom]`` frames and period.
+    organ's reach), for ``[phantom]`` frames and period. Both get the segmentation noise of
+    ``[phantom]`` (``jitter`` mm of smooth boundary offset, ``noise`` voxel flips).
     """
     p = config["phantom"]
     check_outputs([output, truth], [source])
@@ -37,7 +38,9 @@ def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = 
         seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
         solid, _, _ = organ_of_frame(seq, config, 0, source)
         known = phantom_mod.organ_motion(solid, seq.affine, motion, p["frames"], p["period"])
-        frames, affine = phantom_mod.moving_frames(solid, seq.affine, known)
+        frames, affine = phantom_mod.moving_frames(
+            solid, seq.affine, known, jitter_mm=p["jitter"], jitter_length_mm=p["jitter_length"],
+            flips=p["noise"], seed=p["seed"])
         sources = [source, output]
     img = nib.Nifti1Image(frames, affine)
     img.header.set_xyzt_units("mm", "sec")

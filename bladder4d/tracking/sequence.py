@@ -14,7 +14,7 @@ from bladder4d.errors import BadInput, RunFailed
 from bladder4d.geometry import TriangleSurface
 from bladder4d.io.nifti import Sequence, voxel_sizes
 from bladder4d.mesh import QuadMesh, inverted_faces
-from bladder4d.mesh.surface import finer_grid, finer_split, solid_surface
+from bladder4d.mesh.surface import border_voxels, finer_grid, finer_split, solid_surface
 from bladder4d.mesh.topology import MORPHOLOGY, organ_surface
 from bladder4d.tracking.attachments import Target
 from bladder4d.tracking.register import grid_control_points, register
@@ -325,7 +325,7 @@ def track_frames(
                       error_max=dist.max(), error_p95=np.percentile(dist, 95), loss=0.0,
                       attachment=0.0, iterations=0, seconds=time.perf_counter() - started,
                       retries=0, inverted_quads=0, repair_voxels=repair,
-                      mask_volume=solid.sum() * voxel_mm3)
+                      mask_volume=solid.sum() * voxel_mm3, border_voxels=border_voxels(solid))
             if on_frame:
                 on_frame(state)
             continue
@@ -360,7 +360,7 @@ def track_frames(
                   attachment=result.attachment, iterations=result.iterations,
                   seconds=time.perf_counter() - started, retries=result.retries,
                   inverted_quads=len(inverted), repair_voxels=repair,
-                  mask_volume=solid.sum() * voxel_mm3)
+                  mask_volume=solid.sum() * voxel_mm3, border_voxels=border_voxels(solid))
         if not anchored:
             reference, reference_frame = target, t
         if on_frame:
@@ -381,7 +381,8 @@ def volume_jumps(frames: list[int], volumes: list[float],
 
 def warn_frames(state: TrackState, seq: Sequence) -> None:
     """One warning line for the frames whose topology was repaired, one naming the frames
-    whose mean contour error is above :func:`contour_tolerance`, and one naming the frames
+    whose mean contour error is above :func:`contour_tolerance`, one naming the frames where
+    the organ reaches the image border (cut by the field of view), and one naming the frames
     whose mask volume jumps (:func:`volume_jumps`): the mesh follows the masks, so a frame
     segmented wrongly is tracked wrongly with a small contour error. ``state`` ordered."""
     repaired = sum(1 for v in state.diagnostics.get("repair_voxels", []) if v)
@@ -394,6 +395,13 @@ def warn_frames(state: TrackState, seq: Sequence) -> None:
     if far:
         log.warning("%s: %d frame(s) with a mean contour error above %.2f mm (half a voxel): "
                     "%s", seq.name, len(far), limit, _listed(far))
+    border = state.diagnostics.get("border_voxels", [])
+    cut = ([f for f, n in zip(state.frames, border, strict=True) if n]
+           if len(border) == len(state.frames) else [])  # an older checkpoint lacks them
+    if cut:
+        log.warning("%s: the organ reaches the image border on %d frame(s): %s: cut by the "
+                    "field of view, the mesh follows the border there", seq.name, len(cut),
+                    _listed(cut))
     volumes = state.diagnostics.get("mask_volume", [])
     if len(volumes) == len(state.frames):  # a checkpoint of an older version lacks them
         jumps = volume_jumps(state.frames, volumes)
