@@ -145,3 +145,14 @@ def test_segmentation_jitter_moves_the_boundary_by_its_rms_and_nothing_else():
             assert not np.array_equal(frames[..., 0], frames[..., 1])
     assert rms[0.0] < 0.15
     assert 0.48 < np.sqrt(rms[0.6] ** 2 - rms[0.0] ** 2) < 0.72
+
+
+def test_the_built_in_phantom_takes_the_same_jitter():
+    from bladder4d.mesh import mask_surface
+
+    p = {**quick_config()["phantom"], "frames": 1}
+    clean, affine, _ = phantom.make_frames(p)
+    jittered, _, _ = phantom.make_frames({**p, "jitter": 0.5, "seed": 1})
+    surface = TriangleSurface(*mask_surface(clean[..., 0] > 0, affine))
+    moved = surface.distance(mask_surface(jittered[..., 0] > 0, affine)[0])
+    assert 0.35 < np.sqrt(np.mean(moved**2)) < 0.65  # the rms offset, on 1 mm voxels
