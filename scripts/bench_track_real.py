@@ -2,7 +2,7 @@
 
     python scripts/bench_track_real.py [--organs heart,liver,brain,kidney]
         [--motions still,breathing,large,contraction,twist] [--frames 5] [--threads 2]
-        [--config FILE] [--jitter MM] [--ants ~/ants-env/bin/python]
+        [--config FILE] [--jitter MM] [--ants ~/ants-env/bin/python] [--ants-runs 3]
         [--deformetrica ~/dfca-env/bin/python]
 
 Each organ of the frog label map (../shared/data/frog, 1 x 1 x 1.5 mm) is cleaned (largest
@@ -28,7 +28,9 @@ at the peak. With
 --ants / --deformetrica (their own virtual environments, ../shared/peers), the same mesh
 vertices are carried by ANTs SyN and by Deformetrica (the authors' settings, kernel width 8,
 15 time points, PointCloud on at most 4000 boundary voxel centres) on the pair 0 -> peak, scored
-against the same truth, with their seconds per pair. With --jitter, every frame (frame 0, which
+against the same truth, with their seconds per pair. ANTs' affine stage samples the images
+at random, so that its figures move between runs: with --ants-runs K its median run of K is
+printed, with the range of the K means in brackets. With --jitter, every frame (frame 0, which
 the mesh is made from, included) carries segmentation noise, which the truth does not: the
 still frames then differ, and the peers run on them too.
 """
@@ -154,6 +156,10 @@ def main() -> None:
                          "offset of this rms, mm (`phantom --jitter`; correlation length 5 mm)")
     ap.add_argument("--config", default=None)
     ap.add_argument("--ants", default=None, help="python of ANTs' venv (antspyx)")
+    ap.add_argument("--ants-runs", type=int, default=1,
+                    help="runs of ANTs per pair: its affine stage samples the images at random "
+                         "(a figure moves by up to a quarter between runs), so several runs give "
+                         "its median, printed with the range")
     ap.add_argument("--deformetrica", default=None, help="python of Deformetrica's venv")
     ap.add_argument("--deformetrica-points", type=int, default=4000,
                     help="boundary voxel centres given to Deformetrica, at most (random "
@@ -216,9 +222,17 @@ def main() -> None:
                     if python is None or (motion == "still" and not args.jitter):
                         row += " – |"
                         continue
-                    moved, seconds = run_peer(python, script, arrays, tmp, args.threads)
-                    e = np.linalg.norm(moved - truth[peak], axis=-1)
-                    row += f" {e.mean():.3f} / {e.max():.2f} ({seconds:.1f} s) |"
+                    runs = args.ants_runs if script == "ants_pairs.py" else 1
+                    results = []  # (mean, max, seconds) of each run
+                    for _ in range(runs):
+                        moved, seconds = run_peer(python, script, arrays, tmp, args.threads)
+                        e = np.linalg.norm(moved - truth[peak], axis=-1)
+                        results.append((e.mean(), e.max(), seconds))
+                    results.sort()
+                    mean, most, seconds = results[(len(results) - 1) // 2]  # the median run
+                    spread = (f" [{results[0][0]:.3f}-{results[-1][0]:.3f}]" if runs > 1
+                              else "")
+                    row += f" {mean:.3f}{spread} / {most:.2f} ({seconds:.1f} s) |"
                 print(row + f"  <!-- total {total:.1f} s, frame 1 {per_frame[0]:.2f} s, "
                       f"peak-frame ours {err[peak].mean():.3f} -->", flush=True)
 
