@@ -169,7 +169,7 @@ def make_frames(p: dict) -> tuple[np.ndarray, np.ndarray, Motion]:
     for t in range(motion.n_frames):
         level = reference_level(motion.inverse(world, t), p).reshape(shape)
         inside = level < 0
-        if p.get("jitter", 0.0) > 0:
+        if p["jitter"] > 0:
             # the quadric's level over its gradient's length: the depth below the surface
             slope = np.linalg.norm(np.gradient(level, *p["voxel_size"]), axis=0)
             inside = boundary_jitter(-level / np.maximum(slope, 1e-12), p["voxel_size"],
@@ -261,9 +261,9 @@ def moving_frames(mask: np.ndarray, affine: np.ndarray, motion: Motion, *,
     frames), as a segmentation's frame-to-frame variation: ``jitter_mm`` > 0 moves the
     boundary along its normal by a smooth random offset of that rms (a Gaussian random field
     of correlation length ``jitter_length_mm``; :func:`boundary_jitter` of
-    :func:`depth_from_smoothed`), and ``flips`` > 0 then
-    flips each voxel of the boundary layers with that probability (:func:`boundary_flips`).
-    The truth stays the motion: the noise is what tracking must not follow.
+    :func:`depth_from_smoothed`), and ``flips`` > 0 then flips each voxel of the boundary
+    layers with that probability (:func:`boundary_flips`). The truth stays the motion: the
+    noise is what tracking must not follow.
     """
     lattice = np.asarray(affine if grid_affine is None else grid_affine, dtype=np.float64)
     spacing = voxel_sizes(affine)
