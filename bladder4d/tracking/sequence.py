@@ -290,6 +290,14 @@ def track_frames(
     as_t = lambda a: torch.as_tensor(a, dtype=torch_dtype, device=device)  # noqa: E731
     voxel_mm3 = float(np.prod(seq.spacing))
 
+    def figures(dist, solid, repair):
+        """Every frame's diagnostics of its contour and mask: the vertices' distances to the
+        raw contour ``dist`` (mm), the repair's voxels, the mask's volume (mm^3) and its
+        voxels on the image border."""
+        return {"error": dist.mean(), "error_max": dist.max(),
+                "error_p95": np.percentile(dist, 95), "repair_voxels": repair,
+                "mask_volume": solid.sum() * voxel_mm3, "border_voxels": border_voxels(solid)}
+
     def control_points(start):
         if controls == "grid":
             return as_t(grid_control_points(start - centre, control_spacing_mm,
@@ -321,11 +329,9 @@ def track_frames(
                                f"{dist.mean():.2f} mm): made from another sequence?")
             reference, reference_frame = contour(solid, surface), t
             state.add(t, mesh.vertices.copy(), np.eye(4),
-                      np.zeros((len(control_points(mesh.vertices)), 3)), error=dist.mean(),
-                      error_max=dist.max(), error_p95=np.percentile(dist, 95), loss=0.0,
+                      np.zeros((len(control_points(mesh.vertices)), 3)), loss=0.0,
                       attachment=0.0, iterations=0, seconds=time.perf_counter() - started,
-                      retries=0, inverted_quads=0, repair_voxels=repair,
-                      mask_volume=solid.sum() * voxel_mm3, border_voxels=border_voxels(solid))
+                      retries=0, inverted_quads=0, **figures(dist, solid, repair))
             if on_frame:
                 on_frame(state)
             continue
@@ -354,13 +360,10 @@ def track_frames(
         if len(inverted):
             log.warning("frame %d: %d inverted quads", t, len(inverted))
         state.add(t, vertices, _shifted(result.affine.double().cpu().numpy(), centre),
-                  result.momenta.double().cpu().numpy(),
-                  error=dist.mean(), error_max=dist.max(),
-                  error_p95=np.percentile(dist, 95), loss=result.loss,
+                  result.momenta.double().cpu().numpy(), loss=result.loss,
                   attachment=result.attachment, iterations=result.iterations,
                   seconds=time.perf_counter() - started, retries=result.retries,
-                  inverted_quads=len(inverted), repair_voxels=repair,
-                  mask_volume=solid.sum() * voxel_mm3, border_voxels=border_voxels(solid))
+                  inverted_quads=len(inverted), **figures(dist, solid, repair))
         if not anchored:
             reference, reference_frame = target, t
         if on_frame:
