@@ -24,6 +24,7 @@ from scipy import ndimage
 
 from bladder4d.geometry import rotation
 from bladder4d.io.nifti import apply_affine, voxel_sizes
+from bladder4d.mesh.surface import distances_inside
 
 
 @dataclass(frozen=True)
@@ -316,8 +317,7 @@ def depth_from_smoothed(values: np.ndarray, smoothing_mm: float,
 
     depth = smoothing_mm * ndtri(np.clip(values, _DEPTH_CLIP, 1 - _DEPTH_CLIP))
     inside = values > 0.5
-    far = np.where(inside, ndimage.distance_transform_edt(inside, sampling=spacing),
-                   -ndimage.distance_transform_edt(~inside, sampling=spacing))
+    far = np.where(inside, distances_inside(inside, spacing), -distances_inside(~inside, spacing))
     clipped = (values <= _DEPTH_CLIP) | (values >= 1 - _DEPTH_CLIP)
     return np.where(clipped & (np.abs(far) > np.abs(depth)), far, depth)
 

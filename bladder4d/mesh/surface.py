@@ -49,13 +49,7 @@ def holes_filled(mask: np.ndarray) -> np.ndarray:
 def border_voxels(mask: np.ndarray) -> int:
     """How many voxels of ``mask`` (X, Y, Z) bool lie on the array's six faces: an organ
     that reaches them is cut by the field of view, its surface closed flat there."""
-    rim = np.zeros(mask.shape, dtype=bool)
-    for axis in range(mask.ndim):
-        index = [slice(None)] * mask.ndim
-        for end in (0, -1):
-            index[axis] = end
-            rim[tuple(index)] = True
-    return int(np.count_nonzero(mask & rim))
+    return int(np.count_nonzero(mask) - np.count_nonzero(mask[1:-1, 1:-1, 1:-1]))
 
 
 def largest_component(mask: np.ndarray, name: str = "mask") -> np.ndarray:
