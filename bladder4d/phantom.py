@@ -201,11 +201,17 @@ MOTIONS: dict[str, dict] = {
               "twist": 20.0, "tilt": 0.0},
     "tilt": {"scaling": (0.10, 0.06, -0.10), "push": 5.0, "drift": (0.0, 0.0, 0.0),
              "twist": 0.0, "tilt": 12.0},
+    "drift": {"scaling": (0.0, 0.0, 0.0), "push": 0.0, "drift": (4.0, -3.0, 5.0), "twist": 0.0,
+              "tilt": 0.0},
+    "push": {"scaling": (0.0, 0.0, 0.0), "push": 5.0, "drift": (0.0, 0.0, 0.0), "twist": 0.0,
+             "tilt": 0.0},
 }
 """Motion presets of :func:`organ_motion`; every one returns to rest at multiples of the
 period (s(t) = sin^2(pi t / period)). ``contraction`` halves the volume at its peak
 (0.75 x 0.80 x 0.82 = 0.49), like end-diastole to end-systole; ``tilt`` is breathing with
-the organ turned rigidly by 12 degrees at the peak."""
+the organ turned rigidly by 12 degrees at the peak; ``drift`` is the large motion's rigid
+translation alone (7.1 mm at the peak, through every sub-voxel offset on the way) and
+``push`` breathing's local push alone: motions whose truth is rigid, or local, only."""
 
 
 def principal_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

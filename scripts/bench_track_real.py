@@ -1,15 +1,16 @@
 """Tracking on real organ shapes under known motions, with the peers side by side.
 
     python scripts/bench_track_real.py [--organs heart,liver,brain,kidney]
-        [--motions still,breathing,large,contraction,twist] [--frames 5] [--threads 2]
-        [--config FILE] [--jitter MM] [--ants ~/ants-env/bin/python] [--ants-runs 3]
+        [--motions still,breathing,large,contraction,twist,tilt,drift,push] [--frames 5]
+        [--threads 2] [--config FILE] [--jitter MM] [--ants ~/ants-env/bin/python] [--ants-runs 3]
         [--deformetrica ~/dfca-env/bin/python]
 
 Each organ of the frog label map (../shared/data/frog, 1 x 1 x 1.5 mm) is cleaned (largest
 component, topology repair as `bladder4d mesh` does it) and moved by each preset of
 `bladder4d phantom --from` (bladder4d.phantom.MOTIONS; still frames, breathing-like
 anisotropic scaling with a local push, large motion with rigid drift, a -50 % volume change,
-a twist, breathing with a rigid 12-degree tilt), rasterised on a grid of the organ's own:
+a twist, breathing with a rigid 12-degree tilt, the large motion's rigid drift alone and
+breathing's push alone), rasterised on a grid of the organ's own:
 flipped, anisotropic, oblique (or, with --grid, one grid for all: thick oblique slices of 4 or
 5 mm). The cycle's peak is the last frame (period 2 (frames - 1));
 `still` uses 3 frames. Organs: heart, liver, kidney and brain (defaults chosen on them with

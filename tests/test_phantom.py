@@ -77,6 +77,27 @@ def test_known_motion_of_a_mask_maps_its_surface_onto_every_frame(tmp_path):
     assert volumes[2] < 0.55 * volumes[0]  # contraction: -50 % at the peak
 
 
+
+def test_drift_is_rigid_and_push_is_local():
+    """The `drift` preset moves every point by the same translation (the large motion's, 7.1
+    mm at the peak), the `push` preset moves only the organ's far end (breathing's push)."""
+    organ = np.zeros((40, 36, 30), dtype=bool)
+    g = np.indices(organ.shape).astype(float)
+    organ[(((g[0] - 20) / 13) ** 2 + ((g[1] - 18) / 9) ** 2 + ((g[2] - 15) / 8) ** 2) <= 1] = True
+    affine = np.diag([1.0, 1.0, 1.5, 1.0])
+    points = np.argwhere(organ)[::7] * np.array([1.0, 1.0, 1.5])
+    drift = phantom.organ_motion(organ, affine, "drift", 5, 8)
+    moved = drift.forward(points, 4) - points
+    assert np.abs(moved - np.array([4.0, -3.0, 5.0])).max() < 1e-9
+    half = drift.forward(points, 2) - points  # half way through the cycle: half the drift
+    assert np.abs(half - np.array([2.0, -1.5, 2.5])).max() < 1e-9
+    push = phantom.organ_motion(organ, affine, "push", 5, 8)
+    shift = np.linalg.norm(push.forward(points, 4) - points, axis=1)
+    assert shift.max() == pytest.approx(5.0, abs=0.5)  # at the far end
+    far_end = points[np.argmax(points[:, 0])]  # the organ's first axis is x here
+    across = np.linalg.norm(points - far_end, axis=1) > 20.0
+    assert shift[across].max() < 0.5  # far from the push, nothing moves
+
 def test_phantom_from_a_users_mask_on_the_command_line(tmp_path):
     import nibabel as nib
     from click.testing import CliRunner
