@@ -6,6 +6,7 @@ from scipy.linalg import polar
 from bladder4d import phantom
 from bladder4d.geometry import TriangleSurface
 from bladder4d.io import open_sequence, read_stage
+from bladder4d.io.nifti import apply_affine
 from bladder4d.mesh import mask_surface
 from tests.conftest import quick_config
 
@@ -44,14 +45,20 @@ def test_same_seed_same_bytes(tmp_path):
     assert (tmp_path / "a.nii.gz").read_bytes() != (tmp_path / "c.nii.gz").read_bytes()
 
 
+def _ellipsoid_organ() -> np.ndarray:
+    """A (40, 36, 30) bool ellipsoid of semi-axes 13 / 9 / 8 voxels."""
+    organ = np.zeros((40, 36, 30), dtype=bool)
+    g = np.indices(organ.shape).astype(float)
+    organ[(((g[0] - 20) / 13) ** 2 + ((g[1] - 18) / 9) ** 2 + ((g[2] - 15) / 8) ** 2) <= 1] = True
+    return organ
+
+
 def test_known_motion_of_a_mask_maps_its_surface_onto_every_frame(tmp_path):
     """`phantom --from`: drift, twist and push; an oblique grid of thick slices; the truth
     carries the frame-0 surface onto each frame's surface within a voxel."""
     from bladder4d.mesh.surface import solid_surface
 
-    organ = np.zeros((40, 36, 30), dtype=bool)
-    g = np.indices(organ.shape).astype(float)
-    organ[(((g[0] - 20) / 13) ** 2 + ((g[1] - 18) / 9) ** 2 + ((g[2] - 15) / 8) ** 2) <= 1] = True
+    organ = _ellipsoid_organ()
     affine = np.diag([1.0, 1.0, 1.5, 1.0])
     c, s = np.cos(0.4), np.sin(0.4)
     oblique = np.eye(4)
@@ -77,15 +84,12 @@ def test_known_motion_of_a_mask_maps_its_surface_onto_every_frame(tmp_path):
     assert volumes[2] < 0.55 * volumes[0]  # contraction: -50 % at the peak
 
 
-
 def test_drift_is_rigid_and_push_is_local():
     """The `drift` preset moves every point by the same translation (the large motion's, 7.1
     mm at the peak), the `push` preset moves only the organ's far end (breathing's push)."""
-    organ = np.zeros((40, 36, 30), dtype=bool)
-    g = np.indices(organ.shape).astype(float)
-    organ[(((g[0] - 20) / 13) ** 2 + ((g[1] - 18) / 9) ** 2 + ((g[2] - 15) / 8) ** 2) <= 1] = True
+    organ = _ellipsoid_organ()
     affine = np.diag([1.0, 1.0, 1.5, 1.0])
-    points = np.argwhere(organ)[::7] * np.array([1.0, 1.0, 1.5])
+    points = apply_affine(affine, np.argwhere(organ)[::7].astype(float))
     drift = phantom.organ_motion(organ, affine, "drift", 5, 8)
     moved = drift.forward(points, 4) - points
     assert np.abs(moved - np.array([4.0, -3.0, 5.0])).max() < 1e-9
@@ -94,9 +98,9 @@ def test_drift_is_rigid_and_push_is_local():
     push = phantom.organ_motion(organ, affine, "push", 5, 8)
     shift = np.linalg.norm(push.forward(points, 4) - points, axis=1)
     assert shift.max() == pytest.approx(5.0, abs=0.5)  # at the far end
-    far_end = points[np.argmax(points[:, 0])]  # the organ's first axis is x here
-    across = np.linalg.norm(points - far_end, axis=1) > 20.0
+    across = np.linalg.norm(points - push.push_centre, axis=1) > 20.0
     assert shift[across].max() < 0.5  # far from the push, nothing moves
+
 
 def test_phantom_from_a_users_mask_on_the_command_line(tmp_path):
     import nibabel as nib
