@@ -9,6 +9,7 @@ from bladder4d import config, pipeline
 from bladder4d.errors import BadInput
 from bladder4d.io import read_stage
 from bladder4d.mesh import QuadMesh, load_mesh_file, mask_surface, quad_remesh
+from bladder4d.mesh.build import mesh_mask
 from tests.conftest import shared_file
 
 
@@ -216,7 +217,6 @@ def test_the_quality_record_measures_what_the_mesh_cuts_off():
 def test_an_organ_cut_by_the_field_of_view_is_meshed_and_named(caplog):
     """A ball whose top the image's last slices cut off: meshed closed (flat there), counted
     in the quality record and named in a warning; the whole ball is not."""
-    from bladder4d.mesh.build import mesh_mask
     from tests.conftest import ball
 
     organ = ball(32, 11.0)
@@ -374,6 +374,15 @@ FROG_SOFT_ORGANS = {"brain": 2, "duodenum": 3, "eye white": 5, "heart": 6, "ileu
 def frog_labels():
     img = nib.load(str(shared_file("frog/frog_labels.nii.gz")))
     return np.asarray(img.dataobj), np.asarray(img.affine, dtype=np.float64)
+
+
+def test_a_vessel_tree_too_thin_for_the_count_asked_says_to_ask_for_more(frog_labels):
+    """The frog's blood vessels (label 1): branches thinner than the edges of 342 vertices,
+    which no extraction up to 3x that count carries; the error says what to change."""
+    labels, affine = frog_labels
+    with pytest.raises(BadInput, match=r"3x the 342 vertices asked for: parts of the surface "
+                                       r"thinner than an edge .* need more vertices"):
+        mesh_mask(labels == 1, affine, vertices=342)
 
 
 @pytest.mark.slow

@@ -205,8 +205,10 @@ def quad_remesh(
         seen = ", ".join(map(str, sorted(reached))) or "none closed and manifold"
         raise BadInput(f"{name}: Instant Meshes gave no closed manifold quad mesh with Euler "
                        f"characteristic {expected_chi} (reached: {seen}) at up to 3x the "
-                       "vertices asked for; mesh.topology = \"sphere\" removes handles, "
-                       "more mesh.smoothing removes thin parts")
+                       f"{vertices} vertices asked for: parts of the surface thinner than "
+                       "an edge (a vessel, a tail) need more vertices (--vertices), "
+                       "mesh.topology = \"sphere\" removes handles, more mesh.smoothing "
+                       "removes thin parts")
     mesh = relax_on_surface(best, surface, relax_iterations)
     if mesh.signed_volume < 0:
         mesh = QuadMesh(mesh.vertices, mesh.faces[:, ::-1].copy())
