@@ -3,6 +3,7 @@
     python scripts/bench_track_real.py [--organs heart,liver,brain,kidney]
         [--motions still,breathing,large,contraction,twist,tilt,drift,push] [--frames 5]
         [--threads 2] [--config FILE] [--jitter MM] [--ants ~/ants-env/bin/python] [--ants-runs 3]
+        [--ants-frames peak|all]
         [--deformetrica ~/dfca-env/bin/python]
 
 Each organ of the frog label map (../shared/data/frog, 1 x 1 x 1.5 mm) is cleaned (largest
@@ -29,11 +30,12 @@ at the peak. With
 --ants / --deformetrica (their own virtual environments, ../shared/peers), the same mesh
 vertices are carried by ANTs SyN and by Deformetrica (the authors' settings, kernel width 8,
 15 time points, PointCloud on at most 4000 boundary voxel centres) on the pair 0 -> peak, scored
-against the same truth, with their seconds per pair. ANTs' affine stage samples the images
-at random, so that its figures move between runs: with --ants-runs K its median run of K is
-printed, with the range of the K means in brackets. With --jitter, every frame (frame 0, which
-the mesh is made from, included) carries segmentation noise, which the truth does not: the
-still frames then differ, and the peers run on them too.
+against the same truth, with their seconds per pair (with --ants-frames all, ANTs registers
+0 -> t for every frame t and is scored by its worst frame, as ours is). ANTs' affine stage
+samples the images at random, so that its figures move between runs: with --ants-runs K its
+median run of K is printed, with the range of the K means in brackets. With --jitter, every
+frame (frame 0, which the mesh is made from, included) carries segmentation noise, which the
+truth does not: the still frames then differ, and the peers run on them too.
 """
 
 import argparse
@@ -140,7 +142,7 @@ def run_peer(python: str, script: str, arrays: dict, tmp: Path, threads: int):
                     str(tmp / "peer_out.npz")], check=True, env=env, stdout=subprocess.DEVNULL,
                    stderr=subprocess.DEVNULL)
     out = np.load(tmp / "peer_out.npz")
-    return out["tracked"][-1], float(out["seconds"][-1])
+    return out["tracked"], out["seconds"]  # (K, N, 3) mm and (K,) s, one row per target
 
 
 def main() -> None:
@@ -161,6 +163,9 @@ def main() -> None:
                     help="runs of ANTs per pair: its affine stage samples the images at random "
                          "(a figure moves by up to a quarter between runs), so several runs give "
                          "its median, printed with the range")
+    ap.add_argument("--ants-frames", choices=("peak", "all"), default="peak",
+                    help="the pairs ANTs registers: 0 -> peak, or 0 -> t for every frame t, "
+                         "scored as ours are, by the worst frame's mean (its median run by that)")
     ap.add_argument("--deformetrica", default=None, help="python of Deformetrica's venv")
     ap.add_argument("--deformetrica-points", type=int, default=4000,
                     help="boundary voxel centres given to Deformetrica, at most (random "
@@ -211,8 +216,10 @@ def main() -> None:
                 row = (f"| {organ} ({grid}) | {motion} | {still:.2f} | "
                        f"{err.mean(1).max():.3f} / {err.max():.2f} | "
                        f"{tr['error'][worst]:.3f} | {steady:.2f} |")
-                peers = {"frame_0": frames[..., 0], f"frame_{peak}": frames[..., peak],
-                         "targets": np.array([peak]), "affine": out_affine, "points": traj[0]}
+                targets = list(range(1, n)) if args.ants_frames == "all" else [peak]
+                peers = {"frame_0": frames[..., 0], "targets": np.array(targets),
+                         "affine": out_affine, "points": traj[0],
+                         **{f"frame_{t}": frames[..., t] for t in targets}}
                 for python, script, arrays in (
                         (args.ants, "ants_pairs.py", peers),
                         (args.deformetrica, "deformetrica_pairs.py", {
@@ -224,11 +231,14 @@ def main() -> None:
                         row += " – |"
                         continue
                     runs = args.ants_runs if script == "ants_pairs.py" else 1
-                    results = []  # (mean, max, seconds) of each run
+                    scored = targets if script == "ants_pairs.py" else [peak]
+                    results = []  # (worst-frame mean, max, mean seconds a pair) of each run
                     for _ in range(runs):
                         moved, seconds = run_peer(python, script, arrays, tmp, args.threads)
-                        e = np.linalg.norm(moved - truth[peak], axis=-1)
-                        results.append((e.mean(), e.max(), seconds))
+                        # the scored pairs are the last rows (Deformetrica's first is frame 0)
+                        moved, seconds = moved[-len(scored):], seconds[-len(scored):]
+                        e = np.linalg.norm(moved - truth[scored], axis=-1)  # (K, N)
+                        results.append((e.mean(1).max(), e.max(), float(np.mean(seconds))))
                     results.sort()
                     mean, most, seconds = results[(len(results) - 1) // 2]  # the median run
                     spread = (f" [{results[0][0]:.3f}-{results[-1][0]:.3f}]" if runs > 1
