@@ -6,7 +6,7 @@ vertices), optionally side by side with Deformetrica 4.3 on the same frames.
 Prints seconds per frame (the mean over the tracked frames after the first, whose one-off
 warm-up of ~1 s a long run amortises; the mean with it beside it), the time of a 400-frame
 subject on one process (first frame + 399 of the others; `track` runs a long sequence's
-segments in --threads worker processes, faster: README, Threads), the mean/max vertex
+segments in --threads worker processes, faster: docs/choices.md, Threads), the mean/max vertex
 error against the phantom's truth (frames 0..10 reach the peak of the breathing cycle) and
 the inverted quads.
 `--config configs/fast.toml` times the fast preset (a coarser attachment, fewer iterations).

@@ -177,8 +177,10 @@ def main() -> None:
     cfg = config.load(args.config)
     img = nib.load(str(DATA / "frog_labels.nii.gz"))
     labels, affine = np.asarray(img.dataobj), np.asarray(img.affine, dtype=np.float64)
+    ants_pairs = ("0->t, worst frame: mean / max (s a pair)" if args.ants_frames == "all"
+                  else "0->peak: mean / max (s)")
     print("| organ (grid) | motion | no-motion error | ours: worst-frame mean / max | ours: "
-          "contour | ours: s/frame | ANTs SyN 0->peak: mean / max (s) | Deformetrica 0->peak: "
+          f"contour | ours: s/frame | ANTs SyN {ants_pairs} | Deformetrica 0->peak: "
           "mean / max (s) |")
     print("|---|---|---|---|---|---|---|---|")
     for organ in args.organs.split(","):

@@ -4,7 +4,7 @@
 
 The stomach label is a ~3 mm wall whose lumen is labelled background and open at both ends;
 `mesh` meshes it as the organ the wall bounds (closing, then every slice's holes filled:
-see the README's *Hollow organs labelled by their wall*). For the stomach on its own
+see *Hollow organs labelled by their wall* in docs/choices.md). For the stomach on its own
 1 x 1 x 1.5 mm grid and on oblique 1.2 x 1.2 x 3 mm slices, prints the repair chosen
 (closing radius, Euler characteristic, voxels of the lumen and beyond it, seconds) and how
 far the repaired solid's surface lies from the label's (mean, 95th percentile and max, mm;

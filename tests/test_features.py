@@ -236,7 +236,7 @@ def test_ball_feature_with_the_papers_cross_erosion():
     field = geodesic_field(mask, np.eye(4), **dict(P, erosion="cross", erosion_iterations=1))
     f = field.sample(_sphere_points(400, a - 0.5, (n - 1) / 2))["geodesic"]
     r_in = np.cbrt(_eroded(mask).sum() * 3 / (4 * np.pi))  # the eroded ball's radius
-    # measured 1.2 % above: the staircase of the eroded set, smoothed (README "Accuracy")
+    # measured 1.2 % above: the staircase of the eroded set, smoothed (docs/accuracy.md)
     assert f.mean() == pytest.approx(field.radius / (field.radius - r_in), rel=0.015)
 
 

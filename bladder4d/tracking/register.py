@@ -299,7 +299,7 @@ def register(
     if affine_start:
         # at the widest attachment only: the global motion; at the finest (the voxel scale of
         # a small organ) twelve numbers would also follow the contour's staircase, a shear or
-        # turn along the surface (README: measured on 50 cases)
+        # turn along the surface (docs/choices.md: measured on 50 cases)
         def fit(p):
             centres, tensors, _ = affinely(p, 0)
             return (attach(centres, tensors, targets[0], attachment_widths_mm[0])

@@ -80,7 +80,7 @@ def _shifted(affine: np.ndarray, centre: np.ndarray) -> np.ndarray:
 
 
 # the automatic deformation kernel in mean mesh edges: about 0.7 of the radius of a sphere of
-# the organ's area at 342 vertices (README: chosen on ten organs under six known motions)
+# the organ's area at 342 vertices (docs/choices.md: chosen on ten organs under six known motions)
 KERNEL_EDGES = 3.5
 # below the voxel scale a contour is its mask's staircase: the attachment looks at least this
 # many of the largest voxel sides, the automatic deformation kernel at least this many
@@ -192,7 +192,7 @@ def track_frames(
     of ``control_spacing_mm``, ``controls="grid"``) are the control points and the vertices
     ride on the flow.
 
-    Parameters (defaults: the packaged ``[track]`` values, README for why)
+    Parameters (defaults: the packaged ``[track]`` values, docs/choices.md for why)
     ----------
     kernel_width_mm : Gaussian deformation kernel sigma; 0 = 3.5 mean mesh edges, at least 3
         voxels (:func:`tracking_scales`).
