@@ -24,7 +24,7 @@ from scipy import ndimage
 
 from bladder4d.geometry import rotation
 from bladder4d.io.nifti import apply_affine, voxel_sizes
-from bladder4d.mesh.surface import distances_inside
+from bladder4d.mesh.surface import distances_inside, finer_grid
 
 
 @dataclass(frozen=True)
@@ -254,15 +254,21 @@ def moving_frames(mask: np.ndarray, affine: np.ndarray, motion: Motion, *,
                   grid_affine: np.ndarray | None = None, smoothing_mm: float = 0.7,
                   margin_mm: float = 6.0, jitter_mm: float = 0.0,
                   jitter_length_mm: float = 5.0, flips: float = 0.0,
-                  seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                  seed: int = 0, resample_ratio: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
     """Rasterise ``mask`` (X, Y, Z) on ``affine`` moved by every frame of ``motion``.
 
     Frame t is {x : m(Phi_t^-1(x)) > 0.5}, m the mask smoothed by a Gaussian of
     ``smoothing_mm`` and interpolated trilinearly, so that the frames are sub-voxel
-    consistent with the truth. The output lattice has the voxel axes of ``grid_affine``
-    (default ``affine``: the input's own grid, anisotropic or oblique as it is), cropped to
-    the organ's extent over all frames plus ``margin_mm``. Returns (X', Y', Z', T) uint8
-    frames and their (4, 4) affine.
+    consistent with the truth. A mask on thick slices (an axis longer than
+    ``resample_ratio`` times the smallest voxel side; 0: never) is first drawn on a finer
+    grid with its surface interpolated between the slices (:func:`finer_grid`): its own
+    staircase of whole slices, moved by part of a slice and rasterised on its own grid
+    again, would change only where a terrace passes a slice centre, and the frames would
+    not show the motion across the slices that the truth holds (on 1 x 1 x 3 mm slices the
+    masks' centroids missed a drift by up to 0.8 mm). The output lattice has the voxel axes
+    of ``grid_affine`` (default ``affine``: the input's own grid, anisotropic or oblique as it
+    is), cropped to the organ's extent over all frames plus ``margin_mm``. Returns
+    (X', Y', Z', T) uint8 frames and their (4, 4) affine.
 
     Segmentation noise, drawn afresh for every frame (seeded by ``seed``: same seed, same
     frames), as a segmentation's frame-to-frame variation: ``jitter_mm`` > 0 moves the
@@ -273,6 +279,9 @@ def moving_frames(mask: np.ndarray, affine: np.ndarray, motion: Motion, *,
     noise is what tracking must not follow.
     """
     lattice = np.asarray(affine if grid_affine is None else grid_affine, dtype=np.float64)
+    if resample_ratio > 0:
+        mask, affine = finer_grid(mask, np.asarray(affine, dtype=np.float64),
+                                  max_ratio=resample_ratio)
     spacing = voxel_sizes(affine)
     field = ndimage.gaussian_filter(mask.astype(np.float32), smoothing_mm / spacing)
     inside = apply_affine(affine, np.argwhere(mask).astype(np.float64))

@@ -102,6 +102,31 @@ def test_drift_is_rigid_and_push_is_local():
     assert shift[across].max() < 0.5  # far from the push, nothing moves
 
 
+def test_a_mask_on_thick_slices_moves_across_them_in_its_frames():
+    """`phantom --from` of a ball on its own 1 x 1 x 3 mm grid, drifting 5 mm along the
+    slices' normal in 9 frames: with the source's surface interpolated between its slices,
+    the frames' centroids follow the drift across the slices within 0.35 mm on average
+    (without: the ball's staircase of whole slices moves in the frames only where a terrace
+    passes a slice centre); frame 0 is the mask itself."""
+    h = np.array([1.0, 1.0, 3.0])
+    n = np.array([40, 40, 14])
+    centres = (np.indices(n).reshape(3, -1).T + 0.5) * h - n * h / 2
+    organ = ((centres**2).sum(1) <= 10.0**2).reshape(n)
+    affine = np.diag([*h, 1.0])
+    affine[:3, 3] = h / 2 - n * h / 2
+    known = phantom.organ_motion(organ, affine, "drift", 9, 16)
+    miss = {}
+    for ratio in (2.0, 0.0):
+        frames, out_affine = phantom.moving_frames(organ, affine, known, resample_ratio=ratio)
+        seen = np.array([apply_affine(out_affine, np.argwhere(frames[..., t]).astype(float))
+                         .mean(0) for t in range(9)])
+        miss[ratio] = np.abs((seen - seen[0])[:, 2] - known.drift[:, 2]).mean()
+        if ratio:
+            assert abs(int(frames[..., 0].sum()) - int(organ.sum())) <= 0.01 * organ.sum()
+    assert miss[2.0] < 0.35
+    assert miss[2.0] < miss[0.0] - 0.1
+
+
 def test_phantom_from_a_users_mask_on_the_command_line(tmp_path):
     import nibabel as nib
     from click.testing import CliRunner
