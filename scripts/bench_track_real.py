@@ -2,25 +2,26 @@
 
     python scripts/bench_track_real.py [--organs heart,liver,brain,kidney]
         [--motions still,breathing,large,contraction,twist,tilt,drift,push] [--frames 5]
-        [--threads 2] [--config FILE] [--jitter MM] [--ants ~/ants-env/bin/python] [--ants-runs 3]
-        [--ants-frames peak|all]
+        [--threads 2] [--config FILE] [--grid G [--own-grid]] [--jitter MM]
+        [--ants ~/ants-env/bin/python] [--ants-runs 3] [--ants-frames peak|all]
         [--deformetrica ~/dfca-env/bin/python]
 
 Each organ of the frog label map (../shared/data/frog, 1 x 1 x 1.5 mm) is cleaned (largest
-component, topology repair as `bladder4d mesh` does it) and moved by each preset of
-`bladder4d phantom --from` (bladder4d.phantom.MOTIONS; still frames, breathing-like
-anisotropic scaling with a local push, large motion with rigid drift, a -50 % volume change,
-a twist, breathing with a rigid 12-degree tilt, the large motion's rigid drift alone and
-breathing's push alone), rasterised on a grid of the organ's own:
-flipped, anisotropic, oblique (or, with --grid, one grid for all: thick oblique slices of 4 or
-5 mm). The cycle's peak is the last frame (period 2 (frames - 1));
-`still` uses 3 frames. Organs: heart, liver, kidney and brain (defaults chosen on them with
-the eye, ileum, large intestine, lung and spleen), stomach (a wall around its lumen: tracked
-as the organ it bounds, its lumen filled); sphere and ellipsoid: the bladder-like synthetic
-shapes of ../shared/data/dynpelvis (289 and 65 mL, 1 mm), held out of every choice. Also held
-out: two genus-1 shapes kept genus 1 (`mesh.topology = "auto"`), the frog's duodenum (a loop,
-label 3) and the dynPelvis torus (44 mL), and the Stanford bunny (../shared/data/meshes,
-scaled to 75 mm, capped and voxelised at 1 mm as `bladder4d mesh` reads a surface file).
+component, topology repair as `bladder4d mesh` does it) and moved by each preset of `bladder4d
+phantom --from` (bladder4d.phantom.MOTIONS; still frames, breathing-like anisotropic scaling
+with a local push, large motion with rigid drift, a -50 % volume change, a twist, breathing
+with a rigid 12-degree tilt, the large motion's rigid drift alone and breathing's push alone),
+rasterised on a grid of the organ's own: flipped, anisotropic, oblique (or, with --grid, one
+grid for all: thick oblique slices of 4 or 5 mm; with --own-grid the organ is a mask of that
+grid first and moves on it, as a user's mask on its own slices does in `phantom --from`). The
+cycle's peak is the last frame (period 2 (frames - 1)); `still` uses 3 frames. Organs: heart,
+liver, kidney and brain (defaults chosen on them with the eye, ileum, large intestine, lung and
+spleen), stomach (a wall around its lumen: tracked as the organ it bounds, its lumen filled);
+sphere and ellipsoid: the bladder-like synthetic shapes of ../shared/data/dynpelvis (289 and 65
+mL, 1 mm), held out of every choice. Also held out: two genus-1 shapes kept genus 1
+(`mesh.topology = "auto"`), the frog's duodenum (a loop, label 3) and the dynPelvis torus (44
+mL), and the Stanford bunny (../shared/data/meshes, scaled to 75 mm, capped and voxelised at 1
+mm as `bladder4d mesh` reads a surface file).
 
 Printed per organ and motion: the worst-frame mean and the max vertex error against the
 truth (mm), the mean contour error of the worst frame, seconds per frame (track stage: the
@@ -84,8 +85,11 @@ def lattice(kind: str) -> np.ndarray:
         out[:3, :3] = rotation([1, -0.5, 0.2], 50) @ np.diag([0.8, 0.8, 5.0])
     elif kind == "native 1x1x1.5":
         out[:3, :3] = np.diag([1.0, 1.0, 1.5])
+    elif kind == "aligned 1x1x3":
+        out[:3, :3] = np.diag([1.0, 1.0, 3.0])
     else:
-        known = sorted({*GRIDS.values(), "oblique 0.9x0.9x4", "oblique 0.8x0.8x5"})
+        known = sorted({*GRIDS.values(), "oblique 0.9x0.9x4", "oblique 0.8x0.8x5",
+                        "aligned 1x1x3"})
         raise SystemExit(f"unknown grid {kind!r}: one of {', '.join(known)}")
     return out
 
@@ -154,6 +158,10 @@ def main() -> None:
     ap.add_argument("--grid", default=None,
                     help="one grid for every organ instead of its own, e.g. 'oblique "
                          "0.9x0.9x4' or 'oblique 0.8x0.8x5' (thick slices)")
+    ap.add_argument("--own-grid", action="store_true",
+                    help="rasterise each organ on the grid first and move it there, as "
+                         "`phantom --from` moves a user's mask on its own slices (with --grid "
+                         "'aligned 1x1x3': a mask on 3 mm slices)")
     ap.add_argument("--jitter", type=float, default=0.0,
                     help="segmentation noise: each frame's boundary moved by a smooth random "
                          "offset of this rms, mm (`phantom --jitter`; correlation length 5 mm)")
@@ -188,12 +196,17 @@ def main() -> None:
         mask, mask_affine = organ_mask(labels, affine, label, cfg,
                                        topology="auto" if organ in GENUS_ONE else "sphere")
         grid = args.grid or GRIDS[organ]
+        if args.own_grid:  # the organ as a mask of that grid, then moved on it
+            still = phantom.organ_motion(mask, mask_affine, "still", 1, 2)
+            own, mask_affine = phantom.moving_frames(mask, mask_affine, still,
+                                                     grid_affine=lattice(grid))
+            mask = own[..., 0] > 0
         for motion in args.motions.split(","):
             n = 3 if motion == "still" else args.frames
             known = phantom.organ_motion(mask, mask_affine, motion, n, 2 * (n - 1))
-            frames, out_affine = phantom.moving_frames(mask, mask_affine, known,
-                                                       grid_affine=lattice(grid),
-                                                       jitter_mm=args.jitter)
+            frames, out_affine = phantom.moving_frames(
+                mask, mask_affine, known,
+                grid_affine=None if args.own_grid else lattice(grid), jitter_mm=args.jitter)
             with tempfile.TemporaryDirectory() as tmp:
                 tmp = Path(tmp)
                 nib.save(nib.Nifti1Image(frames, out_affine), str(tmp / "seq.nii.gz"))
