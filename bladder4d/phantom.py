@@ -265,7 +265,7 @@ def moving_frames(mask: np.ndarray, affine: np.ndarray, motion: Motion, *,
     staircase of whole slices, moved by part of a slice and rasterised on its own grid
     again, would change only where a terrace passes a slice centre, and the frames would
     not show the motion across the slices that the truth holds (on 1 x 1 x 3 mm slices the
-    masks' centroids missed a drift by up to 0.8 mm). The output lattice has the voxel axes
+    frames' centroids would miss a drift by up to 0.8 mm). The output lattice has the voxel axes
     of ``grid_affine`` (default ``affine``: the input's own grid, anisotropic or oblique as it
     is), cropped to the organ's extent over all frames plus ``margin_mm``. Returns
     (X', Y', Z', T) uint8 frames and their (4, 4) affine.
@@ -315,6 +315,18 @@ def moving_frames(mask: np.ndarray, affine: np.ndarray, motion: Motion, *,
             frame = boundary_flips(frame, flips, rng)
         frames[..., t] = frame
     return frames, out_affine
+
+
+
+def rasterised(mask: np.ndarray, affine: np.ndarray, grid_affine: np.ndarray, *,
+               smoothing_mm: float = 0.7) -> tuple[np.ndarray, np.ndarray]:
+    """``mask`` (X, Y, Z) bool on ``affine`` drawn at rest on the voxel axes of
+    ``grid_affine``, as :func:`moving_frames` draws its frames: the (X', Y', Z') bool mask
+    and its (4, 4) affine (an organ as another scanner's grid would show it)."""
+    still = organ_motion(mask, affine, "still", 1, 2)
+    frames, out_affine = moving_frames(mask, affine, still, grid_affine=grid_affine,
+                                       smoothing_mm=smoothing_mm)
+    return frames[..., 0] > 0, out_affine
 
 
 # the smoothed mask is read as a depth only this close to 0 and 1 (a depth of 3.7 sigmas)

@@ -40,15 +40,6 @@ def ball_on_grid(radius_mm: float, spacing) -> tuple[np.ndarray, np.ndarray]:
     return sum(o**2 for o in offsets) <= radius_mm**2, affine
 
 
-def _resampled(mask, mask_affine, motion, grid):
-    """Frame 0 of ``motion`` (still) of ``mask`` rasterised on ``grid``: (mask, affine)."""
-    from bladder4d import phantom
-
-    frames, grid_affine = phantom.moving_frames(mask, mask_affine, motion, grid_affine=grid,
-                                                smoothing_mm=0.5)
-    return frames[..., 0] > 0, grid_affine
-
-
 def real_organs(organs: list[str], params: dict) -> None:
     """The feature of each frog organ on thick slices against its 0.75 mm reference."""
     import sys
@@ -70,17 +61,15 @@ def real_organs(organs: list[str], params: dict) -> None:
     labels, affine = np.asarray(image.dataobj), np.asarray(image.affine, dtype=np.float64)
     for organ in organs:
         mask, mask_affine = organ_mask(labels, affine, ORGANS[organ], cfg)
-        still = phantom.organ_motion(mask, mask_affine, "still", 1, 2)
-
-        reference, reference_affine = _resampled(mask, mask_affine, still,
-                                                 np.diag([0.75, 0.75, 0.75, 1.0]))
+        reference, reference_affine = phantom.rasterised(
+            mask, mask_affine, np.diag([0.75, 0.75, 0.75, 1.0]), smoothing_mm=0.5)
         points = mesh_mask(reference, reference_affine, name=organ)[0].vertices
         expected = geodesic_field(reference, reference_affine, **params).sample(
             points)["geodesic"]
         for thickness, degrees in ((1.0, 0), (3.0, 0), (3.0, 25), (4.0, 25)):
             grid = np.eye(4)
             grid[:3, :3] = rotation([1, 1, 0], degrees) @ np.diag([1.0, 1.0, thickness])
-            f = geodesic_field(*_resampled(mask, mask_affine, still, grid),
+            f = geodesic_field(*phantom.rasterised(mask, mask_affine, grid, smoothing_mm=0.5),
                                **params).sample(points)["geodesic"]
             rel = f / expected - 1
             print(f"{organ:8s} 1 x 1 x {thickness} mm, turned {degrees:2d} deg: bias "

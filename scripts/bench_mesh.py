@@ -46,10 +46,7 @@ def organ_images(labels: np.ndarray, affine: np.ndarray, label: int):
     box = bounding_box(mask, pad=3)
     crop = subgrid_affine(affine, [b.start for b in box])
     mask = mask[box]
-    still = phantom.organ_motion(mask, crop, "still", 1, 2)
-    frames, oblique = phantom.moving_frames(mask, crop, still, grid_affine=oblique_grid(),
-                                            smoothing_mm=0.5)
-    return (mask, crop), (frames[..., 0] > 0, oblique)
+    return (mask, crop), phantom.rasterised(mask, crop, oblique_grid(), smoothing_mm=0.5)
 
 
 def main() -> None:

@@ -197,10 +197,7 @@ def main() -> None:
                                        topology="auto" if organ in GENUS_ONE else "sphere")
         grid = args.grid or GRIDS[organ]
         if args.own_grid:  # the organ as a mask of that grid, then moved on it
-            still = phantom.organ_motion(mask, mask_affine, "still", 1, 2)
-            own, mask_affine = phantom.moving_frames(mask, mask_affine, still,
-                                                     grid_affine=lattice(grid))
-            mask = own[..., 0] > 0
+            mask, mask_affine = phantom.rasterised(mask, mask_affine, lattice(grid))
         for motion in args.motions.split(","):
             n = 3 if motion == "still" else args.frames
             known = phantom.organ_motion(mask, mask_affine, motion, n, 2 * (n - 1))
