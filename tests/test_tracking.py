@@ -250,6 +250,87 @@ def test_the_robust_affine_is_not_bent_by_a_local_change_of_shape():
     assert errors[1] < 0.25 and errors[1] < 0.3 * errors[0]
 
 
+def test_the_rotations_a_contour_cannot_show_are_a_round_organs_own_axes():
+    """A ball shows no rotation, a spheroid none about its own axis, a flattened ellipsoid
+    (18 x 12 x 7) every one."""
+    from bladder4d.mesh import mask_surface
+    from bladder4d.tracking.attachments import Target
+    from bladder4d.tracking.register import unseen_rotations
+
+    n = 44
+    grid = np.indices((n, n, n)).reshape(3, -1).T - (n - 1) / 2
+    axes = {}
+    for semi_axes in ((12, 12, 12), (14, 9, 9), (18, 12, 7)):
+        inside = ((grid / np.array(semi_axes)) ** 2).sum(1) <= 1
+        verts, tris = mask_surface(inside.reshape(n, n, n), np.eye(4), 0.5)
+        source = Target.from_surface(verts - verts.mean(0), tris, torch.float64, cell=3.0)
+        radius = float(source.cell_centres.norm(dim=1).pow(2).mean().sqrt())
+        axes[semi_axes] = unseen_rotations(source, radius=radius, threshold=0.075)
+    assert len(axes[12, 12, 12]) == 3
+    assert len(axes[14, 9, 9]) == 1 and abs(float(axes[14, 9, 9][0, 0])) > 0.99
+    assert len(axes[18, 12, 7]) == 0
+
+
+def test_the_turn_held_at_none_is_the_bulk_s_not_a_part_s():
+    """The turn undone about an unseen axis is that of the bulk of the points: a global 3
+    degree turn (with a shift) is found, a cap turned 15 degrees on its own is not taken
+    for a turn of the whole (plain least squares: 3.1 degrees)."""
+    from bladder4d.tracking.register import _rotation, _turn
+
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(2000, 3, dtype=torch.float64, generator=gen)
+    x = x / x.norm(dim=1, keepdim=True) * torch.tensor([14.0, 9.0, 9.0], dtype=torch.float64)
+    axis = torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64)
+
+    def turned(degrees, points):
+        w = torch.tensor([np.radians(degrees), 0.0, 0.0], dtype=torch.float64)
+        return points @ _rotation(w).T - points
+
+    whole = turned(3.0, x) + torch.tensor([0.5, -0.2, 0.1], dtype=torch.float64)
+    cap = torch.zeros_like(x)
+    cap[x[:, 1] > 6] = turned(15.0, x[x[:, 1] > 6])
+    assert np.degrees(float(_turn(x, whole, axis)[0])) == pytest.approx(3.0, abs=0.01)
+    assert abs(np.degrees(float(_turn(x, cap, axis)[0]))) < 0.01
+    assert np.degrees(float(_turn(x, whole + cap, axis)[0])) == pytest.approx(3.0, abs=0.01)
+
+
+def test_a_round_organ_drifting_across_thick_slices_is_not_turned(tmp_path):
+    """The frog's eye (one unseen axis) drifting 7 mm across oblique 1.2 x 1.2 x 3 mm
+    slices: the contours' voxel-scale differences turn it about its own axis unless that
+    turn is held at none (worst-frame mean vertex error measured 0.75 against 1.22 mm)."""
+    import sys
+    from pathlib import Path
+
+    import nibabel as nib
+
+    from bladder4d import config, phantom
+    from bladder4d.io import write_stage
+    from tests.conftest import shared_file
+
+    labels_path = shared_file("frog/frog_labels.nii.gz")
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    from bench_track_real import GRIDS, ORGANS, lattice, organ_mask
+
+    cfg = config.load()
+    image = nib.load(str(labels_path))
+    mask, mask_affine = organ_mask(np.asarray(image.dataobj), image.affine, ORGANS["eye"], cfg)
+    known = phantom.organ_motion(mask, mask_affine, "drift", 5, 8)
+    frames, affine = phantom.moving_frames(mask, mask_affine, known,
+                                           grid_affine=lattice(GRIDS["eye"]))
+    nib.save(nib.Nifti1Image(frames, affine), str(tmp_path / "seq.nii.gz"))
+    write_stage(tmp_path / "truth.h5", "phantom_truth", {**known.to_arrays(), "affine": affine},
+                sources=[tmp_path / "seq.nii.gz"])
+    worst = {}
+    for threshold in (0.075, 0.0):
+        cfg["track"]["unseen_rotation"] = threshold
+        out = tmp_path / f"t{threshold}.h5"
+        pipeline.track_stage(tmp_path / "seq.nii.gz", out, cfg, None, None, None, False, False)
+        worst[threshold] = max(pipeline.score_stage(out, tmp_path / "truth.h5",
+                                                    None)["per_frame_mean_mm"])
+    assert worst[0.075] <= 0.85
+    assert worst[0.075] < 0.8 * worst[0.0]
+
+
 def test_a_diverging_optimiser_is_retried_with_another_step(monkeypatch):
     import importlib
 

@@ -162,9 +162,81 @@ ROBUST_FLOOR_MM = 1.0
 ROBUST_PRIOR = 0.01
 
 
+def unseen_rotations(source: Target, *, radius: float, threshold: float) -> torch.Tensor:
+    """(K, 3) unit axes (0 <= K <= 3) of the rotations about the origin that ``source``'s
+    contour barely shows: those under which its cells move across the surface less than
+    ``threshold`` times as much as under a shift of the same arc length at ``radius`` mm
+    (the area-weighted mean of (n . (axis x x))^2 against radius^2 / 3, the mean of
+    (n . e)^2 radius^2). A ball has three such axes, a spheroid one (its own), the frog's
+    heart, kidney or spleen none (smallest 0.16-0.3); its eye one (0.05)."""
+    x = source.cell_centres.double()
+    normals = source.cell_normals.double()
+    area = normals.norm(dim=1)
+    unit = normals / area[:, None].clamp_min(1e-12)
+    arm = torch.cross(x, unit, dim=1)  # n . (w x x) = w . (x x n)
+    sensitivity = (arm.T * (area / area.sum())) @ arm
+    values, axes = torch.linalg.eigh(sensitivity / (radius**2 / 3))
+    return axes[:, values < threshold].T.to(source.cell_centres.dtype)
+
+
+def _without_rotations(params: torch.Tensor, axes: torch.Tensor) -> torch.Tensor:
+    """``params`` (12, :func:`_as_matrix`) without their rotation about ``axes`` (K, 3,
+    orthonormal): the antisymmetric part [w]x of the linear map less (axis . w) [axis]x."""
+    if not len(axes):
+        return params
+    p = params[:9].view(3, 3)
+    skew = (p - p.T) / 2
+    w = torch.stack([skew[2, 1], skew[0, 2], skew[1, 0]])
+    keep = p - sum((a @ w) * _cross_matrix(a) for a in axes)
+    return torch.cat([keep.reshape(9), params[9:]])
+
+
+def _turn(x: torch.Tensor, d: torch.Tensor, axes: torch.Tensor, rounds: int = 10
+          ) -> torch.Tensor:
+    """(3,) rotation vector w (rad) within the span of ``axes`` (K, 3, orthonormal) of the
+    turn of the bulk of points ``x`` (N, 3) mm displaced by ``d`` (N, 3) mm: d ~ b + w x x
+    in least squares, the points weighted by Tukey's biweight of their residual (scale
+    :data:`ROBUST_MADS` median residuals) and refitted, so that a part that moved on its
+    own (a bump carried along the surface) does not turn the rest."""
+    weight = torch.ones(len(x), dtype=x.dtype, device=x.device)
+    w = torch.zeros(3, dtype=x.dtype, device=x.device)
+    for _ in range(rounds):
+        share = weight / weight.sum()
+        centre = share @ x
+        y, shift = x - centre, share @ d
+        inertia = (share @ y.pow(2).sum(1)) * torch.eye(3, dtype=x.dtype, device=x.device) \
+            - (y.T * share) @ y
+        moment = share @ torch.cross(y, d - shift, dim=1)
+        w = axes.T @ torch.linalg.solve(axes @ inertia @ axes.T, axes @ moment)
+        residual = (d - shift - torch.cross(w.expand_as(y), y, dim=1)).norm(dim=1)
+        scale = ROBUST_MADS * float(residual.median())
+        if scale < 1e-9:
+            break
+        weight = (1 - (residual / scale) ** 2).clamp_min(0) ** 2
+    return w
+
+
+def _rotation(w: torch.Tensor) -> torch.Tensor:
+    """(3, 3) rotation matrix of the rotation vector ``w`` (rad; Rodrigues)."""
+    angle = w.norm()
+    if float(angle) < 1e-12:
+        return torch.eye(3, dtype=w.dtype, device=w.device)
+    k = _cross_matrix(w / angle)
+    return (torch.eye(3, dtype=w.dtype, device=w.device) + torch.sin(angle) * k
+            + (1 - torch.cos(angle)) * k @ k)
+
+
+def _cross_matrix(a: torch.Tensor) -> torch.Tensor:
+    """(3, 3) [a]x, the matrix of x -> a x x."""
+    zero = torch.zeros((), dtype=a.dtype, device=a.device)
+    return torch.stack([torch.stack([zero, -a[2], a[1]]), torch.stack([a[2], zero, -a[0]]),
+                        torch.stack([-a[1], a[0], zero])])
+
+
 def robust_affine(source: Target, target: Target, params: torch.Tensor, *, radius: float,
                   rotation_prior: float, prior: float, rounds: int = 40,
-                  tolerance_mm: float = 1e-3) -> torch.Tensor:
+                  tolerance_mm: float = 1e-3, fixed_axes: torch.Tensor | None = None
+                  ) -> torch.Tensor:
     """Refit the affine ``params`` (12: :func:`_as_matrix` at ``radius`` mm) of ``source``'s
     cells onto ``target``'s so that a local change of shape does not bend it.
 
@@ -197,6 +269,12 @@ def robust_affine(source: Target, target: Target, params: torch.Tensor, *, radiu
     start = params.detach().to(dtype)
     pull = torch.zeros(12, dtype=dtype, device=x.device)
     pull[:9] = rotation_prior / 12 * (rot @ start[:9])
+    if fixed_axes is not None:  # held at no rotation about these
+        for axis in fixed_axes.to(dtype):
+            row = _cross_matrix(axis).reshape(9)  # row . vec(P) = 2 axis . w for P = [w]x
+            penalty[:9, :9] += 1e3 * torch.outer(row, row)
+        start = _without_rotations(start, fixed_axes.to(dtype))
+        pull[:9] = rotation_prior / 12 * (rot @ start[:9])
     theta = start.clone()
     for _ in range(rounds):
         matrix = _as_matrix(theta, radius)
@@ -247,6 +325,7 @@ def register(
     affine_start: bool = True,
     affine_regularity: float = 0.1,
     affine_robust: bool = True,
+    unseen_rotation: float = 0.075,
     max_iterations: int = 10,
     tolerance: float = 1e-3,
     momenta: torch.Tensor | None = None,
@@ -262,7 +341,11 @@ def register(
        the prior that settles what the attachment cannot see, such as a rotation of a nearly
        round organ. From the identity or the warm start ``affine`` (4, 4), whichever fits
        better. With ``affine_robust``, then refit so that a local change of shape does not
-       bend it (:func:`robust_affine`).
+       bend it (:func:`robust_affine`). Rotations about the axes that the reference
+       contour barely shows (:func:`unseen_rotations` at ``unseen_rotation``; 0: none) are
+       held at none: the affine has none about them, and the flow's net turn about them is
+       undone at the end (what a round organ's contours cannot show is left at rest, not
+       taken from the contours' voxel-scale differences).
     2. LDDMM: momenta at the moved ``controls`` (C, 3) mm minimising
        attachment(flow(A source + b), target) + ``regularity`` * mu^T K(q, q) mu / C, with the
        Gaussian deformation kernel of ``kernel_width_mm`` (K = exp(-|x-y|^2 / sigma^2)) and the
@@ -296,22 +379,26 @@ def register(
                 *transported(sources[level].cell_tensors, sources[level].cell_normals,
                              matrix[:3, :3].expand(len(c0), 3, 3)))
 
+    unseen = (unseen_rotations(sources[-1], radius=radius, threshold=unseen_rotation)
+              if unseen_rotation > 0 else torch.zeros((0, 3), dtype=dtype, device=device))
     if affine_start:
         # at the widest attachment only: the global motion; at the finest (the voxel scale of
         # a small organ) twelve numbers would also follow the contour's staircase, a shear or
         # turn along the surface (docs/choices.md: measured on 50 cases)
         def fit(p):
-            centres, tensors, _ = affinely(p, 0)
+            centres, tensors, _ = affinely(_without_rotations(p, unseen), 0)
             return (attach(centres, tensors, targets[0], attachment_widths_mm[0])
                     + affine_regularity * p.pow(2).mean())
 
         candidates = [identity] + ([_as_params(affine.to(dtype), radius)]
                                    if affine is not None else [])
         params, iterations, retries = _solve(fit, candidates, "the affine start", **stop)
+        params = _without_rotations(params, unseen)
         if affine_robust:
             params = robust_affine(sources[-1], targets[-1], params, radius=radius,
                                    rotation_prior=affine_regularity,
-                                   prior=ROBUST_PRIOR * affine_regularity)
+                                   prior=ROBUST_PRIOR * affine_regularity,
+                                   fixed_axes=unseen)
     with torch.no_grad():
         matrix = _as_matrix(params, radius)
         moved_sources = [affinely(params, lv) for lv in range(n_levels)]
@@ -341,10 +428,24 @@ def register(
         iterations, retries = iterations + its, retries + tries
     with torch.no_grad():
         mu = u / scale
-        data = float(data_term(mu, n_levels - 1))
-        loss = data + regularity * float(energy(mu))
         moved = shoot(q0, mu, kernel_width_mm, time_points, method, points=carried)
         final = moved[0] if points is None else moved[2]
+        if len(unseen):
+            # no net turn about an axis the contour cannot show: the flow's turn about it
+            # (least squares over the points) is undone, the same rotation R folded into the
+            # affine and the momenta (R phi R^-1 is the flow of R mu at R q: the kernel is
+            # rigid-invariant), so that the stored transform still gives these points
+            base = q0 if points is None else carried
+            centre = base.mean(0)
+            turn = _rotation(-_turn(base - centre, final - base, unseen))
+            final = (final - centre) @ turn.T + centre
+            about = torch.eye(4, dtype=dtype, device=device)
+            about[:3, :3], about[:3, 3] = turn, centre - turn @ centre
+            matrix, mu = about @ matrix, mu @ turn.T
+            q0 = q0 @ about[:3, :3].T + about[:3, 3]
+            moved_sources = [affinely(_as_params(matrix, radius), lv) for lv in range(n_levels)]
+        data = float(data_term(mu, n_levels - 1))
+        loss = data + regularity * float(energy(mu))
     if not torch.isfinite(final).all() or not math.isfinite(loss):
         raise RunFailed("the registration gave non-finite points")
     return Registration(matrix, mu, final, loss, data, iterations,

@@ -165,6 +165,7 @@ def track_frames(
     affine_start: bool = True,
     affine_regularity: float = 0.1,
     affine_robust: bool = True,
+    unseen_rotation: float = 0.075,
     regularity: float = 3e-2,
     controls: str = "vertices",
     control_spacing_mm: float = 8.0,
@@ -204,6 +205,9 @@ def track_frames(
         (:func:`tracking_scales`).
     affine_start, affine_regularity, affine_robust : fit an affine first, with this prior
         weight, and refit it robustly (:func:`bladder4d.tracking.register.robust_affine`).
+    unseen_rotation : rotations that move the reference contour across itself less than this
+        times a shift of the same arc (a round organ about its own axis) are held at none
+        (:func:`bladder4d.tracking.register.unseen_rotations`; 0: every rotation fitted).
     regularity : weight of the deformation energy.
     contour_step_voxels, contour_smoothing_voxels : marching-cubes step of the contours, and
         the Gaussian sigma they are smoothed with, in grid steps along each axis (at least
@@ -240,6 +244,7 @@ def track_frames(
                "time_points": time_points, "method": method, "attachment": attachment,
                "attachment_widths_mm": widths, "affine_start": affine_start,
                "affine_regularity": affine_regularity, "affine_robust": affine_robust,
+               "unseen_rotation": unseen_rotation,
                "max_iterations": max_iterations, "tolerance": tolerance}
 
     contour_sigma = contour_smoothing(seq.spacing, voxels=contour_smoothing_voxels,
