@@ -294,6 +294,45 @@ def test_the_turn_held_at_none_is_the_bulk_s_not_a_part_s():
     assert np.degrees(float(_turn(x, whole + cap, axis)[0])) == pytest.approx(3.0, abs=0.01)
 
 
+def test_the_turn_undone_is_folded_into_the_stored_affine_and_momenta(monkeypatch):
+    """A spheroid (one unseen axis) registered onto a ridged copy of itself: the result has
+    no net turn about its axis (under 0.05 degrees), and the stored affine and momenta, shot
+    again, give the returned points, also when the turn undone is large (5 degrees, forced)."""
+    import importlib
+
+    from bladder4d.mesh import mask_surface
+    from bladder4d.tracking.attachments import Target
+    from bladder4d.tracking.shooting import shoot
+
+    register_module = importlib.import_module("bladder4d.tracking.register")
+    n = 48
+    grid = np.indices((n, n, n)).reshape(3, -1).T - (n - 1) / 2
+    rho = np.sqrt(((grid / np.array([15.0, 10.0, 10.0])) ** 2).sum(1))
+    phi = np.arctan2(grid[:, 2], grid[:, 1])
+    ridged = rho * (1 - 0.06 * np.sin(3 * phi + grid[:, 0] / 3.0))
+    surfaces = [mask_surface((r <= 1).reshape(n, n, n), np.eye(4), 0.5) for r in (rho, ridged)]
+    centre = surfaces[0][0].mean(0)
+    source, target = [Target.from_surface(v - centre, f, torch.float64, cell=3.0)
+                      for v, f in surfaces]
+    controls = torch.as_tensor(surfaces[0][0][::25] - centre)
+    axis = torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64)
+
+    def refolded(result):
+        moved = controls @ result.affine[:3, :3].T + result.affine[:3, 3]
+        return shoot(moved, result.momenta, 6.0, 2, "midpoint")[0]
+
+    result = register_module.register(source, target, controls=controls, kernel_width_mm=6.0)
+    turn = register_module._turn(controls - controls.mean(0), result.points - controls, axis)
+    assert abs(float(turn[0])) < np.radians(0.05)
+    assert (refolded(result) - result.points).norm(dim=1).max() < 1e-9
+
+    forced = torch.tensor([np.radians(5.0), 0.0, 0.0], dtype=torch.float64)
+    monkeypatch.setattr(register_module, "_turn", lambda x, d, axes: forced)
+    turned = register_module.register(source, target, controls=controls, kernel_width_mm=6.0)
+    assert (turned.points - result.points).norm(dim=1).mean() > 0.5
+    assert (refolded(turned) - turned.points).norm(dim=1).max() < 1e-9
+
+
 def test_a_round_organ_drifting_across_thick_slices_is_not_turned(tmp_path):
     """The frog's eye (one unseen axis) drifting 7 mm across oblique 1.2 x 1.2 x 3 mm
     slices: the contours' voxel-scale differences turn it about its own axis unless that
