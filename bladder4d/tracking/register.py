@@ -164,11 +164,11 @@ ROBUST_PRIOR = 0.01
 
 def unseen_rotations(source: Target, *, radius: float, threshold: float) -> torch.Tensor:
     """(K, 3) unit axes (0 <= K <= 3) of the rotations about the origin that ``source``'s
-    contour barely shows: those under which its cells move across the surface less than
-    ``threshold`` times as much as under a shift of the same arc length at ``radius`` mm
+    contour barely shows: those under which the mean square motion of its cells across the
+    surface is below ``threshold`` times a shift's of the same arc length at ``radius`` mm
     (the area-weighted mean of (n . (axis x x))^2 against radius^2 / 3, the mean of
     (n . e)^2 radius^2). A ball has three such axes, a spheroid one (its own), the frog's
-    heart, kidney or spleen none (smallest 0.16-0.3); its eye one (0.05)."""
+    heart, kidney or spleen none (smallest 0.16-0.32); its eye one (0.05)."""
     x = source.cell_centres.double()
     normals = source.cell_normals.double()
     area = normals.norm(dim=1)
@@ -431,10 +431,10 @@ def register(
         moved = shoot(q0, mu, kernel_width_mm, time_points, method, points=carried)
         final = moved[0] if points is None else moved[2]
         if len(unseen):
-            # no net turn about an axis the contour cannot show: the flow's turn about it
-            # (least squares over the points) is undone, the same rotation R folded into the
-            # affine and the momenta (R phi R^-1 is the flow of R mu at R q: the kernel is
-            # rigid-invariant), so that the stored transform still gives these points
+            # no net turn about an axis the contour cannot show: the flow's turn of the bulk
+            # of the points about it (:func:`_turn`) is undone, the same rotation R folded
+            # into the affine and the momenta (R phi R^-1 is the flow of R mu at R q: the
+            # kernel is rigid-invariant), so that the stored transform still gives the points
             base = q0 if points is None else carried
             centre = base.mean(0)
             turn = _rotation(-_turn(base - centre, final - base, unseen))
