@@ -68,7 +68,8 @@ def test_shooting_conserves_the_hamiltonian():
 
 
 def assert_tracking_goals(track_path, truth) -> None:
-    """The issue's goals on the quick phantom (12 frames, two cycles of 6)."""
+    """The tracking goals on the quick phantom (12 frames, two cycles of 6): every frame within
+    0.5 mm of the truth on average."""
     tr = read_stage(track_path, "track")
     score = pipeline.score_stage(track_path, truth, None)
     per_frame = np.array(score["per_frame_mean_mm"])
