@@ -317,7 +317,6 @@ def moving_frames(mask: np.ndarray, affine: np.ndarray, motion: Motion, *,
     return frames, out_affine
 
 
-
 def rasterised(mask: np.ndarray, affine: np.ndarray, grid_affine: np.ndarray, *,
                smoothing_mm: float = 0.7) -> tuple[np.ndarray, np.ndarray]:
     """``mask`` (X, Y, Z) bool on ``affine`` drawn at rest on the voxel axes of

@@ -251,6 +251,7 @@ def robust_affine(source: Target, target: Target, params: torch.Tensor, *, radiu
     prior: ``rotation_prior`` times the mean square of the rotation's change from ``params``
     (what a round organ's contours cannot settle is kept as the first fit found it) and
     ``prior`` times the mean square of the other numbers (mm, as in :func:`_as_matrix`).
+    ``fixed_axes`` (K, 3): rotations about these are held at none (:func:`unseen_rotations`).
     """
     dtype = torch.float64  # 12 x 12 normal equations
     x = source.cell_centres.to(dtype)
@@ -267,14 +268,13 @@ def robust_affine(source: Target, target: Target, params: torch.Tensor, *, radiu
     penalty[:9, :9] = rotation_prior / 12 * rot + prior / 12 * (eye - rot)
     penalty[9:, 9:] = prior / 12 * torch.eye(3, dtype=dtype, device=x.device)
     start = params.detach().to(dtype)
-    pull = torch.zeros(12, dtype=dtype, device=x.device)
-    pull[:9] = rotation_prior / 12 * (rot @ start[:9])
     if fixed_axes is not None:  # held at no rotation about these
         for axis in fixed_axes.to(dtype):
             row = _cross_matrix(axis).reshape(9)  # row . vec(P) = 2 axis . w for P = [w]x
             penalty[:9, :9] += 1e3 * torch.outer(row, row)
         start = _without_rotations(start, fixed_axes.to(dtype))
-        pull[:9] = rotation_prior / 12 * (rot @ start[:9])
+    pull = torch.zeros(12, dtype=dtype, device=x.device)
+    pull[:9] = rotation_prior / 12 * (rot @ start[:9])
     theta = start.clone()
     for _ in range(rounds):
         matrix = _as_matrix(theta, radius)
