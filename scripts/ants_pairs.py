@@ -43,7 +43,9 @@ def main() -> None:
         for t in data["targets"]:
             fixed = image(data[f"frame_{t}"], folder, f"frame_{t}")
             started = time.perf_counter()
-            reg = ants.registration(fixed=fixed, moving=moving, type_of_transform="SyN")
+            # the transforms go to the temporary folder (antspyx's default leaves them in /tmp)
+            reg = ants.registration(fixed=fixed, moving=moving, type_of_transform="SyN",
+                                    outprefix=str(Path(folder) / f"pair_{t}_"))
             moved = ants.apply_transforms_to_points(3, points, reg["invtransforms"],
                                                     whichtoinvert=[True, False])
             seconds.append(time.perf_counter() - started)

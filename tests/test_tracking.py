@@ -448,6 +448,37 @@ def test_varifold_product_gradient_equals_autograd():
         assert torch.allclose(a, b, rtol=0, atol=1e-10 * float(b.abs().max()))
 
 
+def test_the_kernel_product_by_blocks_of_rows_equals_the_whole_matrix_s():
+    """K(x, y) @ v made a block of rows at a time (large organs' contours) against the product
+    of the whole kernel matrix, in float64 and float32, with a last block shorter than the
+    rest; and the one-sided varifold product (its forward takes that path) against the plain
+    expression, value and gradient, at that size."""
+    from bladder4d.tracking.attachments import VarifoldProduct
+    from bladder4d.tracking.kernels import BLOCK_ENTRIES, BLOCKED_FROM, gaussian, gaussian_product
+
+    gen = torch.Generator().manual_seed(4)
+    n, m = 1503, BLOCKED_FROM // 1400  # blocks of 175 rows, the last one of 103
+    assert n * m >= BLOCKED_FROM and n % (BLOCK_ENTRIES // m) != 0
+    x, y = (30 * torch.randn(k, 3, dtype=torch.float64, generator=gen) for k in (n, m))
+    values = torch.randn(m, 24, dtype=torch.float64, generator=gen)
+    whole = gaussian(x, y, 7.0) @ values
+    assert torch.allclose(gaussian_product(x, y, values, 7.0), whole, rtol=0,
+                          atol=1e-12 * float(whole.abs().max()))
+    single = gaussian_product(x.float(), y.float(), values.float(), 7.0).double()
+    assert torch.allclose(single, whole, rtol=0, atol=1e-5 * float(whole.abs().max()))
+
+    c1 = x.clone().requires_grad_(True)
+    t1 = torch.randn(n, 6, dtype=torch.float64, generator=gen).requires_grad_(True)
+    t2 = torch.randn(m, 6, dtype=torch.float64, generator=gen)
+    double = torch.tensor([1.0, 1.0, 1.0, 2.0, 2.0, 2.0], dtype=torch.float64)
+    ours = VarifoldProduct.apply(c1, t1, y, t2, 7.0)
+    plain = (gaussian(c1, y, 7.0) * ((t1 * double) @ t2.T)).sum()
+    assert float(ours) == pytest.approx(float(plain), rel=1e-12)
+    for a, b in zip(torch.autograd.grad(ours, (c1, t1)), torch.autograd.grad(plain, (c1, t1)),
+                    strict=True):
+        assert torch.allclose(a, b, rtol=0, atol=1e-10 * float(b.abs().max()))
+
+
 def test_a_sequence_that_comes_back_to_rest_returns_the_vertices(tmp_path):
     """Frames equal to frame 0 (a still sequence, and the end of a cycle) give zero motion,
     whatever the warm start of the frames before."""

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from bladder4d.tracking.kernels import gaussian, sq_distances, thin_matmul
+from bladder4d.tracking.kernels import gaussian, gaussian_product, sq_distances, thin_matmul
 
 _CELL_OFFSET = 1 << 20  # cell indices are shifted by this to key them as non-negative int64
 
@@ -144,7 +144,8 @@ class VarifoldProduct(torch.autograd.Function):
     and the transposed forms for c2, t2. The attachment is the other hot loop of a
     registration. Where only the first side needs a gradient (the source against a fixed
     target, or the self term, whose K is symmetric), the forward takes K t2 and K (t2 c2^T)
-    in one product of 24 columns and K is never kept: one pass over it instead of three.
+    in one product of 24 columns and K is never kept (:func:`gaussian_product`, a block of
+    rows at a time): one pass over it instead of three.
     Tests check it against autograd of the plain expression.
     """
 
@@ -155,12 +156,12 @@ class VarifoldProduct(torch.autograd.Function):
         ctx.width = width
         ctx.same = c1 is c2 and t1 is t2   # the self term: K is symmetric
         ctx.one_sided = ctx.same or not (need[2] or need[3])
-        k = gaussian(c1, c2, width)
         if ctx.one_sided:
-            both = thin_matmul(k, torch.cat([t2, _outer(t2, c2)], 1))
+            both = gaussian_product(c1, c2, torch.cat([t2, _outer(t2, c2)], 1), width)
             kt2, kt2c2 = both[:, :6], both[:, 6:]
             ctx.save_for_backward(c1, t1, kt2, kt2c2, double)
         else:
+            k = gaussian(c1, c2, width)
             kt2 = thin_matmul(k, t2)
             ctx.save_for_backward(c1, t1, c2, t2, k, kt2, double)
         return (t1 * double * kt2).sum()
