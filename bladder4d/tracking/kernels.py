@@ -46,7 +46,8 @@ _EXP_FLOOR = -30.0
 _LOG2_E = 1.0 / math.log(2.0)
 
 
-def _exponent_factors(x: torch.Tensor, y: torch.Tensor, sigma: float):
+def _exponent_factors(x: torch.Tensor, y: torch.Tensor,
+                      sigma: float) -> tuple[torch.Tensor, torch.Tensor]:
     """(N, 5) and (M, 5) factors whose product is the kernel's exponent in base 2,
     -|x_i - y_j|^2 log2(e) / sigma^2: [2 x / sigma^2, -|x|^2 / sigma^2, -1 / sigma^2] and
     [y, 1, |y|^2], times log2 e."""
