@@ -162,6 +162,11 @@ ROBUST_FLOOR_MM = 1.0
 ROBUST_PRIOR = 0.01
 
 
+def _biweight(residual: torch.Tensor, scale: float) -> torch.Tensor:
+    """Tukey's biweight (1 - (r / scale)^2)^2 of residuals r, 0 beyond ``scale``."""
+    return (1 - (residual / scale) ** 2).clamp_min(0) ** 2
+
+
 def unseen_rotations(source: Target, *, radius: float, threshold: float) -> torch.Tensor:
     """(K, 3) unit axes (0 <= K <= 3) of the rotations about the origin that ``source``'s
     contour barely shows: those under which the mean square motion of its cells across the
@@ -212,7 +217,7 @@ def _turn(x: torch.Tensor, d: torch.Tensor, axes: torch.Tensor, rounds: int = 10
         scale = ROBUST_MADS * float(residual.median())
         if scale < 1e-9:
             break
-        weight = (1 - (residual / scale) ** 2).clamp_min(0) ** 2
+        weight = _biweight(residual, scale)
     return w
 
 
@@ -269,10 +274,11 @@ def robust_affine(source: Target, target: Target, params: torch.Tensor, *, radiu
     penalty[9:, 9:] = prior / 12 * torch.eye(3, dtype=dtype, device=x.device)
     start = params.detach().to(dtype)
     if fixed_axes is not None:  # held at no rotation about these
-        for axis in fixed_axes.to(dtype):
+        fixed_axes = fixed_axes.to(dtype)
+        for axis in fixed_axes:
             row = _cross_matrix(axis).reshape(9)  # row . vec(P) = 2 axis . w for P = [w]x
             penalty[:9, :9] += 1e3 * torch.outer(row, row)
-        start = _without_rotations(start, fixed_axes.to(dtype))
+        start = _without_rotations(start, fixed_axes)
     pull = torch.zeros(12, dtype=dtype, device=x.device)
     pull[:9] = rotation_prior / 12 * (rot @ start[:9])
     theta = start.clone()
@@ -283,7 +289,7 @@ def robust_affine(source: Target, target: Target, params: torch.Tensor, *, radiu
         normal = n_t[nearest]
         residual = (normal * (moved - c_t[nearest])).sum(1)
         scale = max(ROBUST_FLOOR_MM, ROBUST_MADS * float(residual.abs().median()))
-        weight = area * (1 - (residual / scale) ** 2).clamp_min(0) ** 2
+        weight = area * _biweight(residual, scale)
         weight = weight / weight.sum().clamp_min(1e-300)
         # r = n . (x - c) + n . (P x) / radius + n . b, linear in theta = [vec P, b]
         rows = torch.cat([(normal[:, :, None] * x[:, None, :]).reshape(-1, 9) / radius,
@@ -443,7 +449,8 @@ def register(
             about[:3, :3], about[:3, 3] = turn, centre - turn @ centre
             matrix, mu = about @ matrix, mu @ turn.T
             q0 = q0 @ about[:3, :3].T + about[:3, 3]
-            moved_sources = [affinely(_as_params(matrix, radius), lv) for lv in range(n_levels)]
+            # only the finest level is read again (the attachment reported)
+            moved_sources[-1] = affinely(_as_params(matrix, radius), n_levels - 1)
         data = float(data_term(mu, n_levels - 1))
         loss = data + regularity * float(energy(mu))
     if not torch.isfinite(final).all() or not math.isfinite(loss):
