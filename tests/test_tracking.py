@@ -518,7 +518,12 @@ def test_a_frame_whose_segmentation_failed_is_named(tmp_path, caplog):
     from tests.conftest import ball, quick_config
 
     assert volume_jumps([0, 1, 2, 3], [100.0, 120.0, 40.0, 90.0]) == [2, 3]
-    assert volume_jumps([0, 2, 4], [100.0, 51.0, 101.0]) == []  # within 2x either way
+    # within 2x either way, but down and back up by half: one frame segmented wrongly
+    assert volume_jumps([0, 2, 4], [100.0, 51.0, 101.0]) == [2]
+    assert volume_jumps([0, 1, 2, 3], [100.0, 100.0, 130.0, 101.0]) == [2]  # a neighbour taken in
+    # an organ emptying by a fifth a frame, or breathing by a tenth, is not named
+    assert volume_jumps(list(range(5)), [100.0, 80.0, 64.0, 51.2, 41.0]) == []
+    assert volume_jumps(list(range(5)), [100.0, 90.0, 100.0, 90.0, 100.0]) == []
     organ = ball(36, 11.0) | ball(36, 7.0, centre=(17.5, 17.5, 26.0))
     affine = np.diag([1.0, -1.0, 1.5, 1.0])
     frames, out_affine = phantom.moving_frames(
@@ -530,7 +535,8 @@ def test_a_frame_whose_segmentation_failed_is_named(tmp_path, caplog):
     with caplog.at_level("WARNING", logger="bladder4d"):
         pipeline.track_stage(tmp_path / "seq.nii.gz", tmp_path / "t.h5", quick_config(), None,
                              None, None, False, False)
-    assert "more than 2x from the frame before at frame(s) 2, 3" in caplog.text
+    assert ("more than 2x from the frame before, or more than 1.25x from both neighbours, at "
+            "frame(s) 2, 3:") in caplog.text
     volume = read_stage(tmp_path / "t.h5", "track")["diagnostics/mask_volume"]
     assert volume[0] == pytest.approx(organ.sum() * 1.5, rel=0.02)
     assert volume[2] < volume[1] / 2 and volume[3] > 2 * volume[2]

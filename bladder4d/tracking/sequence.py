@@ -122,6 +122,10 @@ SMOOTHING_PER_WIDTH = 0.3
 # a frame whose mask volume is this many times (or 1 / this) the frame's before is named in a
 # warning: breathing, filling and a heartbeat change an organ's volume far less per frame
 VOLUME_JUMP = 2.0
+# and a frame whose volume is this many times (or 1 / this) both its neighbours': an organ
+# that swells or shrinks by a quarter goes on doing so for several frames, whereas one frame
+# segmented wrongly (part of the organ cut off, a neighbour taken in) comes back at the next
+VOLUME_SPIKE = 1.25
 
 
 def contour_smoothing(spacing: np.ndarray, *, voxels: float,
@@ -376,15 +380,24 @@ def track_frames(
     return state
 
 
-def volume_jumps(frames: list[int], volumes: list[float],
-                 factor: float = VOLUME_JUMP) -> list[int]:
+def volume_jumps(frames: list[int], volumes: list[float], *, factor: float = VOLUME_JUMP,
+                 spike: float = VOLUME_SPIKE) -> list[int]:
     """The frames (of ``frames``, in order) whose mask volume is more than ``factor`` times, or
-    less than 1 / ``factor`` times, the frame's before: an organ does not do that between two
-    frames, a failed segmentation does (the organ missing or cut, a speck left)."""
-    v = np.asarray(volumes, dtype=np.float64)
-    ratio = v[1:] / np.maximum(v[:-1], 1e-12)
-    return [int(t) for t, r in zip(frames[1:], ratio, strict=True)
-            if r > factor or r < 1 / factor]
+    less than 1 / ``factor`` times, the frame's before, or more than ``spike`` times (less than
+    1 / ``spike`` times) both the frame's before and the frame's after: an organ does not do
+    that between frames, a failed segmentation does (the organ missing or cut, a speck left,
+    a neighbour taken in for one frame)."""
+    v = np.log(np.maximum(np.asarray(volumes, dtype=np.float64), 1e-12))
+    step = np.diff(v)  # log of each frame's volume against the frame's before
+    jump = np.abs(step) > np.log(factor)
+    # frame k (0 < k < n - 1) is a spike when it stands out from both neighbours the same way
+    rise, fall = step[:-1], -step[1:]
+    peak = np.minimum(rise, fall) > np.log(spike)
+    dip = np.maximum(rise, fall) < -np.log(spike)
+    named = np.zeros(len(v), dtype=bool)
+    named[1:] |= jump
+    named[1:-1] |= peak | dip
+    return [int(t) for t, n in zip(frames, named, strict=True) if n]
 
 
 def warn_frames(state: TrackState, seq: Sequence) -> None:
@@ -414,9 +427,10 @@ def warn_frames(state: TrackState, seq: Sequence) -> None:
     if len(volumes) == len(state.frames):  # a checkpoint of an older version lacks them
         jumps = volume_jumps(state.frames, volumes)
         if jumps:
-            log.warning("%s: the mask's volume changes more than %gx from the frame before at "
-                        "frame(s) %s: check their segmentation (the mesh follows the masks)",
-                        seq.name, VOLUME_JUMP, _listed(jumps))
+            log.warning("%s: the mask's volume changes more than %gx from the frame before, or "
+                        "more than %gx from both neighbours, at frame(s) %s: check their "
+                        "segmentation (the mesh follows the masks)", seq.name, VOLUME_JUMP,
+                        VOLUME_SPIKE, _listed(jumps))
 
 
 def _listed(frames: list[int], most: int = 10) -> str:
