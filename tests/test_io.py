@@ -128,3 +128,25 @@ def test_a_label_map_is_recognised_by_every_voxel(tmp_path):
     soft[20, 20:100, 20:100] = 0.3  # a probability map: thresholded, not a label map
     nib.save(nib.Nifti1Image(soft, np.eye(4)), str(tmp_path / "soft.nii.gz"))
     assert open_sequence(tmp_path / "soft.nii.gz").frame(0).sum() == 79 * 80**2
+
+
+def test_a_series_with_axes_of_length_one_and_a_two_valued_mask_read_as_masks(tmp_path):
+    """(X, Y, Z, 1, T) and (X, Y, Z, T, 1), as some tools write a series, are the 4D series;
+    two axes of frames are refused. A mask stored with two values is the higher one, also
+    when the lower is not 0 (0.05 / 0.95, 1 / 2)."""
+    rng = np.random.default_rng(2)
+    data = (rng.random((9, 8, 7, 5)) > 0.5).astype(np.uint8)
+    for name, stored in (("a", data[:, :, :, None, :]), ("b", data[..., None])):
+        nib.save(nib.Nifti1Image(stored, np.eye(4)), str(tmp_path / f"{name}.nii.gz"))
+        seq = open_sequence(tmp_path / f"{name}.nii.gz")
+        assert seq.n_frames == 5 and seq.shape == (9, 8, 7)
+        for t in (0, 3, 4, 1):
+            assert np.array_equal(seq.frame(t), data[..., t] > 0)
+    nib.save(nib.Nifti1Image(np.ones((9, 8, 7, 2, 5), np.uint8), np.eye(4)),
+             str(tmp_path / "two.nii.gz"))
+    with pytest.raises(BadInput, match="expected a 3D or 4D image, got 5-D"):
+        open_sequence(tmp_path / "two.nii.gz")
+    for low, high in ((0.05, 0.95), (1.0, 2.0)):
+        stored = np.where(data[..., 0] > 0, high, low).astype(np.float32)
+        nib.save(nib.Nifti1Image(stored, np.eye(4)), str(tmp_path / "soft.nii.gz"))
+        assert np.array_equal(open_sequence(tmp_path / "soft.nii.gz").frame(0), data[..., 0] > 0)

@@ -117,10 +117,9 @@ class Sequence:
         try:
             if len(self._images) > 1:
                 data = np.asarray(self._images[t].dataobj)
-            elif len(self._images[0].shape) == 4:
-                data = np.asarray(self._images[0].dataobj[..., t])
             else:
-                data = np.asarray(self._images[0].dataobj)
+                image = self._images[0]
+                data = np.asarray(image.dataobj[_frame_index(image.shape, t)])
         except Exception as exc:  # nibabel/gzip/zlib raise many types for a damaged file
             raise BadInput(
                 f"{self.name}: cannot read frame {t} ({type(exc).__name__}: {exc}); "
@@ -152,7 +151,9 @@ class Sequence:
                 f"{self.name}: frame {t} looks like a label map (values {shown}); "
                 "choose an organ with --label N"
             )
-        mask = data > (self.threshold if several else 0)
+        # two values: the higher is the organ when above 0 (a mask stored as 0.05 / 0.95 or
+        # 1 / 2 too); more: the voxels above the threshold
+        mask = data > self.threshold if several else (data == high) & (high > 0)
         if not mask.any():
             if low < 0:
                 raise BadInput(f"{self.name}: frame {t} has no positive voxel (values "
@@ -276,13 +277,26 @@ def open_sequence(
                         _time_interval(images[0]), label, threshold, images)
     img = _load(path, keep_open=True)
     shape = img.shape
-    if len(shape) < 3 or len(shape) > 4:
+    # axes of length 1 beyond the third are read through: (X, Y, Z, 1, T) and (X, Y, Z, T, 1),
+    # as some tools write a series, are the 4D (X, Y, Z, T)
+    extra = [n for n in shape[3:] if n != 1]
+    if len(shape) < 3 or len(extra) > 1:
         raise BadInput(f"{path}: expected a 3D or 4D image, got {len(shape)}-D shape {shape}")
     if min(shape[:3]) < 2:
         raise BadInput(f"{path}: image is flat (shape {shape}); a 3D mask is needed")
-    n_frames = shape[3] if len(shape) == 4 else 1
+    n_frames = extra[0] if extra else (shape[3] if len(shape) > 3 else 1)
     if n_frames < 1:
         raise BadInput(f"{path}: image has no frames")
     affine = check_affine(img.affine, str(path))
-    return Sequence([path], tuple(shape[:3]), n_frames, affine, _time_interval(img),
-                    label, threshold, [img])
+    # the header's time step belongs to its fourth axis: frames along a later one have none
+    frames_on_fourth = len(shape) == 4 or (len(shape) > 4 and shape[3] != 1)
+    return Sequence([path], tuple(shape[:3]), n_frames, affine,
+                    _time_interval(img) if frames_on_fourth else None, label, threshold,
+                    [img])
+
+
+def _frame_index(shape: tuple[int, ...], t: int) -> tuple:
+    """Index of frame ``t`` in an image of ``shape`` (X, Y, Z, ...): ``t`` on the one axis
+    beyond the third longer than 1 (if any), 0 on the others."""
+    extra = tuple(t if n != 1 else 0 for n in shape[3:])
+    return (slice(None),) * 3 + extra
