@@ -473,7 +473,7 @@ def test_the_kernel_product_by_blocks_of_rows_equals_the_whole_matrix_s():
     double = torch.tensor([1.0, 1.0, 1.0, 2.0, 2.0, 2.0], dtype=torch.float64)
     ours = VarifoldProduct.apply(c1, t1, y, t2, 7.0)
     plain = (gaussian(c1, y, 7.0) * ((t1 * double) @ t2.T)).sum()
-    assert float(ours) == pytest.approx(float(plain), rel=1e-12)
+    assert float(ours.detach()) == pytest.approx(float(plain.detach()), rel=1e-12)
     for a, b in zip(torch.autograd.grad(ours, (c1, t1)), torch.autograd.grad(plain, (c1, t1)),
                     strict=True):
         assert torch.allclose(a, b, rtol=0, atol=1e-10 * float(b.abs().max()))

@@ -284,7 +284,7 @@ def open_sequence(
         raise BadInput(f"{path}: expected a 3D or 4D image, got {len(shape)}-D shape {shape}")
     if min(shape[:3]) < 2:
         raise BadInput(f"{path}: image is flat (shape {shape}); a 3D mask is needed")
-    n_frames = extra[0] if extra else (shape[3] if len(shape) > 3 else 1)
+    n_frames = extra[0] if extra else 1
     if n_frames < 1:
         raise BadInput(f"{path}: image has no frames")
     affine = check_affine(img.affine, str(path))
