@@ -150,3 +150,22 @@ def test_a_series_with_axes_of_length_one_and_a_two_valued_mask_read_as_masks(tm
         stored = np.where(data[..., 0] > 0, high, low).astype(np.float32)
         nib.save(nib.Nifti1Image(stored, np.eye(4)), str(tmp_path / "soft.nii.gz"))
         assert np.array_equal(open_sequence(tmp_path / "soft.nii.gz").frame(0), data[..., 0] > 0)
+
+
+def test_a_freesurfer_mgz_series_reads_as_its_nifti(tmp_path):
+    """A 4D .mgz (gzipped MGH) gives the NIfTI's frames and world affine (its data length
+    checked after decompression, as for .nii.gz, not against the compressed file's); cut
+    short, it is refused in one message."""
+    rng = np.random.default_rng(3)
+    data = (rng.random((9, 8, 7, 3)) > 0.5).astype(np.uint8)
+    affine = np.diag([1.0, -1.2, 2.5, 1.0])
+    affine[:3, 3] = [4.0, 5.0, -6.0]
+    nib.save(nib.MGHImage(data, affine), str(tmp_path / "seq.mgz"))
+    seq = open_sequence(tmp_path / "seq.mgz")
+    assert seq.n_frames == 3 and np.allclose(seq.affine, affine)
+    for t in (2, 0, 1):
+        assert np.array_equal(seq.frame(t), data[..., t] > 0)
+    whole = (tmp_path / "seq.mgz").read_bytes()
+    (tmp_path / "cut.mgz").write_bytes(whole[: len(whole) // 2])
+    with pytest.raises(BadInput, match=r"cut.mgz: .*(truncated|ended before)"):
+        open_sequence(tmp_path / "cut.mgz")

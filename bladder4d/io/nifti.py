@@ -182,7 +182,7 @@ def _load(path: Path, keep_open: bool = False):
     try:
         img = nib.load(str(path), keep_file_open=keep_open)
     except Exception as exc:
-        raise BadInput(f"{path}: not a readable NIfTI image ({exc})") from None
+        raise BadInput(f"{path}: not a readable NIfTI or MGH image ({exc})") from None
     check_complete(path, img)
     return img
 
@@ -211,7 +211,7 @@ def check_complete(path: Path, img) -> None:
     dtype = np.dtype(getattr(proxy, "dtype", header.get_data_dtype()))
     expected = int(offset) + int(np.prod(img.shape, dtype=np.int64)) * dtype.itemsize
     try:
-        if str(path).lower().endswith(".gz"):
+        if str(path).lower().endswith((".gz", ".mgz")):  # .mgz: FreeSurfer's gzipped MGH
             info = path.stat()  # a file read through once in this process is not read again
             size = _decompressed_size(str(path.resolve()), info.st_size, info.st_mtime_ns)
         else:
