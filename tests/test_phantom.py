@@ -63,7 +63,8 @@ def test_known_motion_of_a_mask_maps_its_surface_onto_every_frame(tmp_path):
     c, s = np.cos(0.4), np.sin(0.4)
     oblique = np.eye(4)
     oblique[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.diag([1.2, 1.2, 2.5])
-    for preset in ("large", "twist", "tilt", "contraction"):
+    peak_volume = {}
+    for preset in ("large", "twist", "tilt", "contraction", "voiding"):
         motion = phantom.organ_motion(organ, affine, preset, 3, 4)
         frames, out_affine = phantom.moving_frames(organ, affine, motion, grid_affine=oblique)
         assert np.allclose(out_affine[:3, :3], oblique[:3, :3])
@@ -80,8 +81,10 @@ def test_known_motion_of_a_mask_maps_its_surface_onto_every_frame(tmp_path):
         if preset == "tilt":  # a rigid turn of 12 degrees times the scaling at the peak
             turn, _ = polar(motion.linear[2])
             assert np.degrees(np.arccos((np.trace(turn) - 1) / 2)) == pytest.approx(12.0)
-    volumes = frames.reshape(-1, 3).sum(0)
-    assert volumes[2] < 0.55 * volumes[0]  # contraction: -50 % at the peak
+        volumes = frames.reshape(-1, 3).sum(0)
+        peak_volume[preset] = volumes[2] / volumes[0]
+    assert peak_volume["contraction"] < 0.55  # -50 % at the peak
+    assert 0.09 < peak_volume["voiding"] < 0.16  # an eighth left
 
 
 def test_drift_is_rigid_and_push_is_local():
