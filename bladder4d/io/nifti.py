@@ -118,8 +118,10 @@ class Sequence:
             if len(self._images) > 1:
                 data = np.asarray(self._images[t].dataobj)
             else:
-                image = self._images[0]
-                data = np.asarray(image.dataobj[_frame_index(image.shape, t)])
+                shape = self._images[0].shape
+                axis = _frame_axis(shape)  # t on it, 0 on the other axes beyond the third
+                index = tuple(t if a == axis else 0 for a in range(3, len(shape)))
+                data = np.asarray(self._images[0].dataobj[(slice(None),) * 3 + index])
         except Exception as exc:  # nibabel/gzip/zlib raise many types for a damaged file
             raise BadInput(
                 f"{self.name}: cannot read frame {t} ({type(exc).__name__}: {exc}); "
@@ -277,26 +279,32 @@ def open_sequence(
                         _time_interval(images[0]), label, threshold, images)
     img = _load(path, keep_open=True)
     shape = img.shape
-    # axes of length 1 beyond the third are read through: (X, Y, Z, 1, T) and (X, Y, Z, T, 1),
-    # as some tools write a series, are the 4D (X, Y, Z, T)
-    extra = [n for n in shape[3:] if n != 1]
-    if len(shape) < 3 or len(extra) > 1:
-        raise BadInput(f"{path}: expected a 3D or 4D image, got {len(shape)}-D shape {shape}")
+    not_a_series = BadInput(f"{path}: expected a 3D or 4D image, got {len(shape)}-D shape "
+                            f"{shape}")
+    if len(shape) < 3:
+        raise not_a_series
+    try:
+        axis = _frame_axis(shape)
+    except ValueError:
+        raise not_a_series from None
     if min(shape[:3]) < 2:
         raise BadInput(f"{path}: image is flat (shape {shape}); a 3D mask is needed")
-    n_frames = extra[0] if extra else 1
+    n_frames = shape[axis] if axis is not None else 1
     if n_frames < 1:
         raise BadInput(f"{path}: image has no frames")
     affine = check_affine(img.affine, str(path))
     # the header's time step belongs to its fourth axis: frames along a later one have none
-    frames_on_fourth = len(shape) == 4 or (len(shape) > 4 and shape[3] != 1)
     return Sequence([path], tuple(shape[:3]), n_frames, affine,
-                    _time_interval(img) if frames_on_fourth else None, label, threshold,
+                    _time_interval(img) if axis in (3, None) else None, label, threshold,
                     [img])
 
 
-def _frame_index(shape: tuple[int, ...], t: int) -> tuple:
-    """Index of frame ``t`` in an image of ``shape`` (X, Y, Z, ...): ``t`` on the one axis
-    beyond the third longer than 1 (if any), 0 on the others."""
-    extra = tuple(t if n != 1 else 0 for n in shape[3:])
-    return (slice(None),) * 3 + extra
+def _frame_axis(shape: tuple[int, ...]) -> int | None:
+    """The axis of the frames in an image of ``shape`` (X, Y, Z, ...): the one beyond the
+    third longer than 1, else the fourth; None for a 3D image. Axes of length 1 are read
+    through: (X, Y, Z, 1, T) and (X, Y, Z, T, 1), as some tools write a series, are the 4D
+    (X, Y, Z, T). ValueError when two axes beyond the third are longer than 1."""
+    long = [a for a in range(3, len(shape)) if shape[a] != 1]
+    if len(long) > 1:
+        raise ValueError(f"frames along axes {long}")
+    return long[0] if long else (3 if len(shape) > 3 else None)
