@@ -221,8 +221,7 @@ def main() -> None:
                 worst = int(err.mean(1).argmax())
                 peak = n - 1
                 still = np.linalg.norm(truth[peak] - traj[0], axis=-1).mean()
-                # per frame in a long run: frame 1 also pays the one-off import of torch's
-                # compiler by torch.optim (~1.4 s), shown apart
+                # per frame in a long run: frame 1 also pays a process's start-up, shown apart
                 per_frame = tr["diagnostics/seconds"][1:]
                 steady = float(np.median(per_frame[1:] if len(per_frame) > 1 else per_frame))
                 row = (f"| {organ} ({grid}) | {motion} | {still:.2f} | "

@@ -169,3 +169,26 @@ def test_a_freesurfer_mgz_series_reads_as_its_nifti(tmp_path):
     (tmp_path / "cut.mgz").write_bytes(whole[: len(whole) // 2])
     with pytest.raises(BadInput, match=r"cut.mgz: .*(truncated|ended before)"):
         open_sequence(tmp_path / "cut.mgz")
+
+
+def test_a_header_in_metres_or_micrometres_gives_the_affine_in_mm(tmp_path):
+    """The spatial unit of a NIfTI header scales its affine to world mm, in a 4D file and in
+    a folder of 3D frames alike; "unknown" (as many tools write) is mm."""
+    data = np.zeros((6, 6, 6, 2), dtype=np.uint8)
+    data[2:4, 2:4, 2:4] = 1
+    in_mm = np.diag([1.0, -1.2, 2.5, 1.0])
+    in_mm[:3, 3] = [4.0, 5.0, -6.0]
+    for unit, per_mm in (("meter", 1e-3), ("micron", 1e3), ("unknown", 1.0), ("mm", 1.0)):
+        affine = in_mm.copy()
+        affine[:3] *= per_mm
+        image = nib.Nifti1Image(data, affine)
+        image.header.set_xyzt_units(unit, "sec")
+        nib.save(image, str(tmp_path / f"{unit}.nii.gz"))
+        assert np.allclose(open_sequence(tmp_path / f"{unit}.nii.gz").affine, in_mm), unit
+        frames = tmp_path / unit
+        frames.mkdir()
+        for t in range(2):
+            frame = nib.Nifti1Image(data[..., t], affine)
+            frame.header.set_xyzt_units(unit)
+            nib.save(frame, str(frames / f"f{t}.nii.gz"))
+        assert np.allclose(open_sequence(frames).affine, in_mm), unit

@@ -20,6 +20,9 @@ from nibabel.affines import apply_affine, voxel_sizes
 from bladder4d.errors import BadInput
 
 _TIME_UNITS_S = {"sec": 1.0, "msec": 1e-3, "usec": 1e-6}
+# a NIfTI header may say that its affine is in metres or micrometres; everything here is mm
+# ("unknown", as many tools write, is taken for mm)
+_SPACE_UNITS_MM = {"meter": 1e3, "mm": 1.0, "micron": 1e-3}
 
 
 def subgrid_affine(affine: np.ndarray, start) -> np.ndarray:
@@ -226,6 +229,18 @@ def check_complete(path: Path, img) -> None:
                        f"needs {expected}")
 
 
+def world_affine(img, name: str) -> np.ndarray:
+    """The (4, 4) voxel -> world affine of a nibabel image in mm (:func:`check_affine`): a
+    NIfTI header whose spatial unit is metres or micrometres has its affine scaled to mm."""
+    try:
+        unit = img.header.get_xyzt_units()[0]
+    except Exception:  # MGH and other formats: mm
+        unit = "mm"
+    affine = np.array(img.affine, dtype=np.float64)
+    affine[:3] *= _SPACE_UNITS_MM.get(unit, 1.0)
+    return check_affine(affine, name)
+
+
 def _time_interval(img) -> float | None:
     try:
         unit = img.header.get_xyzt_units()[1]
@@ -271,9 +286,9 @@ def open_sequence(
         shapes = {img.shape for img in images}
         if len(shapes) != 1 or len(images[0].shape) != 3:
             raise BadInput(f"{source}: frames must all be 3D with one shape, got {sorted(shapes)}")
-        affine = check_affine(images[0].affine, str(files[0]))
+        affine = world_affine(images[0], str(files[0]))
         for p, img in zip(files, images, strict=True):
-            if not np.allclose(img.affine, affine, atol=1e-4):
+            if not np.allclose(world_affine(img, str(p)), affine, atol=1e-4):
                 raise BadInput(f"{p}: affine differs from the first frame's")
         return Sequence(files, tuple(images[0].shape), len(files), affine,
                         _time_interval(images[0]), label, threshold, images)
@@ -292,7 +307,7 @@ def open_sequence(
     n_frames = shape[axis] if axis is not None else 1
     if n_frames < 1:
         raise BadInput(f"{path}: image has no frames")
-    affine = check_affine(img.affine, str(path))
+    affine = world_affine(img, str(path))
     # the header's time step belongs to its fourth axis: frames along a later one have none
     return Sequence([path], tuple(shape[:3]), n_frames, affine,
                     _time_interval(img) if axis in (3, None) else None, label, threshold,

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -14,8 +13,9 @@ import torch
 from scipy.spatial import cKDTree
 
 from bladder4d.errors import RunFailed
+from bladder4d.tracking import optimise
 from bladder4d.tracking.attachments import ATTACHMENTS, Target, transported
-from bladder4d.tracking.kernels import gaussian
+from bladder4d.tracking.kernels import gaussian, symmetric_matmul
 from bladder4d.tracking.shooting import shoot, shoot_jacobians
 
 
@@ -54,72 +54,47 @@ def minimise(objective: Callable[[torch.Tensor], torch.Tensor], start: torch.Ten
              max_iterations: int, tolerance: float, optimizer: str = "lbfgs",
              step: float = 1.0, chunk: int = 5, floor: float = 1e-5,
              first: float | None = None) -> tuple[torch.Tensor, int]:
-    """Minimise a scalar ``objective(x)`` from ``start`` until its relative decrease over
-    ``chunk`` iterations is below ``tolerance`` or ``max_iterations`` are spent; a start
-    whose objective is below ``floor`` (mm^2: the round-off of an exact match, an offset of
-    ~0.003 mm) is returned as it is. ``first``: the objective at ``start``, where the caller
-    has it already.
+    """Minimise a scalar ``objective(x)`` (torch, differentiable) from ``start`` until its
+    relative decrease over ``chunk`` iterations is below ``tolerance`` or ``max_iterations``
+    are spent; a start whose objective is below ``floor`` (mm^2: the round-off of an exact
+    match, an offset of ~0.003 mm) is returned as it is. ``first``: the objective at
+    ``start``, where the caller has it already.
 
-    ``optimizer`` "lbfgs" (strong-Wolfe line search whose first trial step is ``step``) or
-    "adam" (learning rate ``step``, in the units of x). Returns (x, iterations). Raises
-    FloatingPointError on a non-finite or exploding loss. No point is evaluated twice.
+    ``optimizer`` "lbfgs" (strong-Wolfe line search whose first trial step is ``step``; at
+    most ``max_iterations`` + 1 evaluations, the start's included) or "adam" (learning rate
+    ``step``, in the units of x): :mod:`bladder4d.tracking.optimise`, on float64 copies of
+    x. Returns (x, iterations). Raises FloatingPointError on a non-finite objective at the
+    start, or (Adam) a non-finite or exploding one later. No point is evaluated twice.
     """
-    x = start.detach().clone().requires_grad_(True)
-    if optimizer == "lbfgs":
-        opt = torch.optim.LBFGS([x], lr=step, max_iter=chunk, history_size=20,
-                                tolerance_grad=1e-12, tolerance_change=1e-14,
-                                line_search_fn="strong_wolfe")
-    else:
-        opt = torch.optim.Adam([x], lr=step)
-
-    # L-BFGS evaluates the point that its previous line search accepted again at the start of
-    # each step, and the convergence check reads it once more: the latest evaluations are kept
-    # and served as they were (the same numbers; two to three fewer evaluations a level)
-    seen: deque[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = deque(maxlen=32)
-
-    def evaluated(point: torch.Tensor):
-        """(loss, gradient) of an evaluation made at ``point``, or None."""
-        return next(((value, grad) for p, value, grad in seen if torch.equal(p, point)), None)
-
-    def closure():
-        opt.zero_grad()
-        if (known := evaluated(x)) is not None:
-            x.grad = known[1].clone()
-            return known[0]
-        loss = objective(x)
-        loss.backward()
-        seen.append((x.detach().clone(), loss.detach(), x.grad.detach().clone()))
-        return loss
-
-    def value_at(point: torch.Tensor) -> float:
-        if (known := evaluated(point)) is not None:
-            return float(known[0])
-        with torch.no_grad():
-            return float(objective(point))
-
-    if first is None:  # with its gradient, which the first step then reads from `seen`
-        with torch.enable_grad():
-            first = float(closure().detach())
-    if not math.isfinite(first):
+    if first is not None and not math.isfinite(first):
         raise FloatingPointError
-    if first < floor:
-        return x.detach(), 0
-    previous, done = first, 0
-    while done < max_iterations:
-        if optimizer == "lbfgs":
-            opt.step(closure)
-            done += chunk
-        else:
-            for _ in range(chunk):
-                opt.step(closure)
-            done += chunk
-        loss = value_at(x.detach())
-        if not math.isfinite(loss) or loss > 1e3 * max(first, 1e-12):
-            raise FloatingPointError
-        if previous - loss <= tolerance * abs(previous):
-            break
-        previous = loss
-    return x.detach(), done
+    if first is not None and first < floor:
+        return start.detach().clone(), 0
+
+    def value_and_gradient(flat: np.ndarray) -> tuple[float, np.ndarray]:
+        x = torch.as_tensor(flat, dtype=start.dtype, device=start.device)
+        x = x.view(start.shape).requires_grad_(True)
+        with torch.enable_grad():
+            loss = objective(x)
+            (grad,) = torch.autograd.grad(loss, x)
+        return float(loss.detach()), grad.reshape(-1).double().cpu().numpy()
+
+    x0 = start.detach().reshape(-1).double().cpu().numpy()
+    at_start = value_and_gradient(x0)
+    if not math.isfinite(at_start[0]):
+        raise FloatingPointError
+    if at_start[0] < floor:
+        return start.detach().clone(), 0
+    if optimizer == "lbfgs":
+        result = optimise.lbfgs(value_and_gradient, x0, max_iterations=max_iterations,
+                                max_evaluations=max_iterations, tolerance=tolerance,
+                                first_step=step, block=chunk, start=at_start)
+    else:
+        result = optimise.adam(value_and_gradient, x0, max_iterations=max_iterations,
+                               tolerance=tolerance, learning_rate=step, block=chunk,
+                               start=at_start)
+    x = torch.as_tensor(result.x, dtype=start.dtype, device=start.device).view(start.shape)
+    return x, result.iterations
 
 
 def _solve(objective: Callable[[torch.Tensor], torch.Tensor],
@@ -419,8 +394,8 @@ def register(
         return attach(centres, transported(ty, ny, jac)[0], targets[level],
                       attachment_widths_mm[level])
 
-    def energy(mu):
-        return (k0 * (mu @ mu.T)).sum() / len(q0) * scale
+    def energy(mu):  # mu^T K mu, K symmetric
+        return (mu * symmetric_matmul(k0, mu)).sum() / len(q0) * scale
 
     u = torch.zeros_like(q0)
     for level in range(n_levels):

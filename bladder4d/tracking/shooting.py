@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from torchdiffeq import odeint
 
-from bladder4d.tracking.kernels import gaussian, thin_matmul
+from bladder4d.tracking.kernels import gaussian, symmetric_matmul, thin_matmul
 
 METHODS = ("euler", "midpoint", "rk4")
 
@@ -37,8 +37,8 @@ def _rhs_terms(q: torch.Tensor, mu: torch.Tensor, sigma: float):
     """K(q, q), W = K * (mu mu^T), dq/dt = K mu and dmu/dt = (2 / sigma^2)(diag(W 1) q - W q)."""
     k = gaussian(q, q, sigma)
     w = k * (mu @ mu.T)
-    dmu = (2.0 / sigma**2) * (w.sum(1, keepdim=True) * q - w @ q)
-    return k, w, k @ mu, dmu
+    dmu = (2.0 / sigma**2) * (w.sum(1, keepdim=True) * q - symmetric_matmul(w, q))
+    return k, w, symmetric_matmul(k, mu), dmu
 
 
 class ShootingRHS(torch.autograd.Function):
@@ -83,12 +83,12 @@ def _geodesic_backward(q, mu, x, k, w, a, b, r, g_t_c, s):
     s2 = 2 * s
     d = (b * q).sum(1, keepdim=True) - b @ q.T          # D_ij = b_i.q_i - b_i.q_j
     kd = k * d
-    grad_mu = k @ a + s2 * ((kd + kd.T) @ mu) + g_t_c
+    grad_mu = symmetric_matmul(k, a) + s2 * symmetric_matmul(kd + kd.T, mu) + g_t_c
     p = k * (a @ mu.T)
     wd = w * d
     sym = p + p.T + s2 * (wd + wd.T)
-    w_b = w @ _with_ones(b)                             # W b and W 1
-    sym_q = sym @ _with_ones(q)
+    w_b = symmetric_matmul(w, _with_ones(b))            # W b and W 1
+    sym_q = symmetric_matmul(sym, _with_ones(q))
     r_t_x = thin_matmul(r.T, _with_ones(x))             # R^T x and R^T 1
     r_q = thin_matmul(r, _with_ones(q))                 # R q and R 1
     grad_q = (s2 * (w_b[:, 3:] * b - w_b[:, :3])
