@@ -197,6 +197,33 @@ def test_a_voxel_scale_tunnel_is_closed_and_a_large_hole_kept():
         organ_solid(organ, np.eye(4), smoothing_mm=0.5, topology="genus0", vertices=342)
 
 
+def test_a_plate_of_more_handles_than_a_quad_mesh_carries_is_refused_at_once():
+    """A plate with 16 holes far larger than an edge (genus 16): no quad mesh of ~100
+    vertices carries it (a quad mesh of V vertices and genus g has mean valence 4 + 8 (g -
+    1) / V), and it is refused at once in one message naming its handles, with no remeshing
+    tried; two large handles are still meshed as they are."""
+    import time
+
+    plate = np.zeros((68, 68, 12), dtype=bool)
+    plate[4:64, 4:64, 4:8] = True
+    for i in range(4):
+        for j in range(4):
+            plate[8 + 12 * i : 16 + 12 * i, 8 + 12 * j : 16 + 12 * j, :] = False
+    assert _euler(plate) == 2 - 2 * 16
+    started = time.perf_counter()
+    with pytest.raises(BadInput, match=r"\d+ handles larger than the mesh's edges remain .* "
+                                       r"carries at most 6\. Segment one organ"):
+        mesh_mask(plate, np.eye(4), vertices=100)
+    assert time.perf_counter() - started < 10
+    # a slab with two holes: genus 2, meshed with its handles
+    two = np.zeros((44, 44, 20), dtype=bool)
+    two[4:40, 4:24, 6:14] = True
+    two[10:18, 10:18, :] = False
+    two[26:34, 10:18, :] = False
+    mesh, record = mesh_mask(two, np.eye(4), vertices=200)
+    assert mesh.euler_characteristic == -2
+
+
 def test_the_quality_record_measures_what_the_mesh_cuts_off():
     from bladder4d.geometry import TriangleSurface
     from bladder4d.mesh import quality

@@ -19,6 +19,10 @@ log = logging.getLogger("bladder4d")
 # handles too large to close are kept and meshed at other vertex counts only up to this many
 # (a gut's loop); a quad mesh of a few hundred vertices does not carry a dozen
 MAX_KEPT_HANDLES = 2
+# a closed quad mesh of V vertices and genus g has a mean valence of 4 + 8 (g - 1) / V: beyond
+# g = V / 16 that is above 4.5, which no regular quad remeshing gives, so that many handles
+# larger than an edge are refused at once rather than searched for (a skeleton, a vessel tree)
+VERTICES_PER_HANDLE = 16
 # Instant Meshes runs on a marching-cubes surface coarse enough for about this many triangles
 # per vertex asked (input edges ~4x shorter than the mesh's): its cost follows the input's size
 GUIDE_TRIANGLES_PER_VERTEX = 40
@@ -81,9 +85,17 @@ def mesh_mask(
                            other_goals=other_goals, guide=guide, measured_on=raw)
 
     # an edge too short for any mesh is refused here, not taken for a failed extraction
-    vertex_goal(verts, tris, vertices=vertices, edge_length=edge_length_mm, name=name)
+    goal = vertex_goal(verts, tris, vertices=vertices, edge_length=edge_length_mm, name=name)
     # handles kept by `auto` that no quad mesh carries: genus 0 before other vertex goals
     handles = topology == "auto" and repair["euler_after"] < 2
+    kept = (2 - repair["euler_after"]) // 2
+    if handles and kept > goal / VERTICES_PER_HANDLE:
+        raise BadInput(f"{name}: {kept} handles larger than the mesh's edges remain after "
+                       f"closing and opening the smaller ones (Euler characteristic "
+                       f"{repair['euler_after']}): not one organ's closed surface (a "
+                       f"skeleton, vessels?); a quad mesh of ~{goal} vertices carries at most "
+                       f"{int(goal / VERTICES_PER_HANDLE)}. Segment one organ, or set "
+                       "mesh.topology = \"sphere\" to close them by larger closings")
     try:
         mesh, record = remesh(solid, verts, tris, other_goals=not handles)
     except BadInput:
