@@ -38,7 +38,7 @@ EXPLODING = 1e3  # Adam has diverged where its value grew this many times over t
 @dataclass
 class Result:
     """``x`` the last accepted point, ``value`` the function there, ``iterations`` the steps
-    accepted, ``evaluations`` the calls of the function (the start's included)."""
+    accepted, ``evaluations`` the calls of the function made by the minimiser."""
 
     x: np.ndarray
     value: float
