@@ -171,9 +171,10 @@ def test_a_freesurfer_mgz_series_reads_as_its_nifti(tmp_path):
         open_sequence(tmp_path / "cut.mgz")
 
 
-def test_a_header_in_metres_or_micrometres_gives_the_affine_in_mm(tmp_path):
+def test_a_header_in_metres_or_micrometres_gives_the_affine_in_mm(tmp_path, caplog):
     """The spatial unit of a NIfTI header scales its affine to world mm, in a 4D file and in
-    a folder of 3D frames alike; "unknown" (as many tools write) is mm."""
+    a folder of 3D frames alike; "unknown" (as many tools write) is mm; a header whose unit
+    gives voxels of micrometres or metres is named in a warning."""
     data = np.zeros((6, 6, 6, 2), dtype=np.uint8)
     data[2:4, 2:4, 2:4] = 1
     in_mm = np.diag([1.0, -1.2, 2.5, 1.0])
@@ -192,3 +193,10 @@ def test_a_header_in_metres_or_micrometres_gives_the_affine_in_mm(tmp_path):
             frame.header.set_xyzt_units(unit)
             nib.save(frame, str(frames / f"f{t}.nii.gz"))
         assert np.allclose(open_sequence(frames).affine, in_mm), unit
+    assert "voxels of" not in caplog.text
+    wrong = nib.Nifti1Image(data, np.diag([1e-3, 1e-3, 1.5e-3, 1.0]))
+    wrong.header.set_xyzt_units("mm", "sec")  # an affine in metres labelled mm
+    nib.save(wrong, str(tmp_path / "wrong.nii.gz"))
+    assert np.allclose(open_sequence(tmp_path / "wrong.nii.gz").spacing, [1e-3, 1e-3, 1.5e-3])
+    assert "wrong.nii.gz: voxels of 0.001 x 0.001 x 0.0015 mm (the header's spatial unit: mm)" \
+        in caplog.text

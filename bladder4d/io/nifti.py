@@ -8,6 +8,7 @@ from __future__ import annotations
 import functools
 import glob as globmod
 import gzip
+import logging
 import re
 import zlib
 from dataclasses import dataclass, field
@@ -19,10 +20,15 @@ from nibabel.affines import apply_affine, voxel_sizes
 
 from bladder4d.errors import BadInput
 
+log = logging.getLogger("bladder4d")
+
 _TIME_UNITS_S = {"sec": 1.0, "msec": 1e-3, "usec": 1e-6}
 # a NIfTI header may say that its affine is in metres or micrometres; everything here is mm
 # ("unknown", as many tools write, is taken for mm)
 _SPACE_UNITS_MM = {"meter": 1e3, "mm": 1.0, "micron": 1e-3}
+# voxel sides (mm) outside this range are named in a warning: a header's unit is wrong there
+# more often than an image is made of such voxels
+PLAUSIBLE_VOXEL_MM = (0.01, 50.0)
 
 
 def subgrid_affine(affine: np.ndarray, start) -> np.ndarray:
@@ -238,7 +244,13 @@ def world_affine(img, name: str) -> np.ndarray:
         unit = "mm"
     affine = np.array(img.affine, dtype=np.float64)
     affine[:3] *= _SPACE_UNITS_MM.get(unit, 1.0)
-    return check_affine(affine, name)
+    affine = check_affine(affine, name)
+    sizes = voxel_sizes(affine)
+    if sizes.max() > PLAUSIBLE_VOXEL_MM[1] or sizes.min() < PLAUSIBLE_VOXEL_MM[0]:
+        log.warning("%s: voxels of %s mm (the header's spatial unit: %s); if that is not "
+                    "the image's size, fix the header's unit or affine", name,
+                    " x ".join(f"{v:.3g}" for v in sizes), unit)
+    return affine
 
 
 def _time_interval(img) -> float | None:
