@@ -235,21 +235,30 @@ def check_complete(path: Path, img) -> None:
                        f"needs {expected}")
 
 
+def _spatial_unit(img) -> str:
+    try:
+        return img.header.get_xyzt_units()[0]
+    except Exception:  # MGH and other formats: mm
+        return "mm"
+
+
+def _affine_in_mm(img) -> np.ndarray:
+    """A nibabel image's (4, 4) affine with a NIfTI header's metres or micrometres as mm."""
+    affine = np.array(img.affine, dtype=np.float64)
+    affine[:3] *= _SPACE_UNITS_MM.get(_spatial_unit(img), 1.0)
+    return affine
+
+
 def world_affine(img, name: str) -> np.ndarray:
     """The (4, 4) voxel -> world affine of a nibabel image in mm (:func:`check_affine`): a
-    NIfTI header whose spatial unit is metres or micrometres has its affine scaled to mm."""
-    try:
-        unit = img.header.get_xyzt_units()[0]
-    except Exception:  # MGH and other formats: mm
-        unit = "mm"
-    affine = np.array(img.affine, dtype=np.float64)
-    affine[:3] *= _SPACE_UNITS_MM.get(unit, 1.0)
-    affine = check_affine(affine, name)
+    NIfTI header whose spatial unit is metres or micrometres has its affine scaled to mm;
+    voxels outside :data:`PLAUSIBLE_VOXEL_MM` are named in a warning."""
+    affine = check_affine(_affine_in_mm(img), name)
     sizes = voxel_sizes(affine)
     if sizes.max() > PLAUSIBLE_VOXEL_MM[1] or sizes.min() < PLAUSIBLE_VOXEL_MM[0]:
         log.warning("%s: voxels of %s mm (the header's spatial unit: %s); if that is not "
                     "the image's size, fix the header's unit or affine", name,
-                    " x ".join(f"{v:.3g}" for v in sizes), unit)
+                    " x ".join(f"{v:.3g}" for v in sizes), _spatial_unit(img))
     return affine
 
 
@@ -299,8 +308,8 @@ def open_sequence(
         if len(shapes) != 1 or len(images[0].shape) != 3:
             raise BadInput(f"{source}: frames must all be 3D with one shape, got {sorted(shapes)}")
         affine = world_affine(images[0], str(files[0]))
-        for p, img in zip(files, images, strict=True):
-            if not np.allclose(world_affine(img, str(p)), affine, atol=1e-4):
+        for p, img in zip(files[1:], images[1:], strict=True):
+            if not np.allclose(_affine_in_mm(img), affine, atol=1e-4):
                 raise BadInput(f"{p}: affine differs from the first frame's")
         return Sequence(files, tuple(images[0].shape), len(files), affine,
                         _time_interval(images[0]), label, threshold, images)

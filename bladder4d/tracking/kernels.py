@@ -33,12 +33,11 @@ def thin_matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def symmetric_matmul(s: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """s @ b for a symmetric s (n, n) (a kernel matrix of one point set, or a sum of such
-    and its transpose) and a thin b (n, k), written (b^T s)^T, which a CPU's GEMM runs
-    several times faster than s @ b at these shapes (one core: 338^2 times (338, 3) 28
-    against 143 us, 1088^2 217 against 1204 us). Same numbers up to summation order."""
-    if s.device.type != "cpu":
-        return s @ b
-    return (b.T @ s).T
+    and its transpose) and a thin b (n, k): taken as s^T @ b, whose transpose s is the
+    contiguous matrix, so that :func:`thin_matmul` runs it as (b^T s)^T, several times
+    faster than s @ b on a CPU at these shapes (one core: 338^2 times (338, 3) 28 against
+    143 us, 1088^2 217 against 1204 us). Same numbers up to summation order."""
+    return thin_matmul(s.T, b)
 
 
 def sq_distances(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
