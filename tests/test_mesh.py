@@ -158,6 +158,14 @@ def test_bad_inputs(tmp_path):
     cfg["mesh"]["vertices"] = 5
     with pytest.raises(BadInput, match="minimum"):
         pipeline.mesh_from(tmp_path / "specks.nii.gz", cfg)
+    # micrometre voxels (an affine in metres labelled mm): refused before the 0.5 mm
+    # smoothing's padding asks for ~100 GiB
+    cfg = config.defaults()
+    ball_mask = ((np.indices((30, 30, 30)) - 15.0) ** 2).sum(0) < 100
+    nib.save(nib.Nifti1Image(ball_mask.astype(np.uint8), np.diag([1e-3, 1e-3, 1e-3, 1.0])),
+             str(tmp_path / "metres.nii.gz"))
+    with pytest.raises(BadInput, match="500 voxels of 0.001 mm: .* 103 GiB; check the voxel"):
+        pipeline.mesh_from(tmp_path / "metres.nii.gz", cfg)
 
 
 def _torus(n: int, major: float, minor: float) -> np.ndarray:

@@ -15,6 +15,9 @@ from bladder4d.io.nifti import apply_affine, voxel_sizes
 log = logging.getLogger("bladder4d")
 
 MIN_VOXELS = 27  # fewer voxels than a 3x3x3 cube cannot make a meaningful organ surface
+# a surface's padded, smoothed grid may hold at most this many voxels (4 GiB of float32): a
+# mm smoothing on micrometre voxels (a header's wrong unit) would otherwise ask for 100 GiB
+MAX_SURFACE_VOXELS = 1 << 30
 
 
 def bounding_box(mask: np.ndarray, pad: int = 0) -> tuple[slice, slice, slice]:
@@ -111,6 +114,12 @@ def solid_surface(
     sigma = np.maximum(smoothing_mm / spacing, smoothing_voxels)  # grid steps per axis
     pad = 2 + int(np.ceil(3 * sigma.max()))
     box = bounding_box(solid)  # the work follows the organ, not the field of view
+    voxels = float(np.prod([b.stop - b.start + 2 * pad for b in box]))
+    if voxels > MAX_SURFACE_VOXELS:
+        raise BadInput(f"a smoothing of {smoothing_mm:g} mm is {sigma.max():.0f} voxels of "
+                       f"{spacing.min():.3g} mm: the organ's grid would grow to "
+                       f"{voxels * 4 / 2**30:.0f} GiB; check the voxel size (the header's "
+                       "unit or affine), or lower the smoothing")
     solid = np.pad(solid[box].astype(np.float32), pad)
     if sigma.max() > 0:
         solid = ndimage.gaussian_filter(solid, sigma)
