@@ -96,27 +96,33 @@ def regional_plot(path: Path, time: np.ndarray, curves: dict[str, np.ndarray], f
 VIEWS = {"front": 90.0, "back": -90.0}  # seen from anterior (+A) and from posterior
 
 
-def _draw(ax, vertices, faces, values, cmap, norm, title, lo, hi) -> None:
+def _draw(ax, vertices, faces, values, cmap, norm, lo, hi, bottom: bool) -> None:
     colours = matplotlib.colormaps[cmap](norm(values[faces].mean(1)))
     ax.add_collection3d(Poly3DCollection(vertices[faces], facecolors=colours,
                                          edgecolors="k", linewidths=0.05))
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_zlim(lo[2], hi[2])
-    ax.set_box_aspect(hi - lo, zoom=1.4)
+    ax.set_box_aspect(hi - lo, zoom=1.6)
     # seen along A: the R and S axes in mm give the orientation and the scale
-    ax.set_xlabel("R (mm)", fontsize=7, labelpad=-4)
+    if bottom:
+        ax.set_xlabel("R (mm)", fontsize=7, labelpad=-4)
     ax.set_zlabel("S (mm)", fontsize=7, labelpad=-4)
     ax.set_yticks([])
     ax.tick_params(labelsize=6, pad=-1)
-    ax.set_title(title, fontsize=8, pad=0)
+
+
+# the panel size of the maps, inches: the width, and the range of heights per unit of width
+# (the organ's S extent over its R extent, so that a tall or flat organ fills its panels)
+PANEL_INCHES = 3.0
+PANEL_ASPECT = (0.5, 1.8)
 
 
 def mesh_maps(path: Path, vertices: np.ndarray, faces: np.ndarray, frames: dict[str, int],
               values: np.ndarray, feature: str) -> Path:
-    """The mesh coloured by the feature at each named frame (the first is the rest), seen
-    from the front and from the back, and for the others the difference to the rest (blue -
-    to red +, like the paper's Fig. 8). World mm on the axes (RAS+)."""
+    """The mesh coloured by the feature at each named frame (the first is the rest; one row
+    each), seen from the front and from the back, and for the others the difference to the
+    rest (blue - to red +, like the paper's Fig. 8). World mm on the axes (RAS+)."""
     names = list(frames)
     rest = values[frames[names[0]]]
     shown = np.concatenate([vertices[t] for t in frames.values()])
@@ -126,27 +132,43 @@ def mesh_maps(path: Path, vertices: np.ndarray, faces: np.ndarray, frames: dict[
     diff = max(float(np.nanmax(np.abs(chosen - rest))), 1e-12)
     diff_norm = matplotlib.colors.Normalize(-diff, diff)
     columns = 4 if len(names) > 1 else 2
-    height = 3.2 * len(names) * max(0.45, min(1.0, (hi[2] - lo[2]) / (hi[0] - lo[0])))
-    fig = plt.figure(figsize=(3.4 * columns, height + 1.2))
+    extent = np.maximum(hi - lo, 1e-9)
+    panel = PANEL_INCHES * np.clip(extent[2] / extent[0], *PANEL_ASPECT)
+    margin_left, head, foot = 0.45, 0.45, 1.3  # inches: row names, column names, colour bars
+    width = PANEL_INCHES * columns + margin_left
+    height = panel * len(names) + head + foot
+    fig = plt.figure(figsize=(width, height))
+    grid = fig.add_gridspec(len(names), columns, left=margin_left / width, right=0.99,
+                            top=1 - head / height, bottom=foot / height, wspace=0.02,
+                            hspace=0.08)
+    heads = [f"{feature}, {view}" for view in VIEWS]
+    if len(names) > 1:
+        heads += [f"difference to rest, {view}" for view in VIEWS]
+    for c, text in enumerate(heads):
+        box = grid[0, c].get_position(fig)
+        fig.text((box.x0 + box.x1) / 2, 1 - 0.35 * head / height, text, ha="center",
+                 va="center", fontsize=9)
     for row, name in enumerate(names):
         t = frames[name]
-        panels = [(values[t], "viridis", feature_norm, feature)]
+        box = grid[row, 0].get_position(fig)
+        fig.text(0.3 * margin_left / width, (box.y0 + box.y1) / 2, f"{name}, frame {t}",
+                 rotation=90, ha="center", va="center", fontsize=9)
+        panels = [(values[t], "viridis", feature_norm)]
         if row:
-            panels.append((values[t] - rest, "coolwarm", diff_norm, "difference to rest"))
-        for p, (vals, cmap, norm, what) in enumerate(panels):
-            for v, (view, azimuth) in enumerate(VIEWS.items()):
-                ax = fig.add_subplot(len(names), columns, row * columns + 2 * p + v + 1,
-                                     projection="3d")
-                _draw(ax, vertices[t], faces, vals, cmap, norm,
-                      f"{name}, frame {t}\n{what}, {view}", lo, hi)
+            panels.append((values[t] - rest, "coolwarm", diff_norm))
+        for p, (vals, cmap, norm) in enumerate(panels):
+            for v, azimuth in enumerate(VIEWS.values()):
+                ax = fig.add_subplot(grid[row, 2 * p + v], projection="3d")
+                _draw(ax, vertices[t], faces, vals, cmap, norm, lo, hi,
+                      bottom=row == len(names) - 1)
                 ax.view_init(elev=8, azim=azimuth)
-    fig.subplots_adjust(left=0.02, right=0.98, top=0.93, bottom=0.16, wspace=0.02,
-                        hspace=0.15)
     bars = [(feature_norm, "viridis", feature)]
     if len(names) > 1:
         bars.append((diff_norm, "coolwarm", f"{feature} - rest"))
     for k, (norm, cmap, label) in enumerate(bars):
-        cax = fig.add_axes([0.08 + 0.5 * k, 0.06, 0.36, 0.025])
+        left = margin_left / width + k * 0.5 * (1 - margin_left / width)
+        cax = fig.add_axes([left + 0.04, 0.3 * foot / height, 0.4 * (1 - margin_left / width),
+                            0.1 * foot / height])
         fig.colorbar(matplotlib.cm.ScalarMappable(norm, cmap), cax=cax,
                      orientation="horizontal", label=label)
     return _save(fig, path)
