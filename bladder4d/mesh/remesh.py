@@ -206,9 +206,9 @@ def quad_remesh(
         raise BadInput(f"{name}: Instant Meshes gave no closed manifold quad mesh with Euler "
                        f"characteristic {expected_chi} (reached: {seen}) at up to 3x the "
                        f"{vertices} vertices asked for: parts of the surface thinner than "
-                       "an edge (a vessel, a tail) need more vertices (--vertices), "
-                       "mesh.topology = \"sphere\" removes handles, more mesh.smoothing "
-                       "removes thin parts")
+                       "an edge (a vessel, a tail) need more vertices (`mesh --vertices`, "
+                       "or mesh.vertices in a --config file for `run`), mesh.topology = "
+                       "\"sphere\" removes handles, more mesh.smoothing removes thin parts")
     mesh = relax_on_surface(best, surface, relax_iterations)
     if mesh.signed_volume < 0:
         mesh = QuadMesh(mesh.vertices, mesh.faces[:, ::-1].copy())
