@@ -736,6 +736,9 @@ def test_segments_in_worker_processes_give_the_results_of_one_process(phantom_fi
     assert list(b["frames"]) == [0, 1, 2, 3, 4]
     assert np.array_equal(a["trajectories"], b["trajectories"])
     assert np.array_equal(a["momenta"], b["momenta"]) and a["momenta"].shape[0] == 5
+    # the momenta live at the vertices named in the file (all of a mesh this coarse)
+    assert np.array_equal(a["control_vertices"], b["control_vertices"])
+    assert a["momenta"].shape[1] == len(a["control_vertices"]) == a["trajectories"].shape[1]
     assert np.abs(a["trajectories"][3] - a["trajectories"][0]).max() > 0.1  # it moved
 
     # a checkpoint with frames 0, 3 and 4 (the second segment finished first)
@@ -755,6 +758,7 @@ def test_segments_in_worker_processes_give_the_results_of_one_process(phantom_fi
                          False, workers=2)
     resumed = read_stage(tmp_path / "resumed.h5", "track")
     assert np.array_equal(resumed["trajectories"], a["trajectories"])
+    assert np.array_equal(resumed["control_vertices"], a["control_vertices"])
     assert np.array_equal(resumed["diagnostics/seconds"][rows], a["diagnostics/seconds"][rows])
 
 
@@ -818,3 +822,53 @@ def test_a_wall_around_a_lumen_is_tracked_as_the_organ_it_bounds(tmp_path):
                                      None)
         worst[name] = max(score["per_frame_mean_mm"])
     assert abs(worst["wall"] - worst["solid"]) <= 0.1
+
+
+def test_spread_vertices_cover_the_mesh_evenly():
+    """Farthest-point sampling: the chosen vertices lie at least as far apart as the
+    farthest vertex lies from them (brute force), the same subset for the same vertices,
+    every vertex when there are no more than asked."""
+    from bladder4d.tracking.register import spread_vertices
+
+    rng = np.random.default_rng(3)
+    points = rng.normal(size=(1500, 3))
+    points = 20.0 * points / np.linalg.norm(points, axis=1, keepdims=True)  # a 20 mm sphere
+    for count in (40, 300):
+        chosen = spread_vertices(points, count)
+        assert len(chosen) == count and np.all(np.diff(chosen) > 0)
+        assert np.array_equal(chosen, spread_vertices(points.copy(), count))
+        apart = np.linalg.norm(points[chosen, None] - points[None, chosen], axis=-1)
+        np.fill_diagonal(apart, np.inf)
+        covered = np.linalg.norm(points[:, None] - points[None, chosen], axis=-1).min(1)
+        assert apart.min() >= covered.max() > 0
+        # evenly: a sphere of area A holds about A / (pi r^2 / 4) discs of radius r / 2
+        assert covered.max() < 2.5 * np.sqrt(4 * np.pi * 20.0**2 / (np.pi * count))
+    assert np.array_equal(spread_vertices(points[:30], 40), np.arange(30))
+
+
+def test_a_fine_mesh_tracks_with_a_subset_of_its_vertices_as_controls(phantom_files):
+    """A fine mesh (about 1,000 vertices) of the phantom tracked with momenta on 400 of its
+    vertices (the default cap) and on every vertex: the same vertex error against the known
+    motion within 0.05 mm, within the phantom's goal."""
+    from bladder4d import config
+    from bladder4d.config import track_options
+    from bladder4d.io import open_sequence
+    from bladder4d.mesh.build import mesh_mask
+    from bladder4d.phantom import Motion
+    from bladder4d.tracking.sequence import track_frames
+
+    seq_path, truth_path, cfg = phantom_files
+    seq = open_sequence(seq_path)
+    mesh, _ = mesh_mask(seq.frame(0), seq.affine, vertices=1000)
+    motion = Motion.from_arrays(read_stage(truth_path, "phantom_truth").data)
+    frames = [0, 1, 2, 3]  # to the breathing cycle's peak
+    errors, controls = {}, {}
+    for most in (400, 10_000):
+        options = {**track_options(config.load()), "max_controls": most}
+        state = track_frames(seq, mesh, frames, **options).ordered()
+        truth = np.stack([motion.forward(mesh.vertices, t) for t in frames])
+        errors[most] = np.linalg.norm(state.positions - truth, axis=-1).mean(1).max()
+        controls[most] = len(state.control_vertices)
+    assert controls[400] == 400 and controls[10_000] == len(mesh.vertices) > 800
+    assert abs(errors[400] - errors[10_000]) < 0.05
+    assert errors[400] < 0.5

@@ -31,7 +31,8 @@ STAGES = ("phantom_truth", "mesh", "track", "features", "correlation", "score")
 UNITS = {
     "vertices": "mm", "trajectories": "mm", "faces": "index", "frames": "frame",
     "affine": "mm", "grid_shape": "voxel", "error": "mm", "affine_start": "mm",
-    "momenta": "mm", "geodesic": "1", "thickness": "mm", "l0": "mm", "l1": "mm",
+    "momenta": "mm", "control_vertices": "index", "geodesic": "1", "thickness": "mm",
+    "l0": "mm", "l1": "mm",
     "radius": "mm", "strain": "1", "area_ratio": "1", "elongation": "1",
     "mask_volume": "mm^3", "track_error": "mm", "truth_error": "mm", "vertex_error_mean": "mm",
     "vertex_error_max": "mm", "covariance/omnivariance": "mm^2",

@@ -166,6 +166,8 @@ def _write_track(path, state, mesh, seq, config, sources, mesh_record):
     data["affine_start"] = np.stack(state.affines)
     if len({m.shape for m in state.momenta}) == 1:  # grid controls of sequential mode vary
         data["momenta"] = np.stack(state.momenta)
+    if state.control_vertices is not None:
+        data["control_vertices"] = state.control_vertices
     write_stage(path, "track", data, config=config, sources=sources,
                 attrs={"mesh_quality": mesh_record, "n_frames_sequence": seq.n_frames,
                        "voxel_size_mm": [float(s) for s in seq.spacing]},

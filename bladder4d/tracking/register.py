@@ -28,6 +28,24 @@ def grid_control_points(vertices: np.ndarray, spacing: float, margin: float) -> 
     return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
 
 
+def spread_vertices(vertices: np.ndarray, count: int) -> np.ndarray:
+    """Indices (C,) ascending of ``count`` vertices (N, 3) mm spread over them (all when
+    N <= ``count``): farthest-point sampling from vertex 0, each next vertex the one
+    farthest from those chosen, so that the chosen lie about evenly apart and every vertex
+    is near one. The same vertices give the same subset. A greedy choice (one step per
+    chosen vertex, each vectorised over all of them), made once per tracking run."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    if len(vertices) <= count:
+        return np.arange(len(vertices))
+    chosen = np.zeros(count, dtype=np.int64)
+    nearest = np.linalg.norm(vertices - vertices[0], axis=1)  # mm to the nearest chosen
+    for k in range(1, count):
+        chosen[k] = int(nearest.argmax())
+        np.minimum(nearest, np.linalg.norm(vertices - vertices[chosen[k]], axis=1),
+                   out=nearest)
+    return np.sort(chosen)
+
+
 @dataclass
 class Registration:
     """Result of :func:`register`: the affine start ``affine`` (4, 4) (in the registration's

@@ -17,7 +17,7 @@ from bladder4d.mesh import QuadMesh, inverted_faces
 from bladder4d.mesh.surface import border_voxels, finer_grid, finer_split, solid_surface
 from bladder4d.mesh.topology import MORPHOLOGY, organ_surface
 from bladder4d.tracking.attachments import Target
-from bladder4d.tracking.register import grid_control_points, register
+from bladder4d.tracking.register import grid_control_points, register, spread_vertices
 
 log = logging.getLogger("bladder4d")
 
@@ -29,13 +29,15 @@ class TrackState:
 
     ``affines`` are each frame's affine start (4, 4), world mm to world mm; ``momenta`` each
     frame's (C, 3) momenta at the affinely moved control points (zero at the reference frame):
-    with the affine they give the frame's flow, and they warm-start the next frame."""
+    with the affine they give the frame's flow, and they warm-start the next frame.
+    ``control_vertices`` (C,): the mesh vertices that are the control points (None: a grid)."""
 
     frames: list[int] = field(default_factory=list)
     trajectories: list[np.ndarray] = field(default_factory=list)
     diagnostics: dict[str, list[float]] = field(default_factory=dict)
     momenta: list[np.ndarray] = field(default_factory=list)
     affines: list[np.ndarray] = field(default_factory=list)
+    control_vertices: np.ndarray | None = None
 
     @property
     def positions(self) -> np.ndarray:
@@ -58,7 +60,8 @@ class TrackState:
         return TrackState([self.frames[i] for i in rows],
                           [self.trajectories[i] for i in rows],
                           {k: [v[i] for i in rows] for k, v in self.diagnostics.items()},
-                          [self.momenta[i] for i in rows], [self.affines[i] for i in rows])
+                          [self.momenta[i] for i in rows], [self.affines[i] for i in rows],
+                          self.control_vertices)
 
     def extend(self, other: TrackState) -> None:
         """Append the frames of ``other`` (results that came from a worker)."""
@@ -128,6 +131,19 @@ VOLUME_JUMP = 2.0
 VOLUME_SPIKE = 1.25
 
 
+def control_vertices(mesh: QuadMesh, *, controls: str = "vertices",
+                     max_controls: int = 400) -> np.ndarray | None:
+    """(C,) indices of the mesh vertices that carry the momenta (``controls="vertices"``):
+    every vertex of a mesh of at most ``max_controls``, else that many spread over the
+    surface (:func:`bladder4d.tracking.register.spread_vertices`); None for a grid. The
+    cost of a registration grows with the square of the control points, and the flow's
+    detail is the kernel's: on a fine mesh, neighbouring vertices far closer than a kernel
+    width add unknowns, not detail (docs/choices.md)."""
+    if controls != "vertices":
+        return None
+    return spread_vertices(mesh.vertices, max_controls)
+
+
 def contour_smoothing(spacing: np.ndarray, *, voxels: float,
                       attachment_width_mm: float) -> np.ndarray:
     """(3,) Gaussian sigma of the tracked contours in grid steps along each axis: ``voxels``
@@ -172,6 +188,7 @@ def track_frames(
     unseen_rotation: float = 0.075,
     regularity: float = 3e-2,
     controls: str = "vertices",
+    max_controls: int = 400,
     control_spacing_mm: float = 8.0,
     mode: str = "anchored",
     contour_step_voxels: int = 1,
@@ -193,9 +210,9 @@ def track_frames(
     The reference frame's smoothed marching-cubes contour is registered onto every frame's
     contour, built the same way (``mode="anchored"``, warm-started from the previous frame's
     affine and momenta within a segment, when they fit better than the identity), or frame
-    t-1's contour onto frame t's (``"sequential"``, the paper); the mesh vertices (or a grid
-    of ``control_spacing_mm``, ``controls="grid"``) are the control points and the vertices
-    ride on the flow.
+    t-1's contour onto frame t's (``"sequential"``, the paper); mesh vertices spread over the
+    surface (or a grid of ``control_spacing_mm``, ``controls="grid"``) are the control points
+    and all vertices ride on the flow.
 
     Parameters (defaults: the packaged ``[track]`` values, docs/choices.md for why)
     ----------
@@ -213,6 +230,9 @@ def track_frames(
         times a shift of the same arc (a round organ about its own axis) are held at none
         (:func:`bladder4d.tracking.register.unseen_rotations`; 0: every rotation fitted).
     regularity : weight of the deformation energy.
+    controls, max_controls, control_spacing_mm : where the momenta live: the mesh vertices,
+        at most ``max_controls`` of them spread over the surface (:func:`control_vertices`),
+        or a grid of ``control_spacing_mm`` (``"grid"``).
     contour_step_voxels, contour_smoothing_voxels : marching-cubes step of the contours, and
         the Gaussian sigma they are smoothed with, in grid steps along each axis (at least
         ``smoothing_mm``; :func:`contour_smoothing`).
@@ -307,11 +327,18 @@ def track_frames(
                 "error_p95": np.percentile(dist, 95), "repair_voxels": repair,
                 "mask_volume": solid.sum() * voxel_mm3, "border_voxels": border_voxels(solid)}
 
+    state.control_vertices = control_vertices(mesh, controls=controls,
+                                              max_controls=max_controls)
+    # every vertex a control point: the paper's flow, the vertices the controls themselves
+    chosen = (None if state.control_vertices is None
+              or len(state.control_vertices) == len(mesh.vertices)
+              else state.control_vertices)
+
     def control_points(start):
         if controls == "grid":
             return as_t(grid_control_points(start - centre, control_spacing_mm,
                                             scales["kernel_width_mm"] / 2))
-        return as_t(start - centre)
+        return as_t((start if chosen is None else start[chosen]) - centre)
 
     frames = list(frames)
     anchored = mode == "anchored"
@@ -355,7 +382,7 @@ def track_frames(
         try:
             result = register(
                 reference, target := contour(solid, surface), controls=controls_t,
-                points=None if controls == "vertices" else vertices_t,
+                points=None if controls == "vertices" and chosen is None else vertices_t,
                 momenta=as_t(state.momenta[previous]) if warm else None,
                 affine=as_t(_shifted(state.affines[previous], -centre)) if warm else None,
                 **options)
