@@ -131,19 +131,6 @@ VOLUME_JUMP = 2.0
 VOLUME_SPIKE = 1.25
 
 
-def control_vertices(mesh: QuadMesh, *, controls: str = "vertices",
-                     max_controls: int = 400) -> np.ndarray | None:
-    """(C,) indices of the mesh vertices that carry the momenta (``controls="vertices"``):
-    every vertex of a mesh of at most ``max_controls``, else that many spread over the
-    surface (:func:`bladder4d.tracking.register.spread_vertices`); None for a grid. The
-    cost of a registration grows with the square of the control points, and the flow's
-    detail is the kernel's: on a fine mesh, neighbouring vertices far closer than a kernel
-    width add unknowns, not detail (docs/choices.md)."""
-    if controls != "vertices":
-        return None
-    return spread_vertices(mesh.vertices, max_controls)
-
-
 def contour_smoothing(spacing: np.ndarray, *, voxels: float,
                       attachment_width_mm: float) -> np.ndarray:
     """(3,) Gaussian sigma of the tracked contours in grid steps along each axis: ``voxels``
@@ -231,8 +218,9 @@ def track_frames(
         (:func:`bladder4d.tracking.register.unseen_rotations`; 0: every rotation fitted).
     regularity : weight of the deformation energy.
     controls, max_controls, control_spacing_mm : where the momenta live: the mesh vertices,
-        at most ``max_controls`` of them spread over the surface (:func:`control_vertices`),
-        or a grid of ``control_spacing_mm`` (``"grid"``).
+        at most ``max_controls`` of them spread over the surface
+        (:func:`bladder4d.tracking.register.spread_vertices`), or a grid of
+        ``control_spacing_mm`` (``"grid"``).
     contour_step_voxels, contour_smoothing_voxels : marching-cubes step of the contours, and
         the Gaussian sigma they are smoothed with, in grid steps along each axis (at least
         ``smoothing_mm``; :func:`contour_smoothing`).
@@ -327,12 +315,13 @@ def track_frames(
                 "error_p95": np.percentile(dist, 95), "repair_voxels": repair,
                 "mask_volume": solid.sum() * voxel_mm3, "border_voxels": border_voxels(solid)}
 
-    state.control_vertices = control_vertices(mesh, controls=controls,
-                                              max_controls=max_controls)
-    # every vertex a control point: the paper's flow, the vertices the controls themselves
-    chosen = (None if state.control_vertices is None
-              or len(state.control_vertices) == len(mesh.vertices)
-              else state.control_vertices)
+    # the vertices that carry the momenta: all of a mesh of up to max_controls (the paper's
+    # flow), else that many spread over it. A registration's cost grows with the square of
+    # the control points, and on a fine mesh neighbours far closer than a kernel width add
+    # unknowns, not detail (docs/choices.md)
+    state.control_vertices = (spread_vertices(mesh.vertices, max_controls)
+                              if controls == "vertices" else None)
+    chosen = state.control_vertices if len(mesh.vertices) > max_controls else None
 
     def control_points(start):
         if controls == "grid":
