@@ -215,6 +215,21 @@ def test_a_frame_equal_to_the_reference_is_registered_to_the_identity():
     assert (result.points - controls).norm(dim=1).max() < 1e-6
 
 
+def test_a_warm_start_that_fits_the_finest_level_is_refined_there_alone():
+    """Warm-started from its own converged result, a registration of the same pair skips
+    the coarse level: fewer iterations than from rest or through the coarse level again,
+    and a loss no higher than the first's."""
+    from bladder4d.tracking.register import register
+
+    (source, target), controls = _sphere_targets(shift=(1.0, -0.5, 0.5), scale=1.1)
+    first = register(source, target, controls=controls)
+    warm = {"momenta": first.momenta, "affine": first.affine}
+    again = register(source, target, controls=controls, **warm)
+    coarse = register(source, target, controls=controls, refine_warm_start=False, **warm)
+    assert again.loss <= first.loss
+    assert again.iterations < min(first.iterations, coarse.iterations)
+
+
 def test_an_affine_motion_is_found_by_the_affine_start():
     from bladder4d.tracking.register import register
 
@@ -651,6 +666,8 @@ def test_length_scales_never_fall_below_the_voxel_scale():
     assert thick["attachment_width_mm"] == pytest.approx(ATTACHMENT_VOXELS * 3.0)
     assert thick["kernel_width_mm"] == pytest.approx(KERNEL_VOXELS * 3.0)
     assert thick["attachment_cell_mm"] == pytest.approx(3.0 * 3.0 / 4.0)
+    # the finest attachment at the voxel floor (a warm start then takes the coarse level too)
+    assert thick["at_voxel_scale"] and not fine["at_voxel_scale"]
     # a kernel width the user chose is kept
     assert tracking_scales(mesh, voxel_mm=3.0, **{**options, "kernel_width": 5.0})[
         "kernel_width_mm"] == 5.0

@@ -329,6 +329,7 @@ def register(
     tolerance: float = 1e-3,
     momenta: torch.Tensor | None = None,
     affine: torch.Tensor | None = None,
+    refine_warm_start: bool = True,
 ) -> Registration:
     """Register the reference contour ``source`` onto ``target``, both cell summaries in the
     same mm coordinates and on the same absolute cells (:class:`Target`); or one pair of
@@ -354,8 +355,9 @@ def register(
 
     The LDDMM runs over ``attachment_widths_mm``, coarse to fine; each stage and level until
     the relative decrease of the loss is below ``tolerance`` or after ``max_iterations``
-    L-BFGS iterations. ``points`` (N, 3) mm (default: the controls) are carried by the final
-    flow.
+    L-BFGS iterations. With ``refine_warm_start``, warm ``momenta`` that fit the finest
+    level better than zero are refined at the finest level only. ``points`` (N, 3) mm
+    (default: the controls) are carried by the final flow.
     When the two contours are equal, the identity is the optimum, and the result.
     """
     attach = ATTACHMENTS[attachment]
@@ -415,15 +417,28 @@ def register(
     def energy(mu):  # mu^T K mu, K symmetric
         return (mu * symmetric_matmul(k0, mu)).sum() / len(q0) * scale
 
-    u = torch.zeros_like(q0)
-    for level in range(n_levels):
-        def objective(v, lv=level):
+    def objective_at(level):
+        def objective(v):
             mu = v / scale
-            return data_term(mu, lv) + regularity * energy(mu)
+            return data_term(mu, level) + regularity * energy(mu)
+        return objective
 
-        candidates = [u] if level else [u] + ([momenta.to(dtype) * scale]
-                                              if momenta is not None else [])
-        u, its, tries = _solve(objective, candidates, "the registration", **stop)
+    u = torch.zeros_like(q0)
+    candidates, first_level = [u], 0
+    if momenta is not None:
+        warm = momenta.to(dtype) * scale
+        candidates = [u, warm]
+        if refine_warm_start:
+            # a warm start that fits the finest level better than none is within that
+            # level's reach: refined there alone, in about a third fewer iterations and,
+            # on known motions of real organs, to a lower error than after another coarse
+            # pass (docs/choices.md)
+            best, _ = _best_start(objective_at(n_levels - 1), candidates)
+            if best is warm:
+                candidates, first_level = [warm], n_levels - 1
+    for level in range(first_level, n_levels):
+        u, its, tries = _solve(objective_at(level), candidates if level == first_level
+                               else [u], "the registration", **stop)
         iterations, retries = iterations + its, retries + tries
     with torch.no_grad():
         mu = u / scale

@@ -110,13 +110,14 @@ def tracking_scales(mesh: QuadMesh, *, kernel_width: float, attachment_width: fl
                                       axis=1).sum())
     corners = mesh.vertices[mesh.edges]
     edge = float(np.linalg.norm(corners[:, 0] - corners[:, 1], axis=1).mean())
-    grow = max(min(1.0, 0.85 * edge / attachment_width),
-               ATTACHMENT_VOXELS * voxel_mm / attachment_width,
+    voxels = ATTACHMENT_VOXELS * voxel_mm / attachment_width
+    grow = max(min(1.0, 0.85 * edge / attachment_width), voxels,
                float(np.sqrt(area / max_cells)) / cell)
     kernel = (kernel_width if kernel_width > 0
               else max(KERNEL_EDGES * edge, KERNEL_VOXELS * voxel_mm))
     return {"edge_mm": edge, "area_mm2": area, "kernel_width_mm": kernel,
-            "attachment_width_mm": attachment_width * grow, "attachment_cell_mm": cell * grow}
+            "attachment_width_mm": attachment_width * grow, "attachment_cell_mm": cell * grow,
+            "at_voxel_scale": bool(voxels >= grow * (1 - 1e-6))}  # round-off of the voxel size
 
 
 # contours are smoothed by at most this fraction of the finest attachment width: a small
@@ -257,6 +258,10 @@ def track_frames(
                "attachment_widths_mm": widths, "affine_start": affine_start,
                "affine_regularity": affine_regularity, "affine_robust": affine_robust,
                "unseen_rotation": unseen_rotation,
+               # where the finest attachment looks at the voxel scale (a small organ on thick
+               # slices), its fit follows the slices' staircase: a warm start goes through
+               # the coarse level first, as a fresh one does (docs/choices.md)
+               "refine_warm_start": not scales["at_voxel_scale"],
                "max_iterations": max_iterations, "tolerance": tolerance}
 
     contour_sigma = contour_smoothing(seq.spacing, voxels=contour_smoothing_voxels,
