@@ -302,11 +302,11 @@ def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, 
     part = solid[box]
     box_affine = subgrid_affine(affine, [b.start for b in box])  # the box's own affine
 
-    judged: dict[int, tuple[np.ndarray, tuple]] = {}  # each candidate's surface, by id
+    judged: list[tuple[np.ndarray, tuple]] = []  # each candidate judged, with its surface
 
     def euler_of(m):
-        judged[id(m)] = m, solid_surface(m, box_affine, smoothing_mm)  # m kept: ids stay unique
-        return euler_characteristic(*judged[id(m)][1])
+        judged.append((m, solid_surface(m, box_affine, smoothing_mm)))
+        return euler_characteristic(*judged[-1][1])
 
     original = part
     if (always is not None and topology != "keep"
@@ -336,7 +336,8 @@ def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, 
     except BadInput as exc:
         raise BadInput(f"{name}: {exc}") from None
     if searched["voxels_changed"]:  # the winner's surface, as judged (none: made now)
-        verts, tris = (judged[id(repaired)][1] if id(repaired) in judged
+        found = next((surface for m, surface in judged if m is repaired), None)
+        verts, tris = (found if found is not None
                        else solid_surface(repaired, box_affine, smoothing_mm))
         record = {**searched, "voxels_changed": int((repaired ^ original).sum())}
     return _in_place(solid, box, repaired, original), (verts, tris), record
