@@ -190,6 +190,9 @@ def correlate(features, feature, reference, vertex_ids, points, truth, output, c
 @main.command()
 @click.argument("source", type=existing, required=False)
 @click.option("--label", type=int, default=None, help="Organ label of a label map.")
+@click.option("--frames", "frames_text", default=None,
+              help="Frames K, A:B or A:B:S (B exclusive, S the step); the first is meshed "
+                   "(default: every frame).")
 @click.option("--force", is_flag=True, help="Redo every stage even when its output is current.")
 @click.option("--manifest", type=click.Path(path_type=Path), default=None,
               help="Batch manifest: run one of its rows into OUTDIR/SUBJECT (job arrays).")
@@ -198,7 +201,8 @@ def correlate(features, feature, reference, vertex_ids, points, truth, output, c
 @click.option("--truth", type=click.Path(path_type=Path), default=None,
               help="Phantom truth file of SOURCE: the report adds the vertex error.")
 @common
-def run(source, label, force, manifest, index, truth, output, config_path, progress, **_):
+def run(source, label, frames_text, force, manifest, index, truth, output, config_path,
+        progress, **_):
     """The whole pipeline (mesh, track, feature, correlate) with the defaults -> OUTDIR.
 
     With --manifest and --index, runs that subject of a batch manifest (its own label and
@@ -220,12 +224,14 @@ def run(source, label, force, manifest, index, truth, output, config_path, progr
         subject = subjects[index]
         cfg = config_mod.load(subject.config)
         return pipeline.run_all(subject.sequence, Path(output) / subject.name, cfg,
-                                subject.label if label is None else label, force, progress)
+                                subject.label if label is None else label, force, progress,
+                                frames_text=frames_text)
     if source is None:
         raise click.UsageError("missing SOURCE (or --manifest with --index)")
     cfg = config_mod.load(config_path)
     outdir = Path(output) if output else default_output(source, "_bladder4d")
-    return pipeline.run_all(Path(source), outdir, cfg, label, force, progress, truth)
+    return pipeline.run_all(Path(source), outdir, cfg, label, force, progress, truth,
+                            frames_text=frames_text)
 
 
 @main.command()

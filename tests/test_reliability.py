@@ -218,6 +218,32 @@ def test_run_continues_a_killed_track_without_a_hint(tracked, tmp_path):
     assert not (out / "track.h5.partial").exists()
 
 
+def test_run_tracks_the_frames_asked_for_and_redoes_what_other_frames_change(tracked,
+                                                                               tmp_path):
+    """`run --frames` meshes the first frame asked for and tracks only those frames (a frame
+    whose segmentation failed can be left out); a run over other frames is not taken for
+    an up-to-date one."""
+    import json
+
+    out = tmp_path / "out"
+    shutil.copytree(tracked[0], out)
+    _, _, seq, _, _ = tracked
+    result = invoke("run", seq, "-o", out, "--config", "configs/quick.toml", "--frames",
+                    "2:8:2", "--json", "-q")
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.output.strip().splitlines()[-1])
+    assert summary["stages"]["mesh"] == "computed" and summary["stages"]["track"] == "computed"
+    track = read_stage(out / "track.h5", "track")
+    assert list(track["frames"]) == [2, 4, 6]
+    assert list(read_stage(out / "features.h5", "features")["frames"]) == [2, 4, 6]
+    again = invoke("run", seq, "-o", out, "--config", "configs/quick.toml", "--frames",
+                   "2:8:2", "--json", "-q")
+    assert json.loads(again.output.strip().splitlines()[-1])["stages"]["track"] == (
+        "skipped (up to date)")
+    check_refused(tmp_path, "run", seq, "-o", tmp_path / "other", "--frames", "5:1",
+                  needles=("no frames",))
+
+
 def test_unwritable_outputs_name_the_output(work):
     (work / "plain").write_text("a file, not a folder")
     check_refused(work, "score", work / "track.h5", work / "truth.h5", "-o",

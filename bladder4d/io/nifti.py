@@ -170,7 +170,8 @@ class Sequence:
                 raise BadInput(f"{self.name}: frame {t} has no positive voxel (values "
                                f"{low:g} to {high:g}); the organ must be "
                                "marked by values above 0")
-            raise BadInput(f"{self.name}: frame {t} is empty (no voxel inside the mask)")
+            raise BadInput(f"{self.name}: frame {t} is empty (no voxel inside the mask): "
+                           "check its segmentation, or leave it out with --frames (A:B)")
         return mask
 
     def world(self, ijk: np.ndarray) -> np.ndarray:

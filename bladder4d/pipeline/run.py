@@ -11,25 +11,30 @@ from bladder4d.io import open_sequence, read_stage
 from bladder4d.io.atomic import (
     writable_target,
 )
+from bladder4d.io.nifti import frame_range
 from bladder4d.io.stagefile import sha256
 from bladder4d.pipeline.common import check_outputs
 from bladder4d.pipeline.correlate import correlate_stage
 from bladder4d.pipeline.feature import feature_stage
-from bladder4d.pipeline.mesh import mesh_stage
+from bladder4d.pipeline.mesh import mesh_frame, mesh_stage
 from bladder4d.pipeline.score import read_truth
 from bladder4d.pipeline.track import track_stage
 
 
 def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: bool,
-            progress: bool = True, truth: Path | None = None) -> dict:
+            progress: bool = True, truth: Path | None = None, *,
+            frames_text: str | None = None) -> dict:
     """mesh -> track -> feature -> correlate into ``outdir``; a stage whose output exists and
-    was made from the same inputs and parameters is skipped (``force`` redoes it). With a
-    phantom's ``truth`` file, the report adds the vertex error against the known motion."""
+    was made from the same inputs, parameters and frames is skipped (``force`` redoes it).
+    ``frames_text``: the frames tracked (:func:`bladder4d.io.nifti.frame_range`; None: all),
+    the first of them meshed. With a phantom's ``truth`` file, the report adds the vertex
+    error against the known motion."""
     from bladder4d.io.stagefile import same_inputs
 
     mesh_h5, track_h5, feat_h5 = outdir / "mesh.h5", outdir / "track.h5", outdir / "features.h5"
     check_outputs([mesh_h5, track_h5, feat_h5], [source])
-    open_sequence(source, label=label, threshold=config["input"]["threshold"])  # before mkdir
+    seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
+    frames = frame_range(frames_text, seq.n_frames)  # checked before mkdir
     if truth is not None:  # before minutes of work
         read_truth(truth, sha256(source), f"the input is {source}")
     writable_target(outdir, kind="folder")
@@ -44,11 +49,15 @@ def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: 
         done[stage] = "skipped (up to date)" if ok else "computed"
         return ok
 
-    if not fresh(mesh_h5, "mesh", [source]):
-        mesh_stage(source, mesh_h5, config, 0, label, None)
-    if not fresh(track_h5, "track", [source, mesh_h5]):
+    # an output of other frames is not current: the mesh lies on the first frame tracked
+    if not (fresh(mesh_h5, "mesh", [source]) and mesh_frame(mesh_h5) == frames[0]):
+        done["mesh"] = "computed"
+        mesh_stage(source, mesh_h5, config, frames[0], label, None)
+    if not (fresh(track_h5, "track", [source, mesh_h5])
+            and list(read_stage(track_h5, "track")["frames"]) == list(frames)):
+        done["track"] = "computed"
         # a run killed mid-track continues its checkpoint when it is of these inputs
-        track_stage(source, track_h5, config, mesh_h5, None, label, True, progress,
+        track_stage(source, track_h5, config, mesh_h5, frames_text, label, True, progress,
                     strict_resume=False)
     if not fresh(feat_h5, "features", [source, track_h5]):
         feature_stage(source, feat_h5, config, track_h5, None, None, None, label, "cpu", progress)
