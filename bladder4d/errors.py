@@ -8,5 +8,10 @@ class BadInput(Exception):
     """
 
 
+class EmptyFrame(BadInput):
+    """A frame of a sequence with no voxel inside the mask (a segmentation that failed there):
+    tracking leaves it out; a stage that needs that frame stops."""
+
+
 class RunFailed(Exception):
     """A run that started but could not finish (diverging optimisation, ...)."""

@@ -781,8 +781,8 @@ def test_segments_in_worker_processes_give_the_results_of_one_process(phantom_fi
 
 
 def test_a_worker_process_error_is_the_stage_error(phantom_files, tmp_path):
-    """A frame that fails in a worker (here: empty) stops the stage with its own message and
-    leaves no output."""
+    """A frame that fails in a worker (here: a third value, as in a label map) stops the stage
+    with its own message and leaves no output."""
     import nibabel as nib
 
     seq, _, cfg = phantom_files
@@ -790,7 +790,8 @@ def test_a_worker_process_error_is_the_stage_error(phantom_files, tmp_path):
     cfg["track"]["segment_frames"] = 2
     image = nib.load(str(seq))
     data = np.asarray(image.dataobj).copy()
-    data[..., 4] = 0
+    inside = np.argwhere(data[..., 4] > 0)[0]
+    data[(*inside, 4)] = 2
     broken = tmp_path / "broken.nii.gz"
     nib.save(nib.Nifti1Image(data, image.affine, image.header), str(broken))
     pipeline.mesh_stage(broken, tmp_path / "mesh.h5", cfg, 0, None, None)
@@ -798,6 +799,47 @@ def test_a_worker_process_error_is_the_stage_error(phantom_files, tmp_path):
         pipeline.track_stage(broken, tmp_path / "t.h5", cfg, tmp_path / "mesh.h5", "0:6",
                              None, False, False, workers=2)
     assert not (tmp_path / "t.h5").exists()
+
+
+def test_an_empty_frame_is_left_out_and_named(phantom_files, tmp_path, caplog):
+    """A frame whose mask is empty (a segmentation that failed there) is left out with a
+    warning naming it, in one process and in worker processes alike, and the frames after
+    it are tracked; the frame after it starts afresh, in both. An empty reference frame
+    stops the stage."""
+    import nibabel as nib
+
+    from bladder4d import phantom
+
+    seq, truth, cfg = phantom_files
+    cfg = {k: dict(v) for k, v in cfg.items()}
+    cfg["track"]["segment_frames"] = 3
+    image = nib.load(str(seq))
+    data = np.asarray(image.dataobj).copy()
+    data[..., 2] = 0
+    holed = tmp_path / "holed.nii.gz"
+    nib.save(nib.Nifti1Image(data, image.affine, image.header), str(holed))
+    pipeline.mesh_stage(holed, tmp_path / "mesh.h5", cfg, 0, None, None)
+    runs = {}
+    for workers in (1, 2):
+        out = tmp_path / f"t{workers}.h5"
+        with caplog.at_level("WARNING", logger="bladder4d"):
+            pipeline.track_stage(holed, out, cfg, tmp_path / "mesh.h5", "0:7", None, False,
+                                 False, workers=workers)
+        assert any("empty frame(s) left out" in r.getMessage() and ": 2:" in r.getMessage()
+                   for r in caplog.records)
+        caplog.clear()
+        runs[workers] = read_stage(out, "track")
+        assert list(runs[workers]["frames"]) == [0, 1, 3, 4, 5, 6]
+    assert np.array_equal(runs[1]["trajectories"], runs[2]["trajectories"])
+    # the truth is of the sequence before its frame 2 was emptied: its motion, read directly
+    motion = phantom.Motion.from_arrays(read_stage(truth, "phantom_truth").data)
+    traj = runs[1]["trajectories"]
+    true = np.stack([motion.forward(traj[0], int(t)) for t in runs[1]["frames"]])
+    assert np.linalg.norm(traj - true, axis=-1).mean(1).max() <= 0.5
+    with pytest.raises(BadInput, match="frame 2 is empty"):
+        pipeline.track_stage(holed, tmp_path / "t3.h5", cfg, None, "2:5", None, False,
+                             False)
+    assert not (tmp_path / "t3.h5").exists()
 
 
 def test_segments_of_the_anchored_tracking():

@@ -18,7 +18,7 @@ import nibabel as nib
 import numpy as np
 from nibabel.affines import apply_affine, voxel_sizes
 
-from bladder4d.errors import BadInput
+from bladder4d.errors import BadInput, EmptyFrame
 
 log = logging.getLogger("bladder4d")
 
@@ -141,7 +141,8 @@ class Sequence:
     def frame(self, t: int) -> np.ndarray:
         """Boolean mask (X, Y, Z) of frame ``t``: ``== label`` if a label is set, else > threshold.
 
-        Raises BadInput for NaN voxels, a label map without ``label``, or an empty frame.
+        Raises BadInput for NaN voxels or a label map without ``label``, and EmptyFrame (a
+        BadInput) for a frame without the organ.
         """
         data = self.raw_frame(t)
         if np.issubdtype(data.dtype, np.floating) and np.isnan(data).any():
@@ -149,7 +150,7 @@ class Sequence:
         if self.label is not None:
             mask = data == self.label
             if not mask.any():
-                raise BadInput(f"{self.name}: label {self.label} not found in frame {t}")
+                raise EmptyFrame(f"{self.name}: label {self.label} not found in frame {t}")
             return mask
         # a third value anywhere (every voxel, in three passes and no sort: a label present
         # in a few voxels counts, and a 400-frame sequence pays milliseconds a frame)
@@ -170,8 +171,8 @@ class Sequence:
                 raise BadInput(f"{self.name}: frame {t} has no positive voxel (values "
                                f"{low:g} to {high:g}); the organ must be "
                                "marked by values above 0")
-            raise BadInput(f"{self.name}: frame {t} is empty (no voxel inside the mask): "
-                           "check its segmentation, or leave it out with --frames (A:B)")
+            raise EmptyFrame(f"{self.name}: frame {t} is empty (no voxel inside the mask): "
+                             "check its segmentation")
         return mask
 
     def world(self, ijk: np.ndarray) -> np.ndarray:

@@ -119,6 +119,9 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
             warn_frames(state, seq)
     finally:
         bar.close()
+    if len(state.frames) < 2:
+        raise BadInput(f"{source}: every frame after the reference is empty (no voxel inside "
+                       "the mask): nothing to track")
     _write_track(output, state, mesh, seq, config, sources, mesh_record)
     checkpoint.unlink(missing_ok=True)
     err = np.array(state.diagnostics["error"])
@@ -139,7 +142,7 @@ def _track_job(source: Path, label: int | None, threshold: float, vertices: np.n
 
     seq = worker_sequence(source, label, threshold)
     track_frames(seq, QuadMesh(vertices, faces), frames, **options, state=state,
-                 on_frame=lambda st: report(st.only(st.frames[-1:])))
+                 on_frame=lambda st: report(st.only([st.latest])))
 
 
 def _foreign_checkpoint(ck, config: dict, sources: list[Path], frames: range) -> str | None:

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from bladder4d.errors import BadInput, RunFailed
+from bladder4d.errors import BadInput, EmptyFrame, RunFailed
 from bladder4d.geometry import TriangleSurface
 from bladder4d.io.nifti import Sequence, voxel_sizes
 from bladder4d.mesh import QuadMesh, inverted_faces
@@ -30,7 +30,9 @@ class TrackState:
     ``affines`` are each frame's affine start (4, 4), world mm to world mm; ``momenta`` each
     frame's (C, 3) momenta at the affinely moved control points (zero at the reference frame):
     with the affine they give the frame's flow, and they warm-start the next frame.
-    ``control_vertices`` (C,): the mesh vertices that are the control points (None: a grid)."""
+    ``control_vertices`` (C,): the mesh vertices that are the control points (None: a grid).
+    ``skipped``: the frames left out because their mask is empty; ``latest``: the frame
+    finished or left out last (what a worker reports)."""
 
     frames: list[int] = field(default_factory=list)
     trajectories: list[np.ndarray] = field(default_factory=list)
@@ -38,6 +40,8 @@ class TrackState:
     momenta: list[np.ndarray] = field(default_factory=list)
     affines: list[np.ndarray] = field(default_factory=list)
     control_vertices: np.ndarray | None = None
+    skipped: list[int] = field(default_factory=list)
+    latest: int | None = None
 
     @property
     def positions(self) -> np.ndarray:
@@ -47,32 +51,41 @@ class TrackState:
     def add(self, t: int, vertices: np.ndarray, affine: np.ndarray, momenta: np.ndarray,
             **diag: float) -> None:
         self.frames.append(t)
+        self.latest = t
         self.trajectories.append(vertices)
         self.affines.append(affine)
         self.momenta.append(momenta)
         for key, value in diag.items():
             self.diagnostics.setdefault(key, []).append(float(value))
 
+    def skip(self, t: int) -> None:
+        """Leave frame ``t`` out (its mask is empty)."""
+        self.skipped.append(t)
+        self.latest = t
+
     def only(self, frames: Iterable[int]) -> TrackState:
-        """The results of those of ``frames`` that are finished (a worker's start, or the one
-        frame it reports)."""
+        """The results of those of ``frames`` that are finished or left out (a worker's
+        start, or the one frame it reports)."""
+        frames = list(frames)
         rows = [self.frames.index(t) for t in frames if t in self.frames]
         return TrackState([self.frames[i] for i in rows],
                           [self.trajectories[i] for i in rows],
                           {k: [v[i] for i in rows] for k, v in self.diagnostics.items()},
                           [self.momenta[i] for i in rows], [self.affines[i] for i in rows],
-                          self.control_vertices)
+                          self.control_vertices, [t for t in frames if t in self.skipped])
 
     def extend(self, other: TrackState) -> None:
         """Append the frames of ``other`` (results that came from a worker)."""
         for i, t in enumerate(other.frames):
             self.add(t, other.trajectories[i], other.affines[i], other.momenta[i],
                      **{k: v[i] for k, v in other.diagnostics.items()})
+        for t in other.skipped:
+            self.skip(t)
 
     def ordered(self) -> TrackState:
         """The finished frames in ascending order (frames are selected with a step > 0: the
-        reference first)."""
-        return self.only(sorted(self.frames))
+        reference first), and the frames left out."""
+        return self.only(sorted(self.frames + self.skipped))
 
 
 def _shifted(affine: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -350,7 +363,17 @@ def track_frames(
         started = time.perf_counter()
         # one cleaning of the frame serves both surfaces: the raw one (the contour error) and
         # the smoothed target
-        solid, surface, repair = clean(t)
+        try:
+            solid, surface, repair = clean(t)
+        except EmptyFrame:
+            if not state.frames:  # the reference frame: nothing to track from
+                raise
+            # a segmentation that failed on one frame: left out (and named in a warning),
+            # not a reason to lose the frames after it
+            state.skip(t)
+            if on_frame:
+                on_frame(state)
+            continue
         raw = TriangleSurface(*solid_surface(solid, seq.affine))
         if not state.frames:
             dist = raw.distance(mesh.vertices)
@@ -365,14 +388,20 @@ def track_frames(
             if on_frame:
                 on_frame(state)
             continue
-        previous = state.frames.index(frames[i - 1])
-        wanted = frames[0] if anchored else frames[i - 1]
+        # the frame before, or where it was left out, the last one tracked before it
+        tracked = set(state.frames)
+        before = next(f for f in reversed(frames[:i]) if f in tracked)
+        previous = state.frames.index(before)
+        wanted = frames[0] if anchored else before
         if reference_frame != wanted:  # sequential, resumed
             reference, reference_frame = contour(*clean(wanted)[:2]), wanted
         start = mesh.vertices if anchored else state.trajectories[previous]
         vertices_t = as_t(start - centre)
         controls_t = control_points(start)
-        warm = t not in starts and len(state.momenta[previous]) == len(controls_t)
+        # warm-started from the frame just before only (after a frame left out, afresh: as a
+        # worker, which has only its own segment's frames, would)
+        warm = (t not in starts and before == frames[i - 1]
+                and len(state.momenta[previous]) == len(controls_t))
         try:
             result = register(
                 reference, target := contour(solid, surface), controls=controls_t,
@@ -427,6 +456,9 @@ def warn_frames(state: TrackState, seq: Sequence) -> None:
     the organ reaches the image border (cut by the field of view), and one naming the frames
     whose mask volume jumps (:func:`volume_jumps`): the mesh follows the masks, so a frame
     segmented wrongly is tracked wrongly with a small contour error. ``state`` ordered."""
+    if state.skipped:
+        log.warning("%s: %d empty frame(s) left out (no voxel inside the mask): %s: check their "
+                    "segmentation", seq.name, len(state.skipped), _listed(sorted(state.skipped)))
     repaired = sum(1 for v in state.diagnostics.get("repair_voxels", []) if v)
     if repaired:
         log.warning("%s: topology repaired below the mesh's resolution on %d frame(s), as for "
