@@ -60,8 +60,9 @@ def track(
     :func:`bladder4d.tracking.sequence.track_sequence` (``kernel_width_mm``,
     ``attachment_width_mm``, ``mode``, ...). Returns the state: ``positions`` (T, N, 3) mm,
     ``frames``, per-frame ``diagnostics`` (contour ``error`` in mm, seconds, ...), the
-    affine starts and momenta, and the frames ``skipped`` (their mask empty). Runs in this process (``bladder4d track`` spreads the
-    segments over worker processes, with the same numbers on one thread).
+    affine starts and momenta, and the frames ``skipped`` (their mask empty). Runs in this
+    process (``bladder4d track`` spreads the segments over worker processes, with the same
+    numbers on one thread).
     """
     seq = _sequence(masks, affine)
     return track_sequence(seq, mesh, frames if frames is not None else range(seq.n_frames),

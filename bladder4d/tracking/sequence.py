@@ -451,11 +451,12 @@ def volume_jumps(frames: list[int], volumes: list[float], *, factor: float = VOL
 
 
 def warn_frames(state: TrackState, seq: Sequence) -> None:
-    """One warning line for the frames whose topology was repaired, one naming the frames
-    whose mean contour error is above :func:`contour_tolerance`, one naming the frames where
-    the organ reaches the image border (cut by the field of view), and one naming the frames
-    whose mask volume jumps (:func:`volume_jumps`): the mesh follows the masks, so a frame
-    segmented wrongly is tracked wrongly with a small contour error. ``state`` ordered."""
+    """One warning line naming the frames left out (their mask empty), one for the frames
+    whose topology was repaired, one naming the frames whose mean contour error is above
+    :func:`contour_tolerance`, one naming the frames where the organ reaches the image
+    border (cut by the field of view), and one naming the frames whose mask volume jumps
+    (:func:`volume_jumps`): the mesh follows the masks, so a frame segmented wrongly is
+    tracked wrongly with a small contour error. ``state`` ordered."""
     if state.skipped:
         log.warning("%s: %d empty frame(s) left out (no voxel inside the mask): %s: check their "
                     "segmentation", seq.name, len(state.skipped), _listed(sorted(state.skipped)))
