@@ -830,12 +830,18 @@ def test_an_empty_frame_is_left_out_and_named(phantom_files, tmp_path, caplog):
         caplog.clear()
         runs[workers] = read_stage(out, "track")
         assert list(runs[workers]["frames"]) == [0, 1, 3, 4, 5, 6]
+        assert list(runs[workers]["skipped_frames"]) == [2]
     assert np.array_equal(runs[1]["trajectories"], runs[2]["trajectories"])
     # the truth is of the sequence before its frame 2 was emptied: its motion, read directly
     motion = phantom.Motion.from_arrays(read_stage(truth, "phantom_truth").data)
     traj = runs[1]["trajectories"]
     true = np.stack([motion.forward(traj[0], int(t)) for t in runs[1]["frames"]])
     assert np.linalg.norm(traj - true, axis=-1).mean(1).max() <= 0.5
+    # `run` takes a track with a frame left out for current, not for one of other frames
+    for expected in ("computed", "skipped (up to date)"):
+        summary = pipeline.run_all(holed, tmp_path / "run", cfg, None, False, progress=False,
+                                   frames_text="0:4")
+        assert summary["stages"]["track"] == expected and summary["frames"] == 3
     with pytest.raises(BadInput, match="frame 2 is empty"):
         pipeline.track_stage(holed, tmp_path / "t3.h5", cfg, None, "2:5", None, False,
                              False)

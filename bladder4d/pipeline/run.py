@@ -44,18 +44,21 @@ def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: 
         raise BadInput(f"{outdir}: cannot create the output folder ({exc.strerror})") from None
     done: dict[str, str] = {}
 
-    def fresh(path, stage, sources):
-        ok = not force and same_inputs(path, stage, config, sources)
+    def fresh(path, stage, sources, of_frames=lambda: True):
+        ok = not force and same_inputs(path, stage, config, sources) and of_frames()
         done[stage] = "skipped (up to date)" if ok else "computed"
         return ok
 
+    def tracked_frames() -> list[int]:  # those tracked and those left out (empty)
+        tr = read_stage(track_h5, "track")
+        skipped = tr["skipped_frames"] if "skipped_frames" in tr.data else []
+        return sorted([*map(int, tr["frames"]), *map(int, skipped)])
+
     # an output of other frames is not current: the mesh lies on the first frame tracked
-    if not (fresh(mesh_h5, "mesh", [source]) and mesh_frame(mesh_h5) == frames[0]):
-        done["mesh"] = "computed"
+    if not fresh(mesh_h5, "mesh", [source], lambda: mesh_frame(mesh_h5) == frames[0]):
         mesh_stage(source, mesh_h5, config, frames[0], label, None)
-    if not (fresh(track_h5, "track", [source, mesh_h5])
-            and list(read_stage(track_h5, "track")["frames"]) == list(frames)):
-        done["track"] = "computed"
+    if not fresh(track_h5, "track", [source, mesh_h5],
+                 lambda: tracked_frames() == list(frames)):
         # a run killed mid-track continues its checkpoint when it is of these inputs
         track_stage(source, track_h5, config, mesh_h5, frames_text, label, True, progress,
                     strict_resume=False)

@@ -162,7 +162,8 @@ def _write_track(path, state, mesh, seq, config, sources, mesh_record):
     state = state.ordered()
     data = {"trajectories": np.stack(state.trajectories), "faces": mesh.faces,
             "frames": np.array(state.frames, dtype=np.int64), "affine": seq.affine,
-            "grid_shape": np.array(seq.shape), "time": frame_times(seq, state.frames)}
+            "grid_shape": np.array(seq.shape), "time": frame_times(seq, state.frames),
+            "skipped_frames": np.array(sorted(state.skipped), dtype=np.int64)}
     for key, values in state.diagnostics.items():
         data[f"diagnostics/{key}"] = np.array(values)
     data["error"] = data["diagnostics/error"]  # the contract's /error: mean contour distance
