@@ -582,8 +582,40 @@ def test_frames_where_the_organ_leaves_the_field_of_view_are_named(tmp_path, cap
                              None, None, False, False)
     listed = ", ".join(map(str, cut))
     assert f"reaches the image border on {len(cut)} frame(s): {listed}: cut" in caplog.text
+    assert "small for its voxels" not in caplog.text  # 8.4 voxels of 1.5 mm
     counted = read_stage(tmp_path / "t.h5", "track")["diagnostics/border_voxels"]
     assert [t for t in range(5) if counted[t] > 0] == cut
+
+
+def test_an_organ_small_for_its_slices_is_named(tmp_path, caplog):
+    """A 12 mm ball on 3 mm slices (a ball's radius of 4 slices) is tracked with one warning
+    that says so and how to check it; the size is that of a ball of the organ's volume in
+    largest voxel sides."""
+    import nibabel as nib
+
+    from bladder4d import phantom
+    from bladder4d.tracking.sequence import voxels_across
+    from tests.conftest import quick_config
+
+    assert voxels_across(4 / 3 * np.pi * 12.0**3, np.array([1.0, 1.0, 3.0])) == pytest.approx(4)
+    assert voxels_across(4 / 3 * np.pi * 12.0**3, np.array([2.0, 2.0, 2.0])) == pytest.approx(6)
+    spacing = np.array([1.0, 1.0, 3.0])
+    grid = np.indices((36, 36, 14)).astype(float)
+    centre = np.array([17.5, 17.5, 6.5])
+    organ = (((grid - centre[:, None, None, None]) * spacing[:, None, None, None]) ** 2
+             ).sum(0) <= 12.0**2
+    affine = np.diag([*spacing, 1.0])
+    frames, out_affine = phantom.moving_frames(
+        organ, affine, phantom.organ_motion(organ, affine, "breathing", 3, 4))
+    nib.save(nib.Nifti1Image(frames, out_affine), str(tmp_path / "seq.nii.gz"))
+    with caplog.at_level("WARNING", logger="bladder4d"):
+        pipeline.track_stage(tmp_path / "seq.nii.gz", tmp_path / "t.h5", quick_config(), None,
+                             None, None, False, False)
+    warned = [r.getMessage() for r in caplog.records if "small for its voxels" in r.getMessage()]
+    assert len(warned) == 1
+    across = float(warned[0].split("a ball of its volume: ")[1].split(" voxels")[0])
+    assert 3.7 < across < 4.3  # the mask's volume, near the ball's
+    assert "of 3.0 mm in radius; under 5" in warned[0] and "`bladder4d phantom --from`" in warned[0]
 
 
 def test_a_resumed_run_repairs_its_frames_as_an_uninterrupted_one(tmp_path):

@@ -136,6 +136,14 @@ def tracking_scales(mesh: QuadMesh, *, kernel_width: float, attachment_width: fl
 # contours are smoothed by at most this fraction of the finest attachment width: a small
 # organ's attachment looks at the voxel scale, where voxel-scale smoothing removes its detail
 SMOOTHING_PER_WIDTH = 0.3
+# an organ whose volume is that of a ball of fewer than this many of its largest voxel sides
+# in radius is named in a warning. Under the benchmark's breathing, large motion and drift
+# (docs/accuracy.md), of the frog organs under 5 on thick slices (the spleen and the eye on 3
+# mm, the brain on 4 and 5 mm, the heart, kidney, lung and ileum on 5 mm) four missed a
+# tracking goal and two came within 0.01 mm of one; all of 6.3 or more on 2.5-5 mm slices
+# (the brain and the large intestine on 3 mm, the kidney and the ileum on 2.5 mm, the liver
+# on 5 mm) met them
+SMALL_ORGAN_VOXELS = 5.0
 # a frame whose mask volume is this many times (or 1 / this) the frame's before is named in a
 # warning: breathing, filling and a heartbeat change an organ's volume far less per frame
 VOLUME_JUMP = 2.0
@@ -153,6 +161,12 @@ def contour_smoothing(spacing: np.ndarray, *, voxels: float,
     attachment width in mm."""
     spacing = np.asarray(spacing, dtype=float)
     return np.minimum(voxels * spacing, SMOOTHING_PER_WIDTH * attachment_width_mm) / spacing
+
+
+def voxels_across(volume_mm3: float, spacing: np.ndarray) -> float:
+    """The radius of a ball of ``volume_mm3`` in units of the largest voxel side of a grid of
+    ``spacing`` (3,) mm: how many slices of a thick-slice grid the organ's size spans."""
+    return float((3 * volume_mm3 / (4 * np.pi)) ** (1 / 3) / np.max(spacing))
 
 
 def contour_tolerance(spacing: np.ndarray) -> float:
@@ -454,9 +468,11 @@ def warn_frames(state: TrackState, seq: Sequence) -> None:
     """One warning line naming the frames left out (their mask empty), one for the frames
     whose topology was repaired, one naming the frames whose mean contour error is above
     :func:`contour_tolerance`, one naming the frames where the organ reaches the image
-    border (cut by the field of view), and one naming the frames whose mask volume jumps
-    (:func:`volume_jumps`): the mesh follows the masks, so a frame segmented wrongly is
-    tracked wrongly with a small contour error. ``state`` ordered."""
+    border (cut by the field of view), one when the organ is small for its voxels
+    (:func:`voxels_across` of the reference frame under :data:`SMALL_ORGAN_VOXELS`), and one
+    naming the frames whose mask volume jumps (:func:`volume_jumps`): the mesh follows the
+    masks, so a frame segmented wrongly is tracked wrongly with a small contour error.
+    ``state`` ordered."""
     if state.skipped:
         log.warning("%s: %d empty frame(s) left out (no voxel inside the mask): %s: check their "
                     "segmentation", seq.name, len(state.skipped), _listed(sorted(state.skipped)))
@@ -479,6 +495,13 @@ def warn_frames(state: TrackState, seq: Sequence) -> None:
                     _listed(cut))
     volumes = state.diagnostics.get("mask_volume", [])
     if len(volumes) == len(state.frames):  # a checkpoint of an older version lacks them
+        across = voxels_across(volumes[0], seq.spacing)
+        if across < SMALL_ORGAN_VOXELS:
+            log.warning("%s: the organ is small for its voxels (a ball of its volume: %.1f "
+                        "voxels of %.1f mm in radius; under %g, tracking was measured up to "
+                        "1.1 mm off on known motions, docs/accuracy.md): check it on this "
+                        "anatomy with `bladder4d phantom --from`, `run --truth` and `score`",
+                        seq.name, across, float(np.max(seq.spacing)), SMALL_ORGAN_VOXELS)
         jumps = volume_jumps(state.frames, volumes)
         if jumps:
             log.warning("%s: the mask's volume changes more than %gx from the frame before, or "
