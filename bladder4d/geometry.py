@@ -16,6 +16,22 @@ def rotation(axis, degrees: float) -> np.ndarray:
     return np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k
 
 
+# an organ whose volume is that of a ball of fewer than this many of its largest voxel sides
+# in radius is small for its voxels (`track` warns, the report says so). Under the
+# benchmark's breathing, large motion and drift (docs/accuracy.md), of the frog organs under
+# 5 on thick slices (the spleen and the eye on 3 mm, the brain on 4 and 5 mm, the heart,
+# kidney, lung and ileum on 5 mm) four missed a tracking goal and two came within 0.01 mm of
+# one; all of 6.3 or more on 2.5-5 mm slices (the brain and the large intestine on 3 mm, the
+# kidney and the ileum on 2.5 mm, the liver on 5 mm) met them
+SMALL_ORGAN_VOXELS = 5.0
+
+
+def voxels_across(volume_mm3: float, spacing: np.ndarray) -> float:
+    """The radius of a ball of ``volume_mm3`` in units of the largest voxel side of a grid of
+    ``spacing`` (3,) mm: how many slices of a thick-slice grid the organ's size spans."""
+    return float((3 * volume_mm3 / (4 * np.pi)) ** (1 / 3) / np.max(spacing))
+
+
 def count_distinct(keys: np.ndarray) -> int:
     """Number of distinct values of a 1-D integer array: a sort and a count of its steps
     (numpy's hash-based ``unique`` takes ~80x longer on the ~10^6 edge keys of an organ's

@@ -589,12 +589,12 @@ def test_frames_where_the_organ_leaves_the_field_of_view_are_named(tmp_path, cap
 
 def test_an_organ_small_for_its_slices_is_named(tmp_path, caplog):
     """A 12 mm ball on 3 mm slices (a ball's radius of 4 slices) is tracked with one warning
-    that says so and how to check it; the size is that of a ball of the organ's volume in
-    largest voxel sides."""
+    that says so and how to check it, and its report says so too; the size is that of a ball
+    of the organ's volume in largest voxel sides."""
     import nibabel as nib
 
     from bladder4d import phantom
-    from bladder4d.tracking.sequence import voxels_across
+    from bladder4d.geometry import voxels_across
     from tests.conftest import quick_config
 
     assert voxels_across(4 / 3 * np.pi * 12.0**3, np.array([1.0, 1.0, 3.0])) == pytest.approx(4)
@@ -616,6 +616,12 @@ def test_an_organ_small_for_its_slices_is_named(tmp_path, caplog):
     across = float(warned[0].split("a ball of its volume: ")[1].split(" voxels")[0])
     assert 3.7 < across < 4.3  # the mask's volume, near the ball's
     assert "of 3.0 mm in radius; under 5" in warned[0] and "`bladder4d phantom --from`" in warned[0]
+    # the report says so too
+    pipeline.feature_stage(tmp_path / "seq.nii.gz", tmp_path / "f.h5", quick_config(),
+                           tmp_path / "t.h5", None, None, None, None, progress=False)
+    pipeline.correlate_stage([tmp_path / "f.h5"], tmp_path / "c", "geodesic", 0, 1)
+    page = (tmp_path / "c" / "report.html").read_text()
+    assert "voxels of 3 mm in radius; under 5, small for its voxels" in page
 
 
 def test_a_resumed_run_repairs_its_frames_as_an_uninterrupted_one(tmp_path):

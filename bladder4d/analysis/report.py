@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from bladder4d import __version__
+from bladder4d.geometry import SMALL_ORGAN_VOXELS, voxels_across
 from bladder4d.io import atomic_path
 
 STYLE = """body{font-family:system-ui,sans-serif;max-width:1000px;margin:2em auto;color:#222}
@@ -82,6 +83,16 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
                      f"{number(volume.min() / 1000, 'mL')} to {number(volume.max() / 1000, 'mL')}"
                      f" ({number(100 * np.ptp(volume) / volume[0], '%')} of frame "
                      f"{int(stage['frames'][0])}'s)"))
+    spacing = stage.attrs.get("voxel_size_mm")
+    if volume is not None and spacing:
+        spacing = np.asarray(json.loads(spacing), dtype=np.float64)
+        across = voxels_across(float(volume[0]), spacing)
+        rows.append(("Organ size against the voxels",
+                     f"a ball of its volume: {across:.1f} voxels of {spacing.max():.3g} mm in "
+                     "radius" + (f"; under {SMALL_ORGAN_VOXELS:g}, small for its voxels: "
+                                 "tracking errs more on such organs (docs/accuracy.md), check "
+                                 "it with `bladder4d phantom --from`, `run --truth` and `score`"
+                                 if across < SMALL_ORGAN_VOXELS else "")))
     if error is not None and len(error) > 1:
         worst = int(np.argmax(error))
         rows.append(("Tracking: mean contour error",

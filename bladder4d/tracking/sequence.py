@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from bladder4d.errors import BadInput, EmptyFrame, RunFailed
-from bladder4d.geometry import TriangleSurface
+from bladder4d.geometry import SMALL_ORGAN_VOXELS, TriangleSurface, voxels_across
 from bladder4d.io.nifti import Sequence, voxel_sizes
 from bladder4d.mesh import QuadMesh, inverted_faces
 from bladder4d.mesh.surface import border_voxels, finer_grid, finer_split, solid_surface
@@ -136,14 +136,6 @@ def tracking_scales(mesh: QuadMesh, *, kernel_width: float, attachment_width: fl
 # contours are smoothed by at most this fraction of the finest attachment width: a small
 # organ's attachment looks at the voxel scale, where voxel-scale smoothing removes its detail
 SMOOTHING_PER_WIDTH = 0.3
-# an organ whose volume is that of a ball of fewer than this many of its largest voxel sides
-# in radius is named in a warning. Under the benchmark's breathing, large motion and drift
-# (docs/accuracy.md), of the frog organs under 5 on thick slices (the spleen and the eye on 3
-# mm, the brain on 4 and 5 mm, the heart, kidney, lung and ileum on 5 mm) four missed a
-# tracking goal and two came within 0.01 mm of one; all of 6.3 or more on 2.5-5 mm slices
-# (the brain and the large intestine on 3 mm, the kidney and the ileum on 2.5 mm, the liver
-# on 5 mm) met them
-SMALL_ORGAN_VOXELS = 5.0
 # a frame whose mask volume is this many times (or 1 / this) the frame's before is named in a
 # warning: breathing, filling and a heartbeat change an organ's volume far less per frame
 VOLUME_JUMP = 2.0
@@ -161,12 +153,6 @@ def contour_smoothing(spacing: np.ndarray, *, voxels: float,
     attachment width in mm."""
     spacing = np.asarray(spacing, dtype=float)
     return np.minimum(voxels * spacing, SMOOTHING_PER_WIDTH * attachment_width_mm) / spacing
-
-
-def voxels_across(volume_mm3: float, spacing: np.ndarray) -> float:
-    """The radius of a ball of ``volume_mm3`` in units of the largest voxel side of a grid of
-    ``spacing`` (3,) mm: how many slices of a thick-slice grid the organ's size spans."""
-    return float((3 * volume_mm3 / (4 * np.pi)) ** (1 / 3) / np.max(spacing))
 
 
 def contour_tolerance(spacing: np.ndarray) -> float:
