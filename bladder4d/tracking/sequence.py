@@ -480,7 +480,7 @@ def warn_frames(state: TrackState, seq: Sequence) -> None:
                     "field of view, the mesh follows the border there", seq.name, len(cut),
                     _listed(cut))
     volumes = state.diagnostics.get("mask_volume", [])
-    if len(volumes) == len(state.frames):  # a checkpoint of an older version lacks them
+    if volumes and len(volumes) == len(state.frames):  # an older checkpoint lacks them
         across = voxels_across(volumes[0], seq.spacing)
         if across < SMALL_ORGAN_VOXELS:
             log.warning("%s: the organ is small for its voxels (a ball of its volume: %.1f "
