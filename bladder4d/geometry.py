@@ -28,7 +28,7 @@ SMALL_ORGAN_VOXELS = 5.0
 
 def voxels_across(volume_mm3: float, spacing: np.ndarray) -> float:
     """The radius of a ball of ``volume_mm3`` in units of the largest voxel side of a grid of
-    ``spacing`` (3,) mm: how many slices of a thick-slice grid the organ's size spans."""
+    ``spacing`` (3,) mm: on thick slices, about how many slices the organ's radius spans."""
     return float((3 * volume_mm3 / (4 * np.pi)) ** (1 / 3) / np.max(spacing))
 
 

@@ -87,12 +87,12 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
     if volume is not None and spacing:
         spacing = np.asarray(json.loads(spacing), dtype=np.float64)
         across = voxels_across(float(volume[0]), spacing)
+        small = (f"; under {SMALL_ORGAN_VOXELS:g}, small for its voxels: tracking errs more "
+                 "on such organs (docs/accuracy.md), check it with `bladder4d phantom --from`, "
+                 "`run --truth` and `score`" if across < SMALL_ORGAN_VOXELS else "")
         rows.append(("Organ size against the voxels",
-                     f"a ball of its volume: {across:.1f} voxels of {spacing.max():.3g} mm in "
-                     "radius" + (f"; under {SMALL_ORGAN_VOXELS:g}, small for its voxels: "
-                                 "tracking errs more on such organs (docs/accuracy.md), check "
-                                 "it with `bladder4d phantom --from`, `run --truth` and `score`"
-                                 if across < SMALL_ORGAN_VOXELS else "")))
+                     f"a ball of its volume: {across:.1f} voxels of "
+                     f"{number(float(spacing.max()), 'mm')} in radius{small}"))
     if error is not None and len(error) > 1:
         worst = int(np.argmax(error))
         rows.append(("Tracking: mean contour error",
