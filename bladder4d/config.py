@@ -111,7 +111,7 @@ SCHEMA: dict[str, dict[str, Domain]] = {
         "laplace_tolerance": _positive(1), "length_solver": _choice("ordered", "relaxation"),
         "length_tolerance": _positive(), "max_iterations": _range(1),
         "margin": _range(1, 64), "resample_ratio": _range(0, 100),
-        "dtype": _choice("float32", "float64"),
+        "max_cells": _range(0), "dtype": _choice("float32", "float64"),
         "knn": _range(3, 1000),
     },
     "correlate": {"reference": _range(0), "ring": _range(0, 20)},
@@ -148,7 +148,8 @@ def feature_options(config: dict) -> dict[str, Any]:
             "laplace_tolerance": f["laplace_tolerance"], "length_solver": f["length_solver"],
             "length_tolerance_mm": f["length_tolerance"],
             "max_iterations": f["max_iterations"], "margin_voxels": f["margin"],
-            "resample_ratio": f["resample_ratio"], "dtype": f["dtype"]}
+            "resample_ratio": f["resample_ratio"], "max_cells": f["max_cells"],
+            "dtype": f["dtype"]}
 
 
 def track_options(config: dict) -> dict[str, Any]:

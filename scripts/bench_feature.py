@@ -87,7 +87,7 @@ def peak_memory(grid: int, threads: int) -> float:
             f"torch.set_num_threads({threads});"
             "from bench_feature import organ; from bladder4d import config;"
             "from bladder4d.features.geodesic import geodesic_field;"
-            "p = config.feature_options(config.defaults());"
+            "p = {**config.feature_options(config.defaults()), 'max_cells': 0};"
             f"f = geodesic_field(organ({grid}, p, 'ball'), np.eye(4), **p);"
             "print(f.diagnostics['grid'][0], resource.getrusage(resource.RUSAGE_SELF)"
             ".ru_maxrss / 1024)")
@@ -104,7 +104,8 @@ def main() -> None:
     ap.add_argument("--memory-grid", type=int, default=256)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    p = config.feature_options(config.defaults())
+    # the stated working grid, whatever its size (feature.max_cells would bound it)
+    p = {**config.feature_options(config.defaults()), "max_cells": 0}
     results = {}
     for kind in ("ball", "ellipsoid"):
         first, warm, d = timed(organ(args.grid, p, kind), p)

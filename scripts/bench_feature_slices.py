@@ -12,7 +12,8 @@ slices cut the ball flat). --smoothing sets feature.surface_smoothing (0: the ra
 
 With --organs (frog organs of ../shared/data/frog, made genus 0 as bench_track_real.py
 does): each organ resampled onto a 0.75 mm isotropic grid is the reference (its mesh's
-vertices are the points, its feature the reference value); the same organ resampled onto
+vertices are the points, its feature, on that grid whatever its size, the reference value);
+the same organ resampled onto
 1 mm voxels (the baseline), onto 1 x 1 x 3 mm slices, aligned and turned 25 degrees about
 (1, 1, 0), and onto 1 x 1 x 4 mm slices turned the same way gives the feature at the same
 points. Printed: the mean
@@ -64,8 +65,9 @@ def real_organs(organs: list[str], params: dict) -> None:
         reference, reference_affine = phantom.rasterised(
             mask, mask_affine, np.diag([0.75, 0.75, 0.75, 1.0]), smoothing_mm=0.5)
         points = mesh_mask(reference, reference_affine, name=organ)[0].vertices
-        expected = geodesic_field(reference, reference_affine, **params).sample(
-            points)["geodesic"]
+        # the reference on its own 0.75 mm grid, however large (no working-grid bound)
+        expected = geodesic_field(reference, reference_affine,
+                                  **{**params, "max_cells": 0}).sample(points)["geodesic"]
         for thickness, degrees in ((1.0, 0), (3.0, 0), (3.0, 25), (4.0, 25)):
             grid = np.eye(4)
             grid[:3, :3] = rotation([1, 1, 0], degrees) @ np.diag([1.0, 1.0, thickness])

@@ -6,6 +6,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from bladder4d import config
+from bladder4d.errors import BadInput
 from bladder4d.features import covariance_features, geodesic_field, strain
 from bladder4d.features.covariance import covariance_eigenvalues
 from bladder4d.features.geodesic import thickness_between
@@ -540,3 +541,87 @@ def test_features_of_a_mesh_are_computed_against_the_frame_it_was_made_from(phan
         pipeline.track_stage(seq_path, tmp_path / "t0.h5", cfg, tmp_path / "m.h5", "0:2",
                              None, False, False)
     assert "made from frame 3, but the tracking starts at frame 0" in caplog.text
+
+
+def _ball_on_grid(a: float, spacing):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    from bench_feature_slices import ball_on_grid
+
+    return ball_on_grid(a, np.asarray(spacing, dtype=np.float64))
+
+
+def test_the_resampled_grid_keeps_the_surface_on_one_lattice():
+    from bladder4d.io.nifti import apply_affine, voxel_sizes
+    from bladder4d.mesh.surface import finer_grid, lattice_index, lattice_steps, resampled_grid
+
+    a = 12.3
+    # merged in plane, thick slices split (4 -> 2 mm: no finer than 1.5); merged everywhere
+    # by 2.5 (a lattice point in two on the image's voxel faces) and by 2 (the image's voxels)
+    for spacing, voxel, expected, within in (([0.6, 0.6, 4.0], 1.5, [1.5, 1.5, 2.0], 1.0),
+                                             ([0.5, 0.5, 0.5], 1.25, [1.25] * 3, 0.5),
+                                             ([1.0, 1.0, 1.0], 2.0, [2.0] * 3, 0.0)):
+        mask, affine = _ball_on_grid(a, spacing)
+        steps = lattice_steps(voxel_sizes(affine), voxel, 2.0)
+        assert np.allclose(steps * spacing, expected)
+        out, out_affine = resampled_grid(mask, affine, voxel_mm=voxel)
+        assert np.allclose(voxel_sizes(out_affine), expected)
+        # against the ball itself at the lattice's points: wrong only near its surface (the
+        # image's own staircase) ...
+        depth = a - np.linalg.norm(apply_affine(out_affine, np.indices(out.shape).reshape(
+            3, -1).T), axis=1).reshape(out.shape)
+        assert np.abs(depth[out != (depth > 0)]).max(initial=0.0) <= within
+        # ... and the image's organ neither shrunk nor grown (its thick slices interpolated as
+        # finer_grid does, which itself cuts 4 % off this ball's poles on 4 mm slices)
+        fine, fine_affine = finer_grid(mask, affine)
+        assert out.sum() * np.prod(expected) == pytest.approx(
+            fine.sum() * np.prod(voxel_sizes(fine_affine)), rel=0.02)
+        # the same organ in a larger image, shifted by whole image voxels: its grid lies on the
+        # same lattice, so its voxel 0 is a lattice point of the first grid's
+        shifted = np.zeros(np.array(mask.shape) + 7, dtype=bool)
+        shifted[5:5 + mask.shape[0], 3:3 + mask.shape[1], 2:2 + mask.shape[2]] = mask
+        moved, moved_affine = resampled_grid(shifted, affine, voxel_mm=voxel)
+        m = lattice_index(affine, moved_affine)
+        phase = np.where(steps > 1, 0.0, 0.5)  # merged axes start on the image's centres
+        assert np.allclose(apply_affine(affine, (m + phase) * steps - phase), moved_affine[:3, 3])
+        assert (lattice_index(affine, out_affine) != m).any()  # on another part of it
+
+
+def test_a_large_organ_is_solved_on_a_bounded_grid():
+    # a 20 mm ball on 0.5 mm voxels: its sphere (R = 32 mm) is 128 voxels across; bounded to
+    # 64, the working voxel is 1 mm and f keeps the analytic value R / (R - a + e)
+    a = 20.0
+    mask, affine = _ball_on_grid(a, [0.5, 0.5, 0.5])
+    points = _sphere_points(400, a - 0.5, 0.0)
+    free = geodesic_field(mask, affine, **{**P, "max_cells": 0})
+    bounded = geodesic_field(mask, affine, **{**P, "max_cells": 64})
+    assert free.diagnostics["working_voxel_mm"] == 0.5
+    assert bounded.diagnostics["working_voxel_mm"] == pytest.approx(2 * free.radius / 64,
+                                                                    rel=1e-6)
+    assert max(bounded.diagnostics["grid"]) <= 64 + 2 * 2 + 3 * 2 + 1  # the sphere, margins
+    a_digital = np.cbrt(mask.sum() * 0.125 * 3 / (4 * np.pi))
+    for field in (free, bounded):
+        f = field.sample(points)["geodesic"]
+        expected = field.radius / (field.radius - a_digital + P["erosion_depth_mm"])
+        assert f.mean() == pytest.approx(expected, rel=0.005)
+        assert f.std() / f.mean() <= 0.01
+    assert bounded.radius == pytest.approx(free.radius, rel=0.005)
+    with pytest.raises(BadInput, match="max_cells"):
+        geodesic_field(mask, affine, **{**P, "max_cells": 16})
+
+
+@pytest.mark.parametrize("spacing, voxel", [([1.0, 1.0, 3.0], None), ([0.5, 0.5, 0.5], 1.0)])
+def test_a_frame_like_the_last_starts_from_its_solution_on_the_lattice(spacing, voxel):
+    # thick slices split, or fine voxels merged: the last frame's h is placed on the lattice
+    # both grids share, so the same organ needs no iterations even where a speck elsewhere in
+    # the frame (dropped) moves the mask's bounding box and so the resampled grid's start
+    mask, affine = _ball_on_grid(12.0, spacing)
+    speck = mask.copy()
+    speck[1, 1, 1] = True
+    first = geodesic_field(mask, affine, **P, working_voxel_mm=voxel)
+    again = geodesic_field(speck, affine, **P, working_voxel_mm=voxel, previous=first)
+    assert first.diagnostics["laplace_iterations"] > 0
+    assert again.diagnostics["laplace_iterations"] == 0
+    assert np.array_equal(np.isfinite(again.thickness), np.isfinite(first.thickness))

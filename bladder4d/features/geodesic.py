@@ -18,7 +18,9 @@ ordered traversal, features/lengths.py), or by relaxation sweeps (``length_solve
 "relaxation"``, the same fixed point). Thick slices are first resampled
 onto a finer grid of nearly cubic voxels (:func:`finer_grid`: the signed depth below the
 surface interpolated, so that the surface between slices is no longer a staircase); the
-anisotropic stencil handles what remains. Distances are in mm.
+anisotropic stencil handles what remains. A large organ on fine pixels is solved on coarser
+voxels instead, so that the sphere is at most ``max_cells`` voxels across (the cost grows
+with its volume in voxels). Distances are in mm.
 """
 
 from __future__ import annotations
@@ -47,10 +49,16 @@ from bladder4d.mesh.surface import (
     depth_below_surface,
     finer_grid,
     largest_component,
+    lattice_index,
+    resampled_grid,
     smoothed_depth,
 )
 
 log = logging.getLogger("bladder4d")
+
+# the coarsest bound on the working grid accepted: a sphere 32 voxels across still holds an
+# organ ~10 voxels long, which is about where a shape stops being seen
+MIN_CELLS = 32
 
 
 @dataclass
@@ -65,7 +73,8 @@ class ThicknessField:
     to_grid: np.ndarray      # (4, 4) world mm -> working-grid voxel index
     diagnostics: dict
     h: np.ndarray            # the Laplace solution (float32): the next frame's initial guess
-    origin: np.ndarray       # (3,) int: image voxel index of the working grid's [0, 0, 0]
+    origin: np.ndarray       # (3,) int: index of the working grid's [0, 0, 0] on its lattice
+    #                          (mesh.surface.lattice_index), the same for every frame
 
     def sample(self, points: np.ndarray) -> dict[str, np.ndarray]:
         """Trilinear samples of f, G, L0, L1 at world points (N, 3).
@@ -114,6 +123,19 @@ def principal_axis_length(mask: np.ndarray, affine: np.ndarray) -> tuple[float, 
     world_cov = linear @ cov @ linear.T
     centroid = linear @ mean + affine[:3, 3]
     return 2.0 * np.sqrt(5.0 * np.linalg.eigvalsh(world_cov)[-1]), centroid
+
+
+def working_voxel(mask: np.ndarray, affine: np.ndarray, *, radius_factor: float,
+                  max_cells: int) -> float:
+    """The working grid's voxel side (mm) for a sphere's diameter of at most ``max_cells``
+    voxels: 2R / ``max_cells`` with R = ``radius_factor`` x the principal-axis length of the
+    whole mask (its other components included: this only sizes the grid), and never finer
+    than the image's smallest voxel side; that side when ``max_cells`` is 0."""
+    finest = float(voxel_sizes(affine).min())
+    if max_cells <= 0:
+        return finest
+    length, _ = principal_axis_length(np.asarray(mask, dtype=bool), affine)
+    return max(finest, 2.0 * radius_factor * length / max_cells)
 
 
 def thickness_between(
@@ -281,6 +303,8 @@ def geodesic_field(
     max_iterations: int = 20000,
     margin_voxels: int = 2,
     resample_ratio: float = 2.0,
+    max_cells: int = 190,
+    working_voxel_mm: float | None = None,
     dtype: str = "float32",
     device: str = "cpu",
     previous: ThicknessField | None = None,
@@ -308,6 +332,13 @@ def geodesic_field(
     resample_ratio : (resample_ratio) axes whose voxels are longer than this times the
         smallest voxel size are split first (:func:`finer_grid`); 0 works on the image's own
         grid.
+    max_cells, working_voxel_mm : (max_cells) the sphere's diameter spans at most
+        ``max_cells`` voxels of the working grid: where the image's voxels are finer than
+        2R / ``max_cells`` mm, the mask is resampled onto voxels of that size
+        (:func:`working_voxel`, :func:`~bladder4d.mesh.surface.resampled_grid`; thick
+        slices split as by ``resample_ratio``), which bounds the cost of a large organ on
+        fine pixels; 0: no bound. ``working_voxel_mm`` sets that voxel size instead (a
+        sequence passes its reference frame's, so that every frame lies on one lattice).
     dtype : ``float32`` | ``float64``. device : torch device of the Laplace solve.
     previous : the field of the previous frame of the same image grid; its Laplace solution
         is the initial guess where the working grids overlap (consecutive frames differ
@@ -317,13 +348,30 @@ def geodesic_field(
     started = time.perf_counter()
     if not mask.any():
         raise BadInput(f"{name}: empty mask")
-    if resample_ratio > 0:
+    if 0 < max_cells < MIN_CELLS:
+        raise BadInput(f"feature.max_cells must be 0 (no bound) or at least {MIN_CELLS}, "
+                       f"got {max_cells}")
+    image_affine = affine
+    if working_voxel_mm is None and max_cells > 0:
+        working_voxel_mm = working_voxel(mask, affine, radius_factor=radius_factor,
+                                         max_cells=max_cells)
+    coarser = (working_voxel_mm is not None
+               and working_voxel_mm > voxel_sizes(affine).min() * (1 + 1e-6))
+    if coarser:
+        # the other components dropped (and named) on the image's grid; what the resampling
+        # itself cuts off below is debris of thin parts, dropped silently
+        box = bounding_box(mask, pad=1)
+        whole = np.zeros(mask.shape, dtype=bool)
+        whole[box] = largest_component(mask[box], name)
+        mask, affine = resampled_grid(whole, affine, voxel_mm=working_voxel_mm,
+                                      max_ratio=resample_ratio)
+    elif resample_ratio > 0:
         mask, affine = finer_grid(mask, affine, max_ratio=resample_ratio)
     spacing = voxel_sizes(affine)
     # the organ's bounding box: a large image (a label map) costs no more than the organ
     box = bounding_box(mask, pad=1)
     offset = np.array([b.start for b in box])
-    solid = largest_component(mask[box], name)  # warns when it drops other components
+    solid = largest_component(mask[box], name, warn=not coarser)  # names what it drops
     length, centre = principal_axis_length(solid, subgrid_affine(affine, offset))
     radius = radius_factor * length
     # working grid, in the image's index space: the sphere's bounding box, one fixed voxel
@@ -371,11 +419,16 @@ def geodesic_field(
     r_in = min(r_in, 0.99 * radius)
     with np.errstate(divide="ignore"):
         guess = outer * (1 / r_in - 1 / np.maximum(dist, r_in)) / (1 / r_in - 1 / radius)
-    if previous is not None:
-        a_lo = np.maximum(lo, previous.origin)
-        a_hi = np.minimum(lo + shape, previous.origin + np.array(previous.h.shape))
+    # the working grid's place on the image's lattice of its voxel size, which consecutive
+    # frames share
+    origin = lattice_index(image_affine, affine) + lo
+    to_grid = np.linalg.inv(subgrid_affine(affine, lo))
+    if previous is not None and np.allclose(previous.to_grid[:3, :3], to_grid[:3, :3]):
+        a_lo = np.maximum(origin, previous.origin)  # the overlap, on the lattice
+        a_hi = np.minimum(origin + shape, previous.origin + np.array(previous.h.shape))
         if np.all(a_hi > a_lo):
-            guess[tuple(slice(a - o, b - o) for a, b, o in zip(a_lo, a_hi, lo, strict=True))] = \
+            guess[tuple(slice(a - o, b - o) for a, b, o in
+                        zip(a_lo, a_hi, origin, strict=True))] = \
                 previous.h[tuple(slice(a - o, b - o) for a, b, o in
                                  zip(a_lo, a_hi, previous.origin, strict=True))]
     guess = np.clip(guess, 0.0, outer).astype(real, copy=False)
@@ -393,7 +446,7 @@ def geodesic_field(
         length_solver=length_solver, length_tolerance_mm=length_tolerance_mm,
         max_iterations=max_iterations, dtype=dtype, device=device, near=near)
     diagnostics.update({"grid": list(map(int, shape)), "erosion": erosion_done,
+                        "working_voxel_mm": float(spacing.min()),
                         "seconds": time.perf_counter() - started})
-    to_grid = np.linalg.inv(subgrid_affine(affine, lo))
     h = diagnostics.pop("h")
-    return ThicknessField(thickness, l0, l1, radius, centre, to_grid, diagnostics, h, lo)
+    return ThicknessField(thickness, l0, l1, radius, centre, to_grid, diagnostics, h, origin)

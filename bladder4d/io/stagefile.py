@@ -41,7 +41,7 @@ UNITS = {
     "curvature": "1", "error_max": "mm", "error_p95": "mm", "loss": "mm^2",
     "attachment": "mm^2", "iterations": "count", "seconds": "s", "retries": "count",
     "inverted_quads": "count", "repair_voxels": "count", "border_voxels": "count",
-    "laplace_iterations": "count",
+    "laplace_iterations": "count", "working_voxel_mm": "mm",
     "laplace_residual": "1", "laplace_seconds": "s", "l0_sweeps": "count", "l1_sweeps": "count",
     "length_change": "mm", "erosion": "mm or count (cross erosion)",
     "motion/centre": "mm", "motion/linear": "1", "motion/amplitude": "1",

@@ -55,8 +55,10 @@ def border_voxels(mask: np.ndarray) -> int:
     return int(np.count_nonzero(mask) - np.count_nonzero(mask[1:-1, 1:-1, 1:-1]))
 
 
-def largest_component(mask: np.ndarray, name: str = "mask") -> np.ndarray:
-    """The largest 6-connected component with its internal cavities filled (same shape).
+def largest_component(mask: np.ndarray, name: str = "mask", *,
+                      warn: bool = True) -> np.ndarray:
+    """The largest 6-connected component with its internal cavities filled (same shape);
+    ``warn``: say what was dropped.
 
     Labelling and filling run on the mask's bounding box (plus one voxel), which on a large
     label map is most of the cost saved.
@@ -68,7 +70,7 @@ def largest_component(mask: np.ndarray, name: str = "mask") -> np.ndarray:
     labels, n = ndimage.label(mask[box])
     sizes = np.bincount(labels.ravel())[1:]
     keep = int(sizes.argmax()) + 1
-    if n > 1:
+    if n > 1 and warn:
         log.warning("%s: kept the largest of %d components (%d voxels), dropped %d voxels",
                     name, n, sizes.max(), sizes.sum() - sizes.max())
     if sizes.max() < MIN_VOXELS:
@@ -217,8 +219,13 @@ def _linear_along(values: np.ndarray, axis: int, k: int) -> np.ndarray:
     (index i + (j + 0.5) / k - 0.5, j = 0 .. k - 1; the edge values held beyond the first and
     last centres): one axis at a time is multilinear interpolation, as map_coordinates'
     order 1 with mode "nearest", without its (3, X, Y, Z) coordinate arrays."""
+    return _linear_at(values, axis, (np.arange(values.shape[axis] * k) + 0.5) / k - 0.5)
+
+
+def _linear_at(values: np.ndarray, axis: int, at: np.ndarray) -> np.ndarray:
+    """``values`` linearly interpolated along ``axis`` at the fractional indices ``at`` (the
+    edge values held beyond the first and last centres)."""
     n = values.shape[axis]
-    at = (np.arange(n * k) + 0.5) / k - 0.5
     below = np.floor(at)
     weight = (at - below).reshape([-1 if a == axis else 1 for a in range(values.ndim)])
     lo = np.take(values, np.clip(below, 0, n - 1).astype(int), axis=axis)
@@ -314,3 +321,79 @@ def finer_grid(mask: np.ndarray, affine: np.ndarray, *,
     out[:3, :3] = affine[:3, :3] / split
     out[:3, 3] = affine[:3, :3] @ start + affine[:3, 3]
     return fine, out
+
+
+def lattice_steps(spacing: np.ndarray, voxel_mm: float, max_ratio: float) -> np.ndarray:
+    """(3,) steps, in voxels of the image, of the working lattice of :func:`resampled_grid`:
+    ``voxel_mm`` / spacing along axes whose voxels are shorter than ``voxel_mm`` (merged),
+    1 / the split count along axes longer than ``max_ratio`` x ``voxel_mm`` (split into the
+    most steps no shorter than ``voxel_mm``, so that no axis is finer than it; none when
+    ``max_ratio`` <= 0), 1 elsewhere."""
+    spacing = np.asarray(spacing, dtype=np.float64)
+    steps = np.ones(3)
+    merge = spacing < voxel_mm * (1 - 1e-9)
+    steps[merge] = voxel_mm / spacing[merge]
+    if max_ratio > 0:
+        split = spacing > max_ratio * voxel_mm
+        steps[split] = 1.0 / np.floor(spacing[split] / voxel_mm + 1e-9)
+    return steps
+
+
+def _lattice_phase(steps: np.ndarray) -> np.ndarray:
+    """(3,) the lattice's phase c per axis: centres at (m + c) step - c image voxels. Split
+    axes tile the image's cells (c = 1/2, as :func:`finer_grid`); merged axes start on the
+    image's voxel centres (c = 0): a merge by 2 then reads the image's own voxels, where cell
+    centres would fall half-way between an inside and an outside voxel, at a depth of exactly
+    0, and be cut off all round (3 % of a 15 mm ball's volume at 2 mm)."""
+    return np.where(steps > 1 + 1e-9, 0.0, 0.5)
+
+
+def resampled_grid(mask: np.ndarray, affine: np.ndarray, *, voxel_mm: float,
+                   max_ratio: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """The mask (X, Y, Z) bool on a lattice of the image's axes with voxels of about
+    ``voxel_mm`` (:func:`lattice_steps`): finer voxels merged, thick slices split; and the
+    result's (4, 4) affine.
+
+    The lattice is fixed by the image grid and the steps alone (:func:`_lattice_phase`), so
+    two masks of one image on the same steps lie on one lattice (:func:`lattice_index`). As
+    :func:`finer_grid`, the signed depth below the surface is interpolated linearly and
+    thresholded at 0; a distance is smooth, so reading it on a coarser lattice moves the
+    surface by a small part of a voxel. Works on the mask's bounding box (two voxels
+    around).
+    """
+    spacing = voxel_sizes(affine)
+    steps = lattice_steps(spacing, voxel_mm, max_ratio)
+    phase = _lattice_phase(steps)
+    box = bounding_box(mask, pad=2)
+    part = mask[box]
+    signed = depth_below_surface(part, spacing) - depth_below_surface(~part, spacing)
+    first = np.zeros(3)
+    for axis in range(3):
+        lo, hi = box[axis].start, box[axis].stop - 1            # image indices of the box
+        step, c = steps[axis], phase[axis]
+        m0 = int(np.ceil((lo + c) / step - c - 1e-9))
+        m1 = int(np.floor((hi + c) / step - c + 1e-9))
+        first[axis] = m0
+        signed = _linear_at(signed, axis, (np.arange(m0, m1 + 1) + c) * step - c - lo)
+    # a lattice point half-way between an inside and an outside voxel lies on the image's
+    # own voxel surface, at a depth of exactly 0 (one step of 2.5 voxels in two is there):
+    # every other one is inside, so that these ties neither shrink nor grow the organ
+    tie = np.abs(signed) < 1e-9 * spacing.max()
+    parity = np.add.outer(np.add.outer(np.arange(signed.shape[0]), np.arange(signed.shape[1])),
+                          np.arange(signed.shape[2])) % 2 == 0
+    out = affine.copy()
+    out[:3, :3] = affine[:3, :3] * steps
+    out[:3, 3] = affine[:3, :3] @ ((first + phase) * steps - phase) + affine[:3, 3]
+    return (signed > 0) | (tie & parity), out
+
+
+def lattice_index(image_affine: np.ndarray, grid_affine: np.ndarray) -> np.ndarray:
+    """(3,) int: the index, on the lattice of :func:`resampled_grid` or :func:`finer_grid`
+    (centres at (m + c) step - c image voxels, :func:`_lattice_phase`), of voxel 0 of a grid
+    of that lattice with the (4, 4) affine ``grid_affine``; the image's own grid is the
+    lattice of step 1."""
+    to_image = np.linalg.inv(image_affine)
+    steps = np.diag(to_image[:3, :3] @ grid_affine[:3, :3])
+    phase = _lattice_phase(steps)
+    start = to_image[:3, :3] @ grid_affine[:3, 3] + to_image[:3, 3]
+    return np.round((start + phase) / steps - phase).astype(int)

@@ -13,6 +13,7 @@ import numpy as np
 from bladder4d.config import feature_options
 from bladder4d.errors import BadInput
 from bladder4d.features import covariance_features, geodesic_field, strain
+from bladder4d.features.geodesic import working_voxel
 from bladder4d.geometry import TriangleSurface
 from bladder4d.io import open_sequence, read_stage, write_stage
 from bladder4d.io.nifti import frame_range
@@ -94,6 +95,11 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
     # a wall's features are those of the organ it bounds, as its mesh is: the lumen filled
     repair = quality.get("topology_repair", {})
     lumen_mm = float(repair["radius_mm"]) if repair.get("operation") == LUMEN else None
+    # one working grid for every frame, sized on the first tracked frame (the same for any
+    # --frames), so that the frames' features differ by the shape alone
+    voxel_mm = working_voxel(_organ_frame(seq, int(frame_ids[0]), lumen_mm), seq.affine,
+                             radius_factor=config["feature"]["radius_factor"],
+                             max_cells=config["feature"]["max_cells"])
     selected = list(frame_range(frames_text, len(frame_ids)))
     traj, frame_ids = traj[selected], frame_ids[selected]
     rows: dict[int, dict] = {}
@@ -104,7 +110,7 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
         bar.update(int(frame_ids[row[0]]), f_mean=float(row[1]["geodesic"].mean()))
 
     jobs = [(source, label, threshold, config, [(i, int(frame_ids[i]), traj[i]) for i in part],
-             traj[0], faces, device, lumen_mm) for part in segments(range(len(frame_ids)),
+             traj[0], faces, device, lumen_mm, voxel_mm) for part in segments(range(len(frame_ids)),
                                                           FIELD_SEGMENT_FRAMES)]
     threads = thread_budget() if workers is None else workers
     workers = min(threads, len(jobs)) if device == "cpu" else 1
@@ -126,7 +132,7 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
             out.setdefault(key, []).append(value)
     data = {k: np.asarray(v, dtype=np.float64) for k, v in out.items()}
     data.update({"frames": frame_ids, "vertices": traj, "time": frame_times(seq, frame_ids)})
-    attrs = {"voxel_size_mm": [float(s) for s in seq.spacing]}
+    attrs = {"voxel_size_mm": [float(s) for s in seq.spacing], "working_voxel_mm": voxel_mm}
     if faces is not None:
         data["faces"] = faces
     if tr is not None:  # the tracking's quality travels on to the report
@@ -150,24 +156,34 @@ def _check_points(seq, t: int, points: np.ndarray) -> None:
                        "made from another sequence?")
 
 
+def _organ_frame(seq, t: int, lumen_mm: float | None) -> np.ndarray:
+    """Frame ``t``'s mask, a wall's lumen filled as its mesh's was (:func:`fill_lumen`)."""
+    mask = seq.frame(t)
+    if lumen_mm is not None:
+        mask = fill_lumen(mask, seq.affine, lumen_mm, name=f"{seq.name} frame {t}")
+    return mask
+
+
 def segment_features(seq, config: dict, frames: list[tuple[int, int, np.ndarray]],
                      reference: np.ndarray, faces: np.ndarray | None, device: str,
-                     lumen_mm: float | None = None) -> Iterator[tuple[int, dict]]:
+                     lumen_mm: float | None = None,
+                     working_voxel_mm: float | None = None) -> Iterator[tuple[int, dict]]:
     """(row, values) for each (row, frame, points (N, 3) mm) of a segment: the features at the
     points, the frame's mask volume and the Laplace diagnostics; the strain against the
     ``reference`` vertices where ``faces`` are given. Each Laplace solve starts from the
     previous frame's solution (consecutive frames differ little). ``lumen_mm``: the mask is
     a wall whose mesh was made with its lumen filled after a closing of that radius (mm);
-    every frame is filled the same way (:func:`fill_lumen`)."""
+    every frame is filled the same way (:func:`fill_lumen`). ``working_voxel_mm``: the
+    feature's working voxel side for every frame (:func:`working_voxel`; None: each frame's
+    own)."""
     mesh = QuadMesh(reference, faces) if faces is not None else None
     voxel_mm3 = float(np.prod(seq.spacing))
     field = None
     for row, t, points in frames:
-        mask = seq.frame(t)
-        if lumen_mm is not None:
-            mask = fill_lumen(mask, seq.affine, lumen_mm, name=f"{seq.name} frame {t}")
+        mask = _organ_frame(seq, t, lumen_mm)
         values = {"mask_volume": float(mask.sum()) * voxel_mm3}
         field = geodesic_field(mask, seq.affine, **feature_options(config),
+                               working_voxel_mm=working_voxel_mm,
                                name=f"{seq.name} frame {t}", device=device, previous=field)
         values.update(field.sample(points))
         values.update({f"covariance/{k}": v for k, v in
