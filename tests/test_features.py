@@ -625,3 +625,31 @@ def test_a_frame_like_the_last_starts_from_its_solution_on_the_lattice(spacing, 
     assert first.diagnostics["laplace_iterations"] > 0
     assert again.diagnostics["laplace_iterations"] == 0
     assert np.array_equal(np.isfinite(again.thickness), np.isfinite(first.thickness))
+
+
+def test_a_bounded_feature_stage_solves_every_frame_on_one_lattice(tracked, tmp_path):
+    """With the bound in force, the working voxel is sized on the first tracked frame for
+    every frame and any --frames: a part of the sequence gets the numbers of the whole."""
+    import copy
+
+    from bladder4d import pipeline
+    from bladder4d.features.geodesic import working_voxel
+    from bladder4d.io import open_sequence, read_stage
+
+    out, _, seq_path, _, cfg = tracked
+    bounded = copy.deepcopy(cfg)
+    bounded["feature"]["max_cells"] = 32
+    for name, frames in (("all.h5", None), ("part.h5", "5:8")):
+        pipeline.feature_stage(seq_path, tmp_path / name, bounded, out / "track.h5", None,
+                               None, frames, None, progress=False, workers=1)
+    whole, part = (read_stage(tmp_path / n, "features") for n in ("all.h5", "part.h5"))
+    seq = open_sequence(seq_path)
+    sized = [working_voxel(seq.frame(t), seq.affine, radius_factor=0.8, max_cells=32)
+             for t in (0, 5)]
+    assert sized[0] > seq.spacing.max() and sized[0] != pytest.approx(sized[1], rel=1e-4)
+    for stored in (whole, part):
+        assert stored.attrs["working_voxel_mm"] == pytest.approx(sized[0])
+        assert np.allclose(stored["diagnostics/working_voxel_mm"], sized[0])
+    assert list(part["frames"]) == [5, 6, 7]
+    # the same lattice: equal to the Laplace tolerance (part's frame 5 starts cold)
+    assert np.allclose(part["geodesic"], whole["geodesic"][5:8], rtol=2e-3)
