@@ -653,3 +653,7 @@ def test_a_bounded_feature_stage_solves_every_frame_on_one_lattice(tracked, tmp_
     assert list(part["frames"]) == [5, 6, 7]
     # the same lattice: equal to the Laplace tolerance (part's frame 5 starts cold)
     assert np.allclose(part["geodesic"], whole["geodesic"][5:8], rtol=2e-3)
+    # the report says the feature was solved on coarser voxels than the image's
+    pipeline.correlate_stage([tmp_path / "all.h5"], tmp_path / "c", "geodesic", 0, 1)
+    text = (tmp_path / "c" / "report.html").read_text()
+    assert "Working grid of the feature" in text and "at most 32 voxels across" in text

@@ -76,6 +76,7 @@ def test_the_report_is_readable(tracked):
     assert "Mesh quality" in text and "Phases" in text and "mask" in text
     assert "the mask surface within" in text  # both ways: what the mesh cuts off too
     assert "Organ size against the voxels" in text and "small for its voxels" not in text
+    assert "Working grid of the feature" not in text  # the image's own voxels
     assert text.count("<figcaption>") == text.count("<figure>") == 4
     for link in ("correlation.csv", "series/series.pvd"):
         assert f'href="{link}"' in text

@@ -84,8 +84,8 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
                      f" ({number(100 * np.ptp(volume) / volume[0], '%')} of frame "
                      f"{int(stage['frames'][0])}'s)"))
     spacing = stage.attrs.get("voxel_size_mm")
-    if volume is not None and spacing:
-        spacing = np.asarray(json.loads(spacing), dtype=np.float64)
+    spacing = np.asarray(json.loads(spacing), dtype=np.float64) if spacing else None
+    if volume is not None and spacing is not None:
         across = voxels_across(float(volume[0]), spacing)
         small = (f"; under {SMALL_ORGAN_VOXELS:g}, small for its voxels: tracking errs more "
                  "on such organs (docs/accuracy.md), check it with `bladder4d phantom --from`, "
@@ -93,6 +93,14 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
         rows.append(("Organ size against the voxels",
                      f"a ball of its volume: {across:.1f} voxels of "
                      f"{number(float(spacing.max()), 'mm')} in radius{small}"))
+    working = stage.attrs.get("working_voxel_mm")
+    if (working is not None and spacing is not None and "radius" in data
+            and float(working) > spacing.min() * (1 + 1e-6)):
+        bound = stage.config.get("feature", {}).get("max_cells")
+        rows.append(("Working grid of the feature",
+                     f"{number(float(working), 'mm')} voxels, coarser than the image's: the "
+                     f"feature's sphere (R = {number(float(data['radius'][0]), 'mm')}) at most "
+                     f"{bound} voxels across (feature.max_cells; docs/choices.md)"))
     if error is not None and len(error) > 1:
         worst = int(np.argmax(error))
         rows.append(("Tracking: mean contour error",
