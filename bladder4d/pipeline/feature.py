@@ -12,8 +12,7 @@ import numpy as np
 
 from bladder4d.config import feature_options
 from bladder4d.errors import BadInput
-from bladder4d.features import covariance_features, geodesic_field, strain
-from bladder4d.features.geodesic import working_voxel
+from bladder4d.features import covariance_features, geodesic_field, strain, working_voxel
 from bladder4d.geometry import TriangleSurface
 from bladder4d.io import open_sequence, read_stage, write_stage
 from bladder4d.io.nifti import frame_range
