@@ -377,14 +377,16 @@ def resampled_grid(mask: np.ndarray, affine: np.ndarray, *, voxel_mm: float,
         signed = _linear_at(signed, axis, (np.arange(m0, m1 + 1) + c) * step - c - lo)
     # a lattice point half-way between an inside and an outside voxel lies on the image's
     # own voxel surface, at a depth of exactly 0 (one step of 2.5 voxels in two is there):
-    # every other one is inside, so that these ties neither shrink nor grow the organ
-    tie = np.abs(signed) < 1e-9 * spacing.max()
-    parity = np.add.outer(np.add.outer(np.arange(signed.shape[0]), np.arange(signed.shape[1])),
-                          np.arange(signed.shape[2])) % 2 == 0
+    # every other one of the whole lattice is inside, so that these ties neither shrink nor
+    # grow the organ, and are decided alike in every frame
+    inside = signed > 0
+    tie = np.nonzero(np.abs(signed) < 1e-9 * spacing.max())
+    even = (sum(i + int(m) for i, m in zip(tie, first, strict=True)) % 2) == 0
+    inside[tuple(i[even] for i in tie)] = True
     out = affine.copy()
     out[:3, :3] = affine[:3, :3] * steps
     out[:3, 3] = affine[:3, :3] @ ((first + phase) * steps - phase) + affine[:3, 3]
-    return (signed > 0) | (tie & parity), out
+    return inside, out
 
 
 def lattice_index(image_affine: np.ndarray, grid_affine: np.ndarray) -> np.ndarray:
