@@ -53,19 +53,14 @@ def compare(mask, affine, points, params: dict, cells: list[int], name: str) -> 
 
 
 def organs(names: list[str], grids: list[str], params: dict, cells: list[int]) -> None:
-    import nibabel as nib
-
     from bladder4d import phantom
     from bladder4d.mesh.build import mesh_mask
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from bench_track_real import DATA, ORGANS, lattice, organ_mask
+    from bench_track_real import ORGANS, frog_labels, lattice, organ_mask
 
-    if not DATA.exists():
-        raise SystemExit(f"{DATA} not found: --organs needs ../shared/data/frog")
+    labels, affine = frog_labels("--organs")
     cfg = config.load()
-    image = nib.load(str(DATA / "frog_labels.nii.gz"))
-    labels, affine = np.asarray(image.dataobj), np.asarray(image.affine, dtype=np.float64)
     for organ in names:
         mask, mask_affine = organ_mask(labels, affine, ORGANS[organ], cfg)
         points = mesh_mask(mask, mask_affine, name=organ)[0].vertices

@@ -46,20 +46,15 @@ def real_organs(organs: list[str], params: dict) -> None:
     import sys
     from pathlib import Path
 
-    import nibabel as nib
-
     from bladder4d import phantom
     from bladder4d.geometry import rotation
     from bladder4d.mesh.build import mesh_mask
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from bench_track_real import DATA, ORGANS, organ_mask
+    from bench_track_real import ORGANS, frog_labels, organ_mask
 
-    if not DATA.exists():
-        raise SystemExit(f"{DATA} not found: --organs needs ../shared/data/frog")
+    labels, affine = frog_labels("--organs")
     cfg = config.load()
-    image = nib.load(str(DATA / "frog_labels.nii.gz"))
-    labels, affine = np.asarray(image.dataobj), np.asarray(image.affine, dtype=np.float64)
     for organ in organs:
         mask, mask_affine = organ_mask(labels, affine, ORGANS[organ], cfg)
         reference, reference_affine = phantom.rasterised(

@@ -110,6 +110,15 @@ def bunny_mask() -> tuple[np.ndarray, np.ndarray]:
     return holes_filled(shell), affine
 
 
+def frog_labels(needed_by: str) -> tuple[np.ndarray, np.ndarray]:
+    """The frog label map and its (4, 4) voxel -> mm affine; exits with one line saying that
+    ``needed_by`` needs ../shared/data/frog where it is absent."""
+    if not DATA.exists():
+        raise SystemExit(f"{DATA} not found: {needed_by} needs ../shared/data/frog")
+    image = nib.load(str(DATA / "frog_labels.nii.gz"))
+    return np.asarray(image.dataobj), np.asarray(image.affine, dtype=np.float64)
+
+
 def organ_mask(labels: np.ndarray, affine: np.ndarray, label: int | str, cfg: dict,
                topology: str = "sphere"):
     """The organ (a frog label, a dynPelvis file name, or "bunny") cleaned to ``topology``
@@ -179,12 +188,9 @@ def main() -> None:
                     help="boundary voxel centres given to Deformetrica, at most (random "
                          "subset; all of a liver's take it minutes per pair)")
     args = ap.parse_args()
-    if not DATA.exists():
-        raise SystemExit(f"{DATA} not found: the benchmark needs ../shared/data/frog")
+    labels, affine = frog_labels("the benchmark")
     torch.set_num_threads(args.threads)
     cfg = config.load(args.config)
-    img = nib.load(str(DATA / "frog_labels.nii.gz"))
-    labels, affine = np.asarray(img.dataobj), np.asarray(img.affine, dtype=np.float64)
     ants_pairs = ("0->t, worst frame: mean / max (s a pair)" if args.ants_frames == "all"
                   else "0->peak: mean / max (s)")
     print("| organ (grid) | motion | no-motion error | ours: worst-frame mean / max | ours: "

@@ -176,6 +176,12 @@ def depth_below_surface(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
     return out
 
 
+def signed_depth(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+    """The signed depth below the mask's surface (mm, float64, (X, Y, Z)):
+    :func:`depth_below_surface` inside, minus the same of the complement outside."""
+    return depth_below_surface(mask, spacing) - depth_below_surface(~mask, spacing)
+
+
 def smoothed_depth(mask: np.ndarray, spacing: np.ndarray, *, sigma_mm: float) -> np.ndarray:
     """The signed depth below the mask's surface (mm, > 0 inside, :func:`depth_below_surface`
     on both sides), smoothed by a Gaussian of ``sigma_mm`` with its shrinkage undone; (X, Y, Z).
@@ -192,8 +198,7 @@ def smoothed_depth(mask: np.ndarray, spacing: np.ndarray, *, sigma_mm: float) ->
     sigma = sigma_mm / spacing  # voxels per axis
     box = bounding_box(mask, pad=int(np.ceil(4 * sigma.max())) + 2)
     part = mask[box]
-    signed = (depth_below_surface(part, spacing)
-              - depth_below_surface(~part, spacing)).astype(np.float32)
+    signed = signed_depth(part, spacing).astype(np.float32)
     smooth = ndimage.gaussian_filter(signed, sigma, mode="nearest")
     twice = ndimage.gaussian_filter(smooth, sigma, mode="nearest")
     laplacian = sum(np.gradient(np.gradient(twice, spacing[d], axis=d), spacing[d], axis=d)
@@ -366,7 +371,7 @@ def resampled_grid(mask: np.ndarray, affine: np.ndarray, *, voxel_mm: float,
     phase = _lattice_phase(steps)
     box = bounding_box(mask, pad=2)
     part = mask[box]
-    signed = depth_below_surface(part, spacing) - depth_below_surface(~part, spacing)
+    signed = signed_depth(part, spacing)
     first = np.zeros(3)
     for axis in range(3):
         lo, hi = box[axis].start, box[axis].stop - 1            # image indices of the box
