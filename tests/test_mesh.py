@@ -530,13 +530,14 @@ def test_distinct_values_are_counted_as_numpy_counts_them():
         assert count_distinct(keys) == len(np.unique(keys))
 
 
-def test_finer_grid_reads_the_exact_depth_only_where_the_interpolation_needs_it():
+def test_the_finer_grids_read_the_exact_depth_only_where_the_interpolation_needs_it():
     """The finer grid from the depth at the voxels whose value the interpolation reads equals
     the one from the full depth fields (two exact distance transforms) on thick and doubly
     thick slices; on 1 x 1 x 3 mm voxels, where centres across the slices and in plane can be
     equally near, the depth is the smallest that the equidistant nearest centres give."""
     from scipy import ndimage
 
+    from bladder4d.mesh import surface
     from bladder4d.mesh.surface import (
         _linear_along,
         _signed_depth_where_interpolated,
@@ -563,6 +564,17 @@ def test_finer_grid_reads_the_exact_depth_only_where_the_interpolation_needs_it(
         assert fine.shape == full.shape and (fine == (full > 0)).all()
         assert abs(fine.sum() * abs(np.linalg.det(fine_affine[:3, :3]))
                    - blob.sum() * np.prod(sides)) < 0.05 * blob.sum() * np.prod(sides)
+    # the feature's working lattice reads it the same way: equal to the full fields' result
+    # on merged (by whole and fractional steps) and split axes
+    for sides, voxel in (((0.8, 0.8, 5.0), 1.7), ((0.5, 0.5, 0.5), 1.0), ((1.0, 1.0, 2.5), 0.9)):
+        affine = np.eye(4)
+        affine[:3, :3] = turn * sides
+        quick = surface.resampled_grid(blob, affine, voxel_mm=voxel)
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setattr(surface, "_signed_depth_where_interpolated",
+                          lambda part, spacing, axes: surface.signed_depth(part, spacing))
+            full = surface.resampled_grid(blob, affine, voxel_mm=voxel)
+        assert (quick[0] == full[0]).all() and np.allclose(quick[1], full[1])
     spacing = np.array([1.0, 1.0, 3.0])
     part = np.pad(blob[:16, :14, :12], 2)
     signed = _signed_depth_where_interpolated(part, spacing, np.array([False, False, True]))

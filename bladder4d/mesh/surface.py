@@ -280,14 +280,28 @@ def _signed_depth_where_interpolated(part: np.ndarray, spacing: np.ndarray,
     # step, the smallest depth: on 1 x 1 x 3 mm voxels a centre 3 mm across the slices and one
     # 3 mm in plane are equally near, the surface 1.5 and 2.5 mm away): the first one wins
     order = np.lexsort((steps, np.round(length / radius, 9)))
+    # one code per position of the box padded by the reach: 1 inside, 0 outside, 2 beyond
+    # (opposite to both, as the distance transforms' padding); an offset is then one flat
+    # step, and a centre is opposite where its code differs from the voxel's own
+    pad = np.maximum(reach, 1)
+    code = np.pad(part.astype(np.uint8), [(r, r) for r in pad], constant_values=2)
+    strides = np.array([code.shape[1] * code.shape[2], code.shape[2], 1])
+    flat = code.ravel()
+    at = (np.stack(index, 1) + pad) @ strides
+    own = is_in.astype(np.uint8)
     best = np.full(len(is_in), np.inf)
     steps_sq = np.zeros(len(is_in))
-    for offset, dist, count in zip(grid[order], length[order], steps[order], strict=True):
-        at = tuple(np.clip(index[d] + 1 + offset[d], 0, shape[d] + 1) for d in range(3))
-        opposite = np.where(is_in, ~inside_side[at], outside_side[at])
-        new = opposite & (dist < best * (1 - 1e-9))
-        best[new] = dist
-        steps_sq[new] = float(count)
+    active = np.arange(len(is_in))  # the voxels a later, no nearer, centre could still change
+    for k, (offset, dist, count) in enumerate(zip(grid[order], length[order], steps[order],
+                                                  strict=True)):
+        if k % 8 == 7:  # those with a centre clearly nearer than this one are done
+            open_ = best[active] > dist * (1 - 1e-6)
+            active, at, own = active[open_], at[open_], own[open_]
+            if not len(active):
+                break
+        new = (flat[at + offset @ strides] != own) & (dist < best[active] * (1 - 1e-9))
+        best[active[new]] = dist
+        steps_sq[active[new]] = float(count)
     # as depth_below_surface: the half step towards the nearest opposite centre taken off
     inv = np.sqrt(steps_sq) / np.maximum(best, 1e-12)
     depth = best - 0.5 / np.maximum(inv, 1e-12)
@@ -371,7 +385,9 @@ def resampled_grid(mask: np.ndarray, affine: np.ndarray, *, voxel_mm: float,
     phase = _lattice_phase(steps)
     box = bounding_box(mask, pad=2)
     part = mask[box]
-    signed = signed_depth(part, spacing)
+    # the depth is read only along the axes whose lattice falls between voxel centres
+    between = np.abs(steps - np.round(steps)) > 1e-9
+    signed = _signed_depth_where_interpolated(part, spacing, between)
     first = np.zeros(3)
     for axis in range(3):
         lo, hi = box[axis].start, box[axis].stop - 1            # image indices of the box
@@ -384,10 +400,10 @@ def resampled_grid(mask: np.ndarray, affine: np.ndarray, *, voxel_mm: float,
     # own voxel surface, at a depth of exactly 0 (one step of 2.5 voxels in two is there):
     # every other one of the whole lattice is inside, so that these ties neither shrink nor
     # grow the organ, and are decided alike in every frame
+    # (round-off leaves a tie a hair off 0 on either side: both halves are set)
     inside = signed > 0
     tie = np.nonzero(np.abs(signed) < 1e-9 * spacing.max())
-    even = (sum(i + int(m) for i, m in zip(tie, first, strict=True)) % 2) == 0
-    inside[tuple(i[even] for i in tie)] = True
+    inside[tie] = (sum(i + int(m) for i, m in zip(tie, first, strict=True)) % 2) == 0
     out = affine.copy()
     out[:3, :3] = affine[:3, :3] * steps
     out[:3, 3] = affine[:3, :3] @ ((first + phase) * steps - phase) + affine[:3, 3]
