@@ -242,22 +242,20 @@ def _signed_depth_where_interpolated(part: np.ndarray, spacing: np.ndarray,
                                      split: np.ndarray) -> np.ndarray:
     """The signed depth below the surface of ``part`` (X, Y, Z) bool (mm, > 0 inside: as
     :func:`depth_below_surface` inside minus the same outside, the array's surroundings taken
-    as outside for the inside and as inside for the outside) where :func:`finer_grid` needs
-    its value, and +-1 elsewhere (float64).
+    as outside for the inside and as inside for the outside) where :func:`finer_grid` and
+    :func:`resampled_grid` need its value, and +-1 elsewhere (float64).
 
-    Multilinear interpolation along the ``split`` axes (3,) bool followed by a threshold at 0
-    reads a voxel's value only where one of the cells of 2^k voxels it belongs to (k split
-    axes) holds both signs; elsewhere the sign alone decides. Those voxels have an opposite
-    voxel within R = the norm of the split axes' voxel sides, so each one's nearest opposite
-    voxel centre is found among the offsets within R: tens of vectorised comparisons instead
-    of two exact distance transforms of the box (several times the cost on thick slices).
+    Multilinear interpolation along the ``split`` axes (3,) bool (those interpolated)
+    followed by a threshold at 0 reads a voxel's value only where one of the cells of 2^k
+    voxels it belongs to (k split axes) holds both signs; elsewhere the sign alone decides.
+    Those voxels have an opposite voxel within R = the norm of the split axes' voxel sides,
+    so each one's nearest opposite voxel centre is found among the offsets within R, nearest
+    first, a voxel leaving the search once no later offset can be nearer: 2-9x faster than
+    two exact distance transforms of the box on 2.5-5 mm slices (the same depths).
     """
     spacing = np.asarray(spacing, dtype=np.float64)
     shape = part.shape
-    # beyond the box: the border layer counts as opposite on both sides (the distance
-    # transforms' padding), positions further out are never within R of a needed voxel
     inside_side = np.pad(part, 1, constant_values=False)
-    outside_side = np.pad(part, 1, constant_values=True)
     # the voxels with an opposite neighbour among the 3^k - 1 of the split axes
     needed = np.zeros(shape, dtype=bool)
     around = [(-1, 0, 1) if s else (0,) for s in split]
