@@ -15,6 +15,7 @@ slide them (its chords lie inside the surface).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,7 +42,14 @@ def cell_summary(points: torch.Tensor, tris: torch.Tensor, cell: float):
     cubic cell of ``cell`` mm (0: every triangle its own element): area-weighted centres
     (C, 3) mm, tensors (C, 6) (sums of n n^T / |n|) and oriented area vectors (C, 3) mm^2."""
     centres, normals = triangle_elements(points, tris)
-    tensors = normal_tensors(normals)
+    return summed_per_cell(centres, normal_tensors(normals), normals, cell)
+
+
+def summed_per_cell(centres: torch.Tensor, tensors: torch.Tensor, normals: torch.Tensor,
+                    cell: float):
+    """Triangle elements (centres (K, 3) mm, tensors (K, 6), area vectors (K, 3) mm^2)
+    summed per cubic cell of ``cell`` mm as :func:`cell_summary` (0: returned as they
+    are)."""
     if cell <= 0:
         return centres, tensors, normals
     _, index = torch.unique(cell_keys(centres, cell), return_inverse=True)
@@ -95,9 +103,18 @@ class Target:
         """``cell`` > 0 (mm) sums the varifold's triangles per cubic cell (at their
         area-weighted centre): exact in the tensors, an O((cell / width)^2) shift in the
         kernel, and many fewer kernel entries against a fine contour."""
+        return cls.levels_from_surface(verts, tris, dtype, device, [cell])[0]
+
+    @classmethod
+    def levels_from_surface(cls, verts: np.ndarray, tris: np.ndarray, dtype=torch.float32,
+                            device="cpu", cells: Sequence[float] = (0.0,)) -> list[Target]:
+        """One summary per cell size of ``cells`` (mm) of one surface (:meth:`from_surface`),
+        its triangles' elements computed once."""
         points = torch.as_tensor(np.ascontiguousarray(verts), dtype=dtype, device=device)
         faces = torch.as_tensor(np.ascontiguousarray(tris), dtype=torch.int64, device=device)
-        return cls(*cell_summary(points, faces, cell))
+        centres, normals = triangle_elements(points, faces)
+        tensors = normal_tensors(normals)
+        return [cls(*summed_per_cell(centres, tensors, normals, cell)) for cell in cells]
 
     def self_product(self, kind: str, width: float) -> float:
         """<T, T> of the ``kind`` ("varifold" or "points") measure at kernel ``width`` mm."""

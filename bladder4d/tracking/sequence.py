@@ -293,8 +293,8 @@ def track_frames(
         else:
             verts, tris = (solid_surface(solid, seq.affine, smoothing_mm, contour_step_voxels,
                                          contour_sigma) if own_contour else surface)
-        return [Target.from_surface(verts - centre, tris, torch_dtype, device,
-                                    scales["attachment_cell_mm"] * f) for f in levels]
+        return Target.levels_from_surface(verts - centre, tris, torch_dtype, device,
+                                          [scales["attachment_cell_mm"] * f for f in levels])
 
     # the frames get the topology of the mesh: genus 0 when the mesh was made a sphere
     frame_topology = ("sphere" if topology != "keep" and mesh.euler_characteristic == 2
