@@ -254,6 +254,14 @@ def organ_motion(mask: np.ndarray, affine: np.ndarray, preset: str, frames: int,
                   drift)
 
 
+# the voxels of a frame are first placed to this many mm (the push's inverse converging to
+# it), and those whose smoothed-mask value lies within _BAND of neither 0 nor 1 again to
+# 1e-7 mm: the others are beyond the Gaussian's reach of the surface, where a 0.01 mm
+# error moves a value by far less than the band
+COARSE_INVERSE_MM = 1e-2
+_BAND = 1e-6
+
+
 def moving_frames(mask: np.ndarray, affine: np.ndarray, motion: Motion, *,
                   grid_affine: np.ndarray | None = None, smoothing_mm: float = 0.7,
                   margin_mm: float = 6.0, jitter_mm: float = 0.0,
@@ -306,9 +314,18 @@ def moving_frames(mask: np.ndarray, affine: np.ndarray, motion: Motion, *,
     rng = np.random.default_rng(seed)
     out_spacing = voxel_sizes(out_affine)
     frames = np.zeros((*shape, motion.n_frames), dtype=np.uint8)
+    def sampled(points, t, tol):  # the smoothed mask at Phi_t^-1 of world points
+        source = apply_affine(to_source, motion.inverse(points, t, tol=tol))
+        return ndimage.map_coordinates(field, source.T, order=1, cval=0.0)
+
     for t in range(motion.n_frames):
-        source = apply_affine(to_source, motion.inverse(world, t))
-        values = ndimage.map_coordinates(field, source.T, order=1, cval=0.0).reshape(shape)
+        # a coarse inverse everywhere tells the voxels whose value the frame reads (those of
+        # the smoothed surface's band, between 0 and 1); there it is taken to 1e-7 mm
+        values = sampled(world, t, COARSE_INVERSE_MM)
+        band = np.nonzero((values > _BAND) & (values < 1 - _BAND))[0]
+        if len(band):
+            values[band] = sampled(world[band], t, 1e-7)
+        values = values.reshape(shape)
         if jitter_mm > 0:
             depth = depth_from_smoothed(values, smoothing_mm, out_spacing)
             frame = boundary_jitter(depth, out_spacing, rms_mm=jitter_mm,

@@ -87,6 +87,29 @@ def test_known_motion_of_a_mask_maps_its_surface_onto_every_frame(tmp_path):
     assert 0.09 < peak_volume["voiding"] < 0.16  # an eighth left
 
 
+def test_frames_read_the_exact_inverse_wherever_they_depend_on_it(monkeypatch):
+    """The frames' voxels are placed by a coarse inverse of the motion first and to 1e-7 mm
+    only in the smoothed surface's band: the same frames, voxel for voxel, as from the exact
+    inverse at every voxel, under a push with jitter and with boundary flips, on thick
+    oblique slices."""
+    organ = _ellipsoid_organ()
+    affine = np.diag([1.0, 1.0, 1.5, 1.0])
+    oblique = np.eye(4)
+    oblique[:3, :3] = np.array([[0.92, -0.39, 0], [0.39, 0.92, 0], [0, 0, 1]]) @ np.diag(
+        [1.2, 1.2, 2.5])
+    motion = phantom.organ_motion(organ, affine, "large", 3, 4)
+    noise = {"jitter_mm": 0.5, "flips": 0.1, "seed": 3}
+    quick = phantom.moving_frames(organ, affine, motion, grid_affine=oblique, **noise)
+    monkeypatch.setattr(phantom, "COARSE_INVERSE_MM", 1e-7)
+    exact = phantom.moving_frames(organ, affine, motion, grid_affine=oblique, **noise)
+    assert np.allclose(quick[1], exact[1]) and np.array_equal(quick[0], exact[0])
+    # the check can fail: a coarser inverse not refined anywhere changes voxels
+    monkeypatch.setattr(phantom, "COARSE_INVERSE_MM", 10.0)
+    monkeypatch.setattr(phantom, "_BAND", 0.5)
+    assert not np.array_equal(phantom.moving_frames(organ, affine, motion,
+                                                    grid_affine=oblique, **noise)[0], exact[0])
+
+
 def test_drift_is_rigid_and_push_is_local():
     """The `drift` preset moves every point by the same translation (the large motion's, 7.1
     mm at the peak), the `push` preset moves only the organ's far end (breathing's push)."""
