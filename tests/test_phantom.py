@@ -232,3 +232,31 @@ def test_the_built_in_phantom_takes_the_same_jitter():
     surface = TriangleSurface(*mask_surface(clean[..., 0] > 0, affine))
     moved = surface.distance(mask_surface(jittered[..., 0] > 0, affine)[0])
     assert 0.35 < np.sqrt(np.mean(moved**2)) < 0.65  # the rms offset, on 1 mm voxels
+
+
+def test_a_phantom_converted_to_another_format_keeps_its_truth(tmp_path):
+    """`score` and `run --truth` take the phantom's truth for the same masks saved another
+    way (uncompressed, as floats) and refuse it for a sequence whose masks differ by one
+    voxel."""
+    import nibabel as nib
+
+    from bladder4d import pipeline
+    from bladder4d.errors import BadInput
+    from bladder4d.io.stagefile import sha256
+    from bladder4d.pipeline.score import read_truth
+
+    cfg = quick_config()
+    cfg["phantom"].update(frames=3, noise=0.05)
+    pipeline.make_phantom(tmp_path / "seq.nii.gz", tmp_path / "truth.h5", cfg)
+    img = nib.load(tmp_path / "seq.nii.gz")
+    data = np.asarray(img.dataobj).astype(np.float32)
+    nib.save(nib.Nifti1Image(data, img.affine), tmp_path / "plain.nii")
+    changed = data.copy()
+    changed[(*np.argwhere(data[..., 1] == 0)[0], 1)] = 1.0
+    nib.save(nib.Nifti1Image(changed, img.affine), tmp_path / "changed.nii.gz")
+    for name in ("seq.nii.gz", "plain.nii"):
+        path = tmp_path / name
+        assert read_truth(tmp_path / "truth.h5", path, sha256(path), name).data
+    path = tmp_path / "changed.nii.gz"
+    with pytest.raises(BadInput, match="another sequence"):
+        read_truth(tmp_path / "truth.h5", path, sha256(path), "changed")

@@ -290,6 +290,22 @@ def frame_files(source: str | Path) -> list[Path] | None:
                   key=lambda p: natural_key(p.name))
 
 
+def mask_digest(seq: Sequence) -> str:
+    """Hex SHA-256 of a sequence's masks as bladder4d reads them (:meth:`Sequence.frame`; an
+    empty frame as all outside) with its grid's shape and frame count: the same for the same
+    masks whatever the file's format, compression or data type."""
+    import hashlib
+
+    digest = hashlib.sha256(np.array([*seq.shape, seq.n_frames], dtype=np.int64).tobytes())
+    for t in range(seq.n_frames):
+        try:
+            mask = seq.frame(t)
+        except EmptyFrame:
+            mask = np.zeros(seq.shape, dtype=bool)
+        digest.update(np.packbits(mask).tobytes())
+    return digest.hexdigest()
+
+
 def open_sequence(
     source: str | Path, label: int | None = None, threshold: float = 0.5
 ) -> Sequence:

@@ -9,6 +9,7 @@ import nibabel as nib
 from bladder4d import phantom as phantom_mod
 from bladder4d.errors import BadInput
 from bladder4d.io import atomic_path, open_sequence, write_stage
+from bladder4d.io.nifti import mask_digest
 from bladder4d.pipeline.common import check_outputs
 from bladder4d.pipeline.mesh import organ_of_frame
 
@@ -55,8 +56,12 @@ def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = 
             staged.replace(tmp)
         finally:
             staged.unlink(missing_ok=True)
+    # the masks' own digest too: the sequence converted to another format or data type is
+    # still this truth's (score and run --truth accept it)
+    masks = mask_digest(open_sequence(output, threshold=config["input"]["threshold"]))
     write_stage(truth, "phantom_truth", {**known.to_arrays(), "affine": affine},
                 config={"phantom": p}, sources=sources,
-                attrs={"motion": motion if source is not None else "phantom"})
+                attrs={"motion": motion if source is not None else "phantom",
+                       "masks_sha256": masks})
     return {"output": str(output), "truth": str(truth), "frames": int(p["frames"]),
             "shape": list(frames.shape[:3]), "voxels_frame0": int(frames[..., 0].sum())}

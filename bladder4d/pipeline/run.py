@@ -36,7 +36,8 @@ def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: 
     seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
     frames = frame_range(frames_text, seq.n_frames)  # checked before mkdir
     if truth is not None:  # before minutes of work
-        read_truth(truth, sha256(source), f"the input is {source}")
+        read_truth(truth, source, sha256(source), f"the input is {source}",
+                   threshold=config["input"]["threshold"])
     writable_target(outdir, kind="folder")
     try:
         outdir.mkdir(parents=True, exist_ok=True)

@@ -9,20 +9,41 @@ import numpy as np
 
 from bladder4d import phantom as phantom_mod
 from bladder4d.errors import BadInput
-from bladder4d.io import read_stage, write_stage
+from bladder4d.io import open_sequence, read_stage, write_stage
+from bladder4d.io.nifti import frame_files, mask_digest
 from bladder4d.pipeline.common import check_outputs
 
 
-def read_truth(truth_path: Path, sequence_sha256: str | None, made_from: str):
+def read_truth(truth_path: Path, sequence: Path | None, sequence_sha256: str | None,
+               made_from: str, *, threshold: float = 0.5):
     """The phantom truth file ``truth_path``, refused when it is the truth of another sequence
-    than the one whose SHA-256 is ``sequence_sha256`` (None: not checked); ``made_from``
-    says which sequence in the message."""
+    than ``sequence`` (a path; its file's SHA-256 ``sequence_sha256``; None: not checked):
+    the file must be the phantom's own, or hold the same masks on the same grid (the phantom
+    converted to another format or data type, read at ``threshold``). ``made_from`` says
+    which sequence in the message."""
     truth = read_stage(truth_path, "phantom_truth")
-    if sequence_sha256 is not None and sequence_sha256 not in json.loads(
+    if sequence_sha256 is None or sequence_sha256 in json.loads(
             truth.attrs.get("source_sha256", "[]")):
+        return truth
+    if not _same_masks(truth, sequence, threshold):
         raise BadInput(f"{truth_path}: the truth of another sequence ({made_from}, whose "
-                       "content differs)")
+                       "masks differ)")
     return truth
+
+
+def _same_masks(truth, sequence: Path | None, threshold: float) -> bool:
+    """Whether ``sequence`` holds the masks, on the grid, that the phantom truth ``truth``
+    was made with (its ``masks_sha256``; False where it has none or the file is gone)."""
+    digest = truth.attrs.get("masks_sha256")
+    if not digest or sequence is None or not (Path(sequence).exists() or frame_files(sequence)):
+        return False
+    try:
+        seq = open_sequence(sequence, threshold=threshold)
+        return (seq.affine.shape == truth["affine"].shape
+                and np.allclose(seq.affine, truth["affine"], atol=1e-4)
+                and mask_digest(seq) == digest)
+    except BadInput:  # not a mask sequence as bladder4d reads one: not this phantom
+        return False
 
 
 def vertex_errors(stage, truth_path: Path, positions: np.ndarray,
@@ -31,9 +52,12 @@ def vertex_errors(stage, truth_path: Path, positions: np.ndarray,
     known motion of the phantom truth file ``truth_path`` puts frame ``frames[0]``'s
     points. ``stage`` (a track or features file) must come from that truth's sequence."""
     tracked = json.loads(stage.attrs.get("source_sha256", "[]"))[:1]
-    truth = read_truth(truth_path, tracked[0] if tracked else None,
-                       f"{stage.path} was made from {json.loads(stage.attrs['source'])[0]}"
-                       if tracked else "")
+    source = Path(json.loads(stage.attrs["source"])[0]) if tracked else None
+    threshold = json.loads(stage.attrs.get("config", "{}")).get("input", {}).get("threshold",
+                                                                                 0.5)
+    truth = read_truth(truth_path, source, tracked[0] if tracked else None,
+                       f"{stage.path} was made from {source}" if tracked else "",
+                       threshold=threshold)
     motion = phantom_mod.Motion.from_arrays(truth.data)
     frames = np.asarray(frames).astype(int)
     if frames.max() >= motion.n_frames:
