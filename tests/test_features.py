@@ -657,3 +657,30 @@ def test_a_bounded_feature_stage_solves_every_frame_on_one_lattice(tracked, tmp_
     pipeline.correlate_stage([tmp_path / "all.h5"], tmp_path / "c", "geodesic", 0, 1)
     text = (tmp_path / "c" / "report.html").read_text()
     assert "Working grid of the feature" in text and "at most 32 voxels across" in text
+
+
+def test_a_bounded_grid_reads_the_organ_from_the_image_wherever_its_lattice_falls():
+    """A large organ on a bounded working grid gives the same f whichever way the coarser
+    lattice falls on it: the organ one or two image voxels further along (its world place
+    unchanged) moves f by at most 1 % and 0.2 % rms. The principal axes and S_in's depth are
+    read from the image's finer voxels; read from the lattice's mask, f moved by up to 1.5 %
+    here."""
+    from bladder4d.mesh import mask_surface
+
+    spacing = 0.5
+    g = (np.indices((100, 100, 100)).astype(float) - 49.7) * spacing
+    bulge = np.exp(-((g[0] - 14) ** 2 + g[1] ** 2 + (g[2] - 6) ** 2) / 20)
+    organ = np.sqrt((g[0] / 18) ** 2 + (g[1] / 12) ** 2 + (g[2] / 10) ** 2) <= 1 - 0.05 * bulge
+    affine = np.diag([spacing] * 3 + [1.0])
+    points = mask_surface(organ, affine)[0][::40]
+    f = []
+    for k in range(3):
+        shifted = affine.copy()
+        shifted[:3, 3] -= k * spacing
+        field = geodesic_field(np.pad(organ, ((k, 0), (k, 0), (k, 0))), shifted,
+                               **{**P, "max_cells": 64})
+        assert field.diagnostics["working_voxel_mm"] > 1.7 * spacing  # merged
+        f.append(field.sample(points)["geodesic"])
+    for moved in f[1:]:
+        change = moved / f[0] - 1
+        assert np.abs(change).max() < 0.01 and change.std() < 0.002

@@ -52,6 +52,7 @@ from bladder4d.mesh.surface import (
     lattice_index,
     resampled_grid,
     smoothed_depth,
+    smoothed_signed,
 )
 
 log = logging.getLogger("bladder4d")
@@ -237,25 +238,42 @@ def thickness_between(
     return thickness, l0, l1, diagnostics
 
 
+def _placed(values: np.ndarray, origin: np.ndarray, lo: np.ndarray, shape,
+            fill) -> np.ndarray:
+    """An array of ``shape`` whose voxel 0 is voxel ``lo`` of a lattice, holding ``values``
+    (whose voxel 0 is the lattice's ``origin``) where they overlap and ``fill`` elsewhere."""
+    out = np.full(shape, fill, dtype=values.dtype)
+    src_lo = np.maximum(lo, origin)
+    src_hi = np.minimum(lo + np.asarray(shape), origin + np.array(values.shape))
+    if np.all(src_hi > src_lo):
+        out[tuple(slice(a - o, b - o) for a, b, o in zip(src_lo, src_hi, lo, strict=True))] = \
+            values[tuple(slice(a - o, b - o) for a, b, o in
+                         zip(src_lo, src_hi, origin, strict=True))]
+    return out
+
+
 def _inner_boundary(work: np.ndarray, spacing: np.ndarray, length: float, *, erosion: str,
                     depth_mm: float, iterations: int, fraction: float, smoothing: float,
-                    name: str) -> tuple[np.ndarray, np.ndarray, float]:
+                    name: str, below: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, float]:
     """S_in and the L0 start values on it (<= 0 mm: minus the depth below the inner surface).
 
     ``erosion = "euclidean"``: the voxels deeper than ``depth_mm`` (or ``fraction`` * l when
     that is > 0: scale-invariant) below the mask surface, with sub-voxel start values; the
     depth is first smoothed with sigma = ``smoothing`` x that depth when ``smoothing`` > 0
-    (:func:`smoothed_depth`; relative to the depth, so a scale-invariant erosion stays so).
-    ``erosion = "cross"``: ``iterations`` of the 6-connected cross (the paper), shrunk with a
-    warning if it would leave nothing. Returns (inner, l0_start, the depth in mm for
-    euclidean or the iterations for cross).
+    (:func:`smoothed_depth`; relative to the depth, so a scale-invariant erosion stays so),
+    or ``below`` is that smoothed depth (mm, on ``work``'s grid) where the caller read it from
+    finer voxels. ``erosion = "cross"``: ``iterations`` of the 6-connected cross (the
+    paper), shrunk with a warning if it would leave nothing. Returns (inner, l0_start, the
+    depth in mm for euclidean or the iterations for cross).
     """
     if erosion not in ("euclidean", "cross"):
         raise BadInput(f"feature.erosion must be euclidean or cross, got {erosion!r}")
     if erosion == "euclidean":
         depth = fraction * length if fraction > 0 else depth_mm
-        below = (smoothed_depth(work, spacing, sigma_mm=smoothing * depth) if smoothing > 0
-                 else depth_below_surface(work, spacing))
+        if below is None:
+            below = (smoothed_depth(work, spacing, sigma_mm=smoothing * depth) if smoothing > 0
+                     else depth_below_surface(work, spacing))
         if smoothing > 0 and not (below > depth).any():  # a wall thinner than the smoothing
             log.warning("%s: thinner than the depth smoothing (sigma %.2f mm); the raw depth "
                         "is used", name, smoothing * depth)
@@ -357,14 +375,30 @@ def geodesic_field(
                                          max_cells=max_cells)
     coarser = (working_voxel_mm is not None
                and working_voxel_mm > voxel_sizes(affine).min() * (1 + 1e-6))
+    lattice_depth = None  # a coarser lattice's signed depth, read from the image's
     if coarser:
         # the other components dropped (and named) on the image's grid; what the resampling
         # itself cuts off below is debris of thin parts, dropped silently
         box = bounding_box(mask, pad=1)
         whole = np.zeros(mask.shape, dtype=bool)
         whole[box] = largest_component(mask[box], name)
-        mask, affine = resampled_grid(whole, affine, voxel_mm=working_voxel_mm,
-                                      max_ratio=resample_ratio)
+        # what the image's finer voxels show is read from them, not from the coarser
+        # lattice's mask, whose staircase depends on where the lattice falls on the organ:
+        # the principal axes (R and the sphere's centre) and, with the euclidean erosion's
+        # smoothing, the depth that S_in and L0's start values come from
+        length, centre = principal_axis_length(whole[box], subgrid_affine(affine, [
+            b.start for b in box]))
+        sigma_mm = (surface_smoothing * (erosion_fraction * length if erosion_fraction > 0
+                                         else erosion_depth_mm)
+                    if erosion == "euclidean" else 0.0)
+        mask, affine, lattice_depth = resampled_grid(
+            whole, affine, voxel_mm=working_voxel_mm, max_ratio=resample_ratio,
+            pad_mm=4 * sigma_mm + 2 * working_voxel_mm, with_depth=True)
+        if sigma_mm > 0:
+            lattice_depth = smoothed_signed(lattice_depth, voxel_sizes(affine),
+                                            sigma_mm=sigma_mm)
+        else:
+            lattice_depth = None
     elif resample_ratio > 0:
         mask, affine = finer_grid(mask, affine, max_ratio=resample_ratio)
     spacing = voxel_sizes(affine)
@@ -372,12 +406,14 @@ def geodesic_field(
     box = bounding_box(mask, pad=1)
     offset = np.array([b.start for b in box])
     solid = largest_component(mask[box], name, warn=not coarser)  # names what it drops
-    length, centre = principal_axis_length(solid, subgrid_affine(affine, offset))
+    if not coarser:
+        length, centre = principal_axis_length(solid, subgrid_affine(affine, offset))
     radius = radius_factor * length
     # working grid, in the image's index space: the sphere's bounding box, one fixed voxel
     # beyond it and a margin
     centre_idx = world_to_voxel(affine, centre)
-    half = np.ceil(radius / spacing).astype(int) + 1
+    # (a radius of a whole number of voxels, as a bounded grid's is, to round-off: that many)
+    half = np.ceil(radius / spacing - 1e-6).astype(int) + 1
     shape = 2 * half + 1
     margin = np.full(3, margin_voxels)
     if laplace_solver == "multigrid":
@@ -390,15 +426,16 @@ def geodesic_field(
     else:
         shape = shape + 2 * margin
     lo = np.floor(centre_idx).astype(int) - half - margin
-    work = np.zeros(shape, dtype=bool)
-    src_lo, src_hi = np.maximum(lo, offset), np.minimum(lo + shape, offset + solid.shape)
-    work[tuple(slice(a - o, b - o) for a, b, o in zip(src_lo, src_hi, lo, strict=True))] = \
-        solid[tuple(slice(a - o, b - o) for a, b, o in zip(src_lo, src_hi, offset, strict=True))]
+    work = _placed(solid, offset, lo, shape, False)
+    below = None
+    if lattice_depth is not None:  # outside the organ's lattice mask S_in cannot lie
+        below = _placed(lattice_depth, np.zeros(3, dtype=int), lo, shape, -np.inf)
+        below[~work] = np.minimum(below[~work], 0.0)
 
     inner, l0_start, erosion_done = _inner_boundary(
         work, spacing, length, erosion=erosion, depth_mm=erosion_depth_mm,
         iterations=erosion_iterations, fraction=erosion_fraction,
-        smoothing=surface_smoothing, name=name)
+        smoothing=surface_smoothing, name=name, below=below)
 
     # mm from the sphere's centre on the working grid (orthogonal axes), by broadcasting
     real = np.float64 if dtype == "float64" else np.float32

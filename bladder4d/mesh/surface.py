@@ -197,15 +197,23 @@ def smoothed_depth(mask: np.ndarray, spacing: np.ndarray, *, sigma_mm: float) ->
     spacing = np.asarray(spacing, dtype=np.float64)
     sigma = sigma_mm / spacing  # voxels per axis
     box = bounding_box(mask, pad=int(np.ceil(4 * sigma.max())) + 2)
-    part = mask[box]
-    signed = signed_depth(part, spacing).astype(np.float32)
+    out = np.full(mask.shape, -np.inf, dtype=np.float32)
+    out[box] = smoothed_signed(signed_depth(mask[box], spacing), spacing, sigma_mm=sigma_mm)
+    return out
+
+
+def smoothed_signed(signed: np.ndarray, spacing: np.ndarray, *, sigma_mm: float) -> np.ndarray:
+    """A signed depth field (mm, > 0 inside; (X, Y, Z) on voxels of ``spacing`` mm) smoothed by
+    a Gaussian of ``sigma_mm``, its shrinkage undone (:func:`smoothed_depth`); float32, the
+    same shape, the field's edge values held beyond it."""
+    spacing = np.asarray(spacing, dtype=np.float64)
+    sigma = sigma_mm / spacing
+    signed = np.asarray(signed, dtype=np.float32)
     smooth = ndimage.gaussian_filter(signed, sigma, mode="nearest")
     twice = ndimage.gaussian_filter(smooth, sigma, mode="nearest")
     laplacian = sum(np.gradient(np.gradient(twice, spacing[d], axis=d), spacing[d], axis=d)
                     for d in range(3))
-    out = np.full(mask.shape, -np.inf, dtype=np.float32)
-    out[box] = smooth - 0.5 * sigma_mm**2 * laplacian
-    return out
+    return smooth - 0.5 * sigma_mm**2 * laplacian
 
 
 def finer_split(spacing: np.ndarray, max_ratio: float) -> np.ndarray:
@@ -366,7 +374,8 @@ def _lattice_phase(steps: np.ndarray) -> np.ndarray:
 
 
 def resampled_grid(mask: np.ndarray, affine: np.ndarray, *, voxel_mm: float,
-                   max_ratio: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+                   max_ratio: float = 2.0, pad_mm: float = 0.0,
+                   with_depth: bool = False) -> tuple[np.ndarray, ...]:
     """The mask (X, Y, Z) bool on a lattice of the image's axes with voxels of about
     ``voxel_mm`` (:func:`lattice_steps`): finer voxels merged, thick slices split; and the
     result's (4, 4) affine.
@@ -376,16 +385,22 @@ def resampled_grid(mask: np.ndarray, affine: np.ndarray, *, voxel_mm: float,
     :func:`finer_grid`, the signed depth below the surface is interpolated linearly and
     thresholded at 0; a distance is smooth, so reading it on a coarser lattice moves the
     surface by a small part of a voxel. Works on the mask's bounding box (two voxels
-    around).
+    around, and ``pad_mm`` more). ``with_depth``: the interpolated signed depth itself (mm,
+    > 0 inside, float64) is returned too, as a third array on the same lattice.
     """
     spacing = voxel_sizes(affine)
     steps = lattice_steps(spacing, voxel_mm, max_ratio)
     phase = _lattice_phase(steps)
-    box = bounding_box(mask, pad=2)
+    tight = bounding_box(mask)
+    grow = 2 + np.ceil(pad_mm / spacing).astype(int)
+    box = tuple(slice(max(b.start - g, 0), min(b.stop + g, n))
+                for b, g, n in zip(tight, grow, mask.shape, strict=True))
     part = mask[box]
-    # the depth is read only along the axes whose lattice falls between voxel centres
-    between = np.abs(steps - np.round(steps)) > 1e-9
-    signed = _signed_depth_where_interpolated(part, spacing, between)
+    if with_depth:
+        signed = signed_depth(part, spacing)
+    else:  # the depth is read only along the axes whose lattice falls between voxel centres
+        between = np.abs(steps - np.round(steps)) > 1e-9
+        signed = _signed_depth_where_interpolated(part, spacing, between)
     first = np.zeros(3)
     for axis in range(3):
         lo, hi = box[axis].start, box[axis].stop - 1            # image indices of the box
@@ -405,7 +420,7 @@ def resampled_grid(mask: np.ndarray, affine: np.ndarray, *, voxel_mm: float,
     out = affine.copy()
     out[:3, :3] = affine[:3, :3] * steps
     out[:3, 3] = affine[:3, :3] @ ((first + phase) * steps - phase) + affine[:3, 3]
-    return inside, out
+    return (inside, out, signed) if with_depth else (inside, out)
 
 
 def lattice_index(image_affine: np.ndarray, grid_affine: np.ndarray) -> np.ndarray:
