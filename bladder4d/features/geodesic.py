@@ -50,6 +50,7 @@ from bladder4d.mesh.surface import (
     finer_grid,
     largest_component,
     lattice_index,
+    lattice_steps,
     resampled_grid,
     smoothed_depth,
     smoothed_signed,
@@ -375,30 +376,36 @@ def geodesic_field(
                                          max_cells=max_cells)
     coarser = (working_voxel_mm is not None
                and working_voxel_mm > voxel_sizes(affine).min() * (1 + 1e-6))
-    lattice_depth = None  # a coarser lattice's signed depth, read from the image's
+    lattice_depth = None  # a merged lattice's smoothed depth, read from the image's
+    # a lattice that only merges the image's voxels (no thick slices split) reads what the
+    # finer voxels show from them, not from its own mask, whose staircase depends on where
+    # the lattice falls on the organ: the principal axes (R and the sphere's centre) and,
+    # with the euclidean erosion's smoothing, the depth that S_in and L0's start values come
+    # from. Across split slices the interpolated depth is no distance (its slope along them
+    # is not 1), so the lattice's own mask gives it there, as the finer grid does unbounded
+    merged = coarser and bool((lattice_steps(voxel_sizes(affine), working_voxel_mm,
+                                             resample_ratio) >= 1 - 1e-9).all())
     if coarser:
         # the other components dropped (and named) on the image's grid; what the resampling
         # itself cuts off below is debris of thin parts, dropped silently
         box = bounding_box(mask, pad=1)
         whole = np.zeros(mask.shape, dtype=bool)
         whole[box] = largest_component(mask[box], name)
-        # what the image's finer voxels show is read from them, not from the coarser
-        # lattice's mask, whose staircase depends on where the lattice falls on the organ:
-        # the principal axes (R and the sphere's centre) and, with the euclidean erosion's
-        # smoothing, the depth that S_in and L0's start values come from
-        length, centre = principal_axis_length(whole[box], subgrid_affine(affine, [
-            b.start for b in box]))
-        sigma_mm = (surface_smoothing * (erosion_fraction * length if erosion_fraction > 0
-                                         else erosion_depth_mm)
-                    if erosion == "euclidean" else 0.0)
-        mask, affine, lattice_depth = resampled_grid(
-            whole, affine, voxel_mm=working_voxel_mm, max_ratio=resample_ratio,
-            pad_mm=4 * sigma_mm + 2 * working_voxel_mm, with_depth=True)
-        if sigma_mm > 0:
-            lattice_depth = smoothed_signed(lattice_depth, voxel_sizes(affine),
-                                            sigma_mm=sigma_mm)
+        sigma_mm = 0.0
+        if merged:
+            length, centre = principal_axis_length(whole[box], subgrid_affine(affine, [
+                b.start for b in box]))
+            if erosion == "euclidean":
+                sigma_mm = surface_smoothing * (erosion_fraction * length
+                                                if erosion_fraction > 0 else erosion_depth_mm)
+        if sigma_mm > 0:  # the box wide enough for the smoothing, as smoothed_depth's
+            mask, affine, raw = resampled_grid(
+                whole, affine, voxel_mm=working_voxel_mm, max_ratio=resample_ratio,
+                pad_mm=4 * sigma_mm + 2 * working_voxel_mm, with_depth=True)
+            lattice_depth = smoothed_signed(raw, voxel_sizes(affine), sigma_mm=sigma_mm)
         else:
-            lattice_depth = None
+            mask, affine = resampled_grid(whole, affine, voxel_mm=working_voxel_mm,
+                                          max_ratio=resample_ratio)
     elif resample_ratio > 0:
         mask, affine = finer_grid(mask, affine, max_ratio=resample_ratio)
     spacing = voxel_sizes(affine)
@@ -406,7 +413,7 @@ def geodesic_field(
     box = bounding_box(mask, pad=1)
     offset = np.array([b.start for b in box])
     solid = largest_component(mask[box], name, warn=not coarser)  # names what it drops
-    if not coarser:
+    if not merged:
         length, centre = principal_axis_length(solid, subgrid_affine(affine, offset))
     radius = radius_factor * length
     # working grid, in the image's index space: the sphere's bounding box, one fixed voxel
