@@ -356,8 +356,10 @@ def geodesic_field(
         2R / ``max_cells`` mm, the mask is resampled onto voxels of that size
         (:func:`working_voxel`, :func:`~bladder4d.mesh.surface.resampled_grid`; thick
         slices split as by ``resample_ratio``), which bounds the cost of a large organ on
-        fine pixels; 0: no bound. ``working_voxel_mm`` sets that voxel size instead (a
-        sequence passes its reference frame's, so that every frame lies on one lattice).
+        fine pixels (a lattice that only merges voxels takes R, the sphere's centre and S_in's
+        smoothed depth from the image's finer voxels); 0: no bound. ``working_voxel_mm``
+        sets that voxel size instead (a sequence passes its reference frame's, so that every
+        frame lies on one lattice).
     dtype : ``float32`` | ``float64``. device : torch device of the Laplace solve.
     previous : the field of the previous frame of the same image grid; its Laplace solution
         is the initial guess where the working grids overlap (consecutive frames differ
@@ -376,7 +378,7 @@ def geodesic_field(
                                          max_cells=max_cells)
     coarser = (working_voxel_mm is not None
                and working_voxel_mm > voxel_sizes(affine).min() * (1 + 1e-6))
-    lattice_depth = None  # a merged lattice's smoothed depth, read from the image's
+    lattice_depth = None  # a merged lattice's smoothed depth, interpolated from the image
     # a lattice that only merges the image's voxels (no thick slices split) reads what the
     # finer voxels show from them, not from its own mask, whose staircase depends on where
     # the lattice falls on the organ: the principal axes (R and the sphere's centre) and,
