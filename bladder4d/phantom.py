@@ -314,6 +314,7 @@ def moving_frames(mask: np.ndarray, affine: np.ndarray, motion: Motion, *,
     rng = np.random.default_rng(seed)
     out_spacing = voxel_sizes(out_affine)
     frames = np.zeros((*shape, motion.n_frames), dtype=np.uint8)
+
     def sampled(points, t, tol):  # the smoothed mask at Phi_t^-1 of world points
         source = apply_affine(to_source, motion.inverse(points, t, tol=tol))
         return ndimage.map_coordinates(field, source.T, order=1, cval=0.0)
