@@ -239,17 +239,19 @@ def thickness_between(
     return thickness, l0, l1, diagnostics
 
 
-def _placed(values: np.ndarray, origin: np.ndarray, lo: np.ndarray, shape,
-            fill) -> np.ndarray:
-    """An array of ``shape`` whose voxel 0 is voxel ``lo`` of a lattice, holding ``values``
-    (whose voxel 0 is the lattice's ``origin``) where they overlap and ``fill`` elsewhere."""
-    out = np.full(shape, fill, dtype=values.dtype)
-    src_lo = np.maximum(lo, origin)
-    src_hi = np.minimum(lo + np.asarray(shape), origin + np.array(values.shape))
+def _copy_overlap(out: np.ndarray, out_origin, values: np.ndarray,
+                  values_origin) -> np.ndarray:
+    """``out`` with ``values`` copied into it where the two overlap on one lattice, each
+    array's voxel 0 at its ``*_origin`` (3,) on that lattice; returns ``out``."""
+    out_origin, values_origin = np.asarray(out_origin), np.asarray(values_origin)
+    src_lo = np.maximum(out_origin, values_origin)
+    src_hi = np.minimum(out_origin + np.array(out.shape),
+                        values_origin + np.array(values.shape))
     if np.all(src_hi > src_lo):
-        out[tuple(slice(a - o, b - o) for a, b, o in zip(src_lo, src_hi, lo, strict=True))] = \
+        out[tuple(slice(a - o, b - o) for a, b, o in
+                  zip(src_lo, src_hi, out_origin, strict=True))] = \
             values[tuple(slice(a - o, b - o) for a, b, o in
-                         zip(src_lo, src_hi, origin, strict=True))]
+                         zip(src_lo, src_hi, values_origin, strict=True))]
     return out
 
 
@@ -435,10 +437,11 @@ def geodesic_field(
     else:
         shape = shape + 2 * margin
     lo = np.floor(centre_idx).astype(int) - half - margin
-    work = _placed(solid, offset, lo, shape, False)
+    work = _copy_overlap(np.zeros(shape, dtype=bool), lo, solid, offset)
     below = None
     if lattice_depth is not None:  # outside the organ's lattice mask S_in cannot lie
-        below = _placed(lattice_depth, np.zeros(3, dtype=int), lo, shape, -np.inf)
+        below = _copy_overlap(np.full(shape, -np.inf, dtype=lattice_depth.dtype), lo,
+                              lattice_depth, np.zeros(3, dtype=int))
         below[~work] = np.minimum(below[~work], 0.0)
 
     inner, l0_start, erosion_done = _inner_boundary(
@@ -470,13 +473,7 @@ def geodesic_field(
     origin = lattice_index(image_affine, affine) + lo
     to_grid = np.linalg.inv(subgrid_affine(affine, lo))
     if previous is not None and np.allclose(previous.to_grid[:3, :3], to_grid[:3, :3]):
-        a_lo = np.maximum(origin, previous.origin)  # the overlap, on the lattice
-        a_hi = np.minimum(origin + shape, previous.origin + np.array(previous.h.shape))
-        if np.all(a_hi > a_lo):
-            guess[tuple(slice(a - o, b - o) for a, b, o in
-                        zip(a_lo, a_hi, origin, strict=True))] = \
-                previous.h[tuple(slice(a - o, b - o) for a, b, o in
-                                 zip(a_lo, a_hi, previous.origin, strict=True))]
+        _copy_overlap(guess, origin, previous.h, previous.origin)  # where both grids are
     guess = np.clip(guess, 0.0, outer).astype(real, copy=False)
     l1_start = real(radius) - dist
     del dist

@@ -37,19 +37,12 @@ def cell_keys(centres: torch.Tensor, cell: float) -> torch.Tensor:
     return (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
 
 
-def cell_summary(points: torch.Tensor, tris: torch.Tensor, cell: float):
-    """The varifold of a triangle surface (vertices (P, 3) mm, triangles (K, 3)) summed per
-    cubic cell of ``cell`` mm (0: every triangle its own element): area-weighted centres
-    (C, 3) mm, tensors (C, 6) (sums of n n^T / |n|) and oriented area vectors (C, 3) mm^2."""
-    centres, normals = triangle_elements(points, tris)
-    return summed_per_cell(centres, normal_tensors(normals), normals, cell)
-
-
 def summed_per_cell(centres: torch.Tensor, tensors: torch.Tensor, normals: torch.Tensor,
                     cell: float):
-    """Triangle elements (centres (K, 3) mm, tensors (K, 6), area vectors (K, 3) mm^2)
-    summed per cubic cell of ``cell`` mm as :func:`cell_summary` (0: returned as they
-    are)."""
+    """The varifold of a triangle surface, its triangles' elements (centres (K, 3) mm,
+    tensors (K, 6) n n^T / |n|, area vectors n (K, 3) mm^2), summed per cubic cell of ``cell``
+    mm (0: every triangle its own element): area-weighted centres (C, 3) mm, tensors (C, 6)
+    and area vectors (C, 3) mm^2."""
     if cell <= 0:
         return centres, tensors, normals
     _, index = torch.unique(cell_keys(centres, cell), return_inverse=True)
@@ -87,7 +80,7 @@ def transported(tensors: torch.Tensor, normals: torch.Tensor, jacobians: torch.T
 @dataclass
 class Target:
     """A frame's contour (marching-cubes triangles) summed per cell of the absolute grid
-    (:func:`cell_summary`): ``cell_centres`` (C, 3) mm, ``cell_tensors`` (C, 6),
+    (:func:`summed_per_cell`): ``cell_centres`` (C, 3) mm, ``cell_tensors`` (C, 6),
     ``cell_normals`` (C, 3). The reference frame's summary is the source that registrations
     carry; its self-products are cached per kernel width.
     """
