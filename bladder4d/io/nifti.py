@@ -11,6 +11,7 @@ import gzip
 import logging
 import re
 import zlib
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -290,19 +291,27 @@ def frame_files(source: str | Path) -> list[Path] | None:
                   key=lambda p: natural_key(p.name))
 
 
-def mask_digest(seq: Sequence) -> str:
-    """Hex SHA-256 of a sequence's masks as bladder4d reads them (:meth:`Sequence.frame`; an
-    empty frame as all outside) with its grid's shape and frame count: the same for the same
-    masks whatever the file's format, compression or data type."""
-    import hashlib
-
-    digest = hashlib.sha256(np.array([*seq.shape, seq.n_frames], dtype=np.int64).tobytes())
+def frame_masks(seq: Sequence) -> Iterator[np.ndarray]:
+    """Every frame's mask (X, Y, Z) bool as :meth:`Sequence.frame` reads it, an empty frame
+    as all outside."""
     for t in range(seq.n_frames):
         try:
-            mask = seq.frame(t)
+            yield seq.frame(t)
         except EmptyFrame:
-            mask = np.zeros(seq.shape, dtype=bool)
+            yield np.zeros(seq.shape, dtype=bool)
+
+
+def mask_digest(masks: Iterable[np.ndarray]) -> str:
+    """Hex SHA-256 of a sequence's masks (X, Y, Z) bool (:func:`frame_masks`), their shape and
+    count included: the same for the same masks whatever the file's format, compression or
+    data type."""
+    import hashlib
+
+    digest, count, shape = hashlib.sha256(), 0, ()
+    for mask in masks:
         digest.update(np.packbits(mask).tobytes())
+        count, shape = count + 1, mask.shape
+    digest.update(np.array([*shape, count], dtype=np.int64).tobytes())
     return digest.hexdigest()
 
 

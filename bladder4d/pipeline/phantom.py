@@ -57,8 +57,8 @@ def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = 
         finally:
             staged.unlink(missing_ok=True)
     # the masks' own digest too: the sequence converted to another format or data type is
-    # still this truth's (score and run --truth accept it)
-    masks = mask_digest(open_sequence(output, threshold=config["input"]["threshold"]))
+    # still this truth's (score and run --truth accept it); frames of 0 and 1 read as > 0
+    masks = mask_digest(frames[..., t] > 0 for t in range(frames.shape[-1]))
     write_stage(truth, "phantom_truth", {**known.to_arrays(), "affine": affine},
                 config={"phantom": p}, sources=sources,
                 attrs={"motion": motion if source is not None else "phantom",

@@ -10,7 +10,7 @@ import numpy as np
 from bladder4d import phantom as phantom_mod
 from bladder4d.errors import BadInput
 from bladder4d.io import open_sequence, read_stage, write_stage
-from bladder4d.io.nifti import frame_files, mask_digest
+from bladder4d.io.nifti import frame_files, frame_masks, mask_digest
 from bladder4d.pipeline.common import check_outputs
 
 
@@ -41,7 +41,7 @@ def _same_masks(truth, sequence: Path | None, threshold: float) -> bool:
         seq = open_sequence(sequence, threshold=threshold)
         return (seq.affine.shape == truth["affine"].shape
                 and np.allclose(seq.affine, truth["affine"], atol=1e-4)
-                and mask_digest(seq) == digest)
+                and mask_digest(frame_masks(seq)) == digest)
     except BadInput:  # not a mask sequence as bladder4d reads one: not this phantom
         return False
 
