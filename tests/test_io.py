@@ -1,3 +1,5 @@
+import time
+
 import h5py
 import nibabel as nib
 import numpy as np
@@ -200,3 +202,27 @@ def test_a_header_in_metres_or_micrometres_gives_the_affine_in_mm(tmp_path, capl
     assert np.allclose(open_sequence(tmp_path / "wrong.nii.gz").spacing, [1e-3, 1e-3, 1.5e-3])
     assert "wrong.nii.gz: voxels of 0.001 x 0.001 x 0.0015 mm (the header's spatial unit: mm)" \
         in caplog.text
+
+
+def test_a_compressed_sequence_is_read_in_any_frame_order_without_decompressing_it_again(
+        tmp_path):
+    # a worker reads the reference frame, then frames far into the sequence, segment after
+    # segment: plain gzip decompresses from the file's start at every step back, so the
+    # reads would grow with the square of the frame count
+    grid = np.indices((64, 64, 64)).transpose(1, 2, 3, 0)
+    frames = np.stack([np.linalg.norm(grid - [32, 32, 20 + t / 2], axis=-1) < 12
+                       for t in range(48)], axis=-1).astype(np.float32)
+    nib.save(nib.Nifti1Image(frames, np.eye(4)), str(tmp_path / "seq.nii.gz"))
+    seq = open_sequence(tmp_path / "seq.nii.gz")
+    assert seq.frame(47).sum() == frames[..., 47].sum()  # every frame read once
+
+    def alternating(first: int, second: int) -> float:
+        started = time.perf_counter()
+        for _ in range(20):
+            seq.frame(first)
+            seq.frame(second)
+        return time.perf_counter() - started
+
+    near = min(alternating(0, 1) for _ in range(2))
+    far = min(alternating(0, 47) for _ in range(2))
+    assert far < 4 * near + 0.05, (far, near)

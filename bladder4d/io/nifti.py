@@ -188,7 +188,10 @@ class Sequence:
 def _load(path: Path, keep_open: bool = False):
     """The NIfTI image at ``path``, its data not read; ``keep_open`` keeps the file open
     between reads (a 4D .nii.gz read frame after frame then decompresses each byte once,
-    instead of from the start for every frame: 0.16 s a frame at the end of 400 small ones)."""
+    instead of from the start for every frame: 0.16 s a frame at the end of 400 small ones).
+    nibabel reads a .nii.gz through indexed_gzip, whose index of the file makes a step back
+    (a worker reading the reference frame between its segments) cost one frame, not the
+    whole file again (``scripts/bench_io.py``)."""
     if not path.exists():
         raise BadInput(f"{path}: file not found")
     if path.is_dir():
