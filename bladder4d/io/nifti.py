@@ -185,13 +185,13 @@ class Sequence:
         return world_to_voxel(self.affine, xyz)
 
 
-def _load(path: Path, keep_open: bool = False):
+def _load(path: Path, keep_open: bool = False, verify: bool = True):
     """The NIfTI image at ``path``, its data not read; ``keep_open`` keeps the file open
     between reads (a 4D .nii.gz read frame after frame then decompresses each byte once,
     instead of from the start for every frame: 0.16 s a frame at the end of 400 small ones).
     nibabel reads a .nii.gz through indexed_gzip, whose index of the file makes a step back
     (a worker reading the reference frame between its segments) cost one frame, not the
-    whole file again (``scripts/bench_io.py``)."""
+    whole file again (``scripts/bench_io.py``). ``verify``: :func:`check_complete` first."""
     if not path.exists():
         raise BadInput(f"{path}: file not found")
     if path.is_dir():
@@ -200,7 +200,8 @@ def _load(path: Path, keep_open: bool = False):
         img = nib.load(str(path), keep_file_open=keep_open)
     except Exception as exc:
         raise BadInput(f"{path}: not a readable NIfTI or MGH image ({exc})") from None
-    check_complete(path, img)
+    if verify:
+        check_complete(path, img)
     return img
 
 
@@ -319,11 +320,14 @@ def mask_digest(masks: Iterable[np.ndarray]) -> str:
 
 
 def open_sequence(
-    source: str | Path, label: int | None = None, threshold: float = 0.5
+    source: str | Path, label: int | None = None, threshold: float = 0.5, *,
+    verify: bool = True,
 ) -> Sequence:
     """Open a 4D NIfTI, a 3D NIfTI (one frame), or a folder/glob of 3D NIfTI frames.
 
     Only headers are read here; frames are read on demand by :meth:`Sequence.frame`.
+    ``verify``: refuse a truncated or corrupt file now (:func:`check_complete`, one pass
+    through a compressed file's data); False where the file was checked already.
     """
     if label is not None and label <= 0:
         raise BadInput(f"--label {label}: 0 and below are a label map's background; give the "
@@ -333,7 +337,7 @@ def open_sequence(
     if files is not None:
         if not files:
             raise BadInput(f"{source}: no NIfTI frames (*.nii, *.nii.gz) found")
-        images = [_load(p) for p in files]
+        images = [_load(p, verify=verify) for p in files]
         shapes = {img.shape for img in images}
         if len(shapes) != 1 or len(images[0].shape) != 3:
             raise BadInput(f"{source}: frames must all be 3D with one shape, got {sorted(shapes)}")
@@ -343,7 +347,7 @@ def open_sequence(
                 raise BadInput(f"{p}: affine differs from the first frame's")
         return Sequence(files, tuple(images[0].shape), len(files), affine,
                         _time_interval(images[0]), label, threshold, images)
-    img = _load(path, keep_open=True)
+    img = _load(path, keep_open=True, verify=verify)
     shape = img.shape
     not_a_series = BadInput(f"{path}: expected a 3D or 4D image, got {len(shape)}-D shape "
                             f"{shape}")

@@ -107,10 +107,12 @@ _results: Any = None  # in a worker: the queue back to the parent
 @functools.lru_cache(maxsize=4)
 def worker_sequence(source, label: int | None, threshold: float):
     """In a worker, the sequence at ``source``, opened once for all the jobs it takes (its
-    file stays open: a later segment's frames are read on from where the last one stopped)."""
+    file stays open: a later segment's frames are read on from where the last one stopped).
+    The parent checked the file before it started the workers: a worker does not decompress
+    all of it once more to check it again."""
     from bladder4d.io import open_sequence
 
-    return open_sequence(source, label=label, threshold=threshold)
+    return open_sequence(source, label=label, threshold=threshold, verify=False)
 
 
 def report(item: Any) -> None:
