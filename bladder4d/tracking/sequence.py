@@ -170,6 +170,77 @@ def track_sequence(seq: Sequence, mesh: QuadMesh, frames: Iterable[int],
     return state
 
 
+class _FrameTargets:
+    """How each frame becomes the registration's target, as the mesh's frame did: cleaned
+    (:meth:`clean`) and contoured on every attachment level (:meth:`contour`)."""
+
+    def __init__(self, seq: Sequence, mesh: QuadMesh, *, centre: np.ndarray, scales: dict,
+                 levels: list[float], smoothing_mm: float, topology: str,
+                 edge_length_mm: float, contour_step_voxels: int,
+                 contour_smoothing_voxels: float, resample_ratio: float,
+                 torch_dtype: torch.dtype, device: str):
+        self.seq, self.centre, self.smoothing_mm = seq, centre, smoothing_mm
+        self.step, self.resample_ratio = contour_step_voxels, resample_ratio
+        self.dtype, self.device = torch_dtype, device
+        self.cells = [scales["attachment_cell_mm"] * f for f in levels]
+        self.sigma = contour_smoothing(seq.spacing, voxels=contour_smoothing_voxels,
+                                       attachment_width_mm=scales["attachment_width_mm"])
+        self.thick = bool((finer_split(seq.spacing, resample_ratio) > 1).any())
+        # the cleaned frame's surface serves as its contour unless the contour differs from it
+        self.own_contour = (contour_step_voxels != 1
+                            or bool(np.any(self.sigma > smoothing_mm / seq.spacing)))
+        # the frames get the topology of the mesh: genus 0 when the mesh was made a sphere
+        self.topology = ("sphere" if topology != "keep" and mesh.euler_characteristic == 2
+                         else topology)
+        self.options = {"smoothing_mm": smoothing_mm, "vertices": len(mesh.vertices),
+                        "edge_length_mm": edge_length_mm}
+        self.first_repair: tuple[str, float] | None = None  # the reference frame's repair
+
+    def clean(self, t: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], int]:
+        """Frame ``t`` cleaned as the mesh was made (one component): every frame gets the
+        reference frame's repair, needed or not, so that all targets are processed alike;
+        a frame that still has handles is closed further but never opened (an opening cuts
+        thin parts of the organ away, which moves the target far more than a tunnel does;
+        the attachment does not need genus 0). Returns (solid, surface, voxels changed)."""
+        options = {**self.options, "name": f"{self.seq.name} frame {t}",
+                   "always": self.first_repair,
+                   "operations": ("closing",) if self.first_repair else MORPHOLOGY}
+        try:
+            solid, surface, record = organ_surface(self.seq.frame(t), self.seq.affine,
+                                                   topology=self.topology, **options)
+        except BadInput:  # a frame that cannot be made genus 0: the attachment does not need it
+            solid, surface, record = organ_surface(self.seq.frame(t), self.seq.affine,
+                                                   topology="auto", **options)
+        if self.first_repair is None:
+            self.first_repair = (record["operation"], record["radius_mm"])
+        return solid, surface, record["voxels_changed"]
+
+    def contour(self, solid: np.ndarray, surface: tuple[np.ndarray, np.ndarray]) -> list:
+        """A cleaned frame's targets, one per attachment level (centred mm)."""
+        seq = self.seq
+        if self.thick:
+            fine, fine_affine = finer_grid(solid, seq.affine, max_ratio=self.resample_ratio)
+            fine_sigma = self.sigma * seq.spacing / voxel_sizes(fine_affine)
+            verts, tris = solid_surface(fine, fine_affine, self.smoothing_mm, self.step,
+                                        fine_sigma)
+        else:
+            verts, tris = (solid_surface(solid, seq.affine, self.smoothing_mm, self.step,
+                                         self.sigma) if self.own_contour else surface)
+        return Target.levels_from_surface(verts - self.centre, tris, self.dtype, self.device,
+                                          self.cells)
+
+
+def frame_figures(dist: np.ndarray, solid: np.ndarray, repair: int,
+                  spacing: np.ndarray) -> dict[str, float]:
+    """A frame's diagnostics of its contour and mask: the vertices' distances to the raw
+    contour ``dist`` (mm), the repair's voxels, the mask's volume (mm^3, voxels of
+    ``spacing`` mm) and its voxels on the image border."""
+    return {"error": dist.mean(), "error_max": dist.max(),
+            "error_p95": np.percentile(dist, 95), "repair_voxels": repair,
+            "mask_volume": solid.sum() * float(np.prod(spacing)),
+            "border_voxels": border_voxels(solid)}
+
+
 def track_frames(
     seq: Sequence,
     mesh: QuadMesh,
@@ -277,61 +348,15 @@ def track_frames(
                "refine_warm_start": not scales["at_voxel_scale"],
                "max_iterations": max_iterations, "tolerance": tolerance}
 
-    contour_sigma = contour_smoothing(seq.spacing, voxels=contour_smoothing_voxels,
-                                      attachment_width_mm=scales["attachment_width_mm"])
-    thick = bool((finer_split(seq.spacing, resample_ratio) > 1).any())
-    # the cleaned frame's surface serves as its contour unless the contour differs from it
-    own_contour = (contour_step_voxels != 1
-                   or bool(np.any(contour_sigma > smoothing_mm / seq.spacing)))
-
-    def contour(solid, surface):  # each frame's targets (one per level), and the reference
-        if thick:
-            fine, fine_affine = finer_grid(solid, seq.affine, max_ratio=resample_ratio)
-            fine_sigma = contour_sigma * seq.spacing / voxel_sizes(fine_affine)
-            verts, tris = solid_surface(fine, fine_affine, smoothing_mm, contour_step_voxels,
-                                        fine_sigma)
-        else:
-            verts, tris = (solid_surface(solid, seq.affine, smoothing_mm, contour_step_voxels,
-                                         contour_sigma) if own_contour else surface)
-        return Target.levels_from_surface(verts - centre, tris, torch_dtype, device,
-                                          [scales["attachment_cell_mm"] * f for f in levels])
-
-    # the frames get the topology of the mesh: genus 0 when the mesh was made a sphere
-    frame_topology = ("sphere" if topology != "keep" and mesh.euler_characteristic == 2
-                      else topology)
-
-    first_repair: list[tuple[str, float]] = []  # the reference frame's repair
-
-    def clean(t):
-        """The frame cleaned as the mesh was made (one component): every frame gets the
-        reference frame's repair, needed or not, so that all targets are processed alike;
-        a frame that still has handles is closed further but never opened (an opening cuts
-        thin parts of the organ away, which moves the target far more than a tunnel does;
-        the attachment does not need genus 0). Returns (solid, surface, voxels changed)."""
-        options = {"smoothing_mm": smoothing_mm, "vertices": len(mesh.vertices),
-                   "edge_length_mm": edge_length_mm, "name": f"{seq.name} frame {t}",
-                   "always": first_repair[0] if first_repair else None,
-                   "operations": ("closing",) if first_repair else MORPHOLOGY}
-        try:
-            solid, surface, record = organ_surface(seq.frame(t), seq.affine,
-                                                   topology=frame_topology, **options)
-        except BadInput:  # a frame that cannot be made genus 0: the attachment does not need it
-            solid, surface, record = organ_surface(seq.frame(t), seq.affine, topology="auto",
-                                                   **options)
-        if not first_repair:
-            first_repair.append((record["operation"], record["radius_mm"]))
-        return solid, surface, record["voxels_changed"]
-
+    prepare = _FrameTargets(seq, mesh, centre=centre, scales=scales, levels=levels,
+                            smoothing_mm=smoothing_mm, topology=topology,
+                            edge_length_mm=edge_length_mm,
+                            contour_step_voxels=contour_step_voxels,
+                            contour_smoothing_voxels=contour_smoothing_voxels,
+                            resample_ratio=resample_ratio, torch_dtype=torch_dtype,
+                            device=device)
+    clean, contour = prepare.clean, prepare.contour
     as_t = lambda a: torch.as_tensor(a, dtype=torch_dtype, device=device)  # noqa: E731
-    voxel_mm3 = float(np.prod(seq.spacing))
-
-    def figures(dist, solid, repair):
-        """Every frame's diagnostics of its contour and mask: the vertices' distances to the
-        raw contour ``dist`` (mm), the repair's voxels, the mask's volume (mm^3) and its
-        voxels on the image border."""
-        return {"error": dist.mean(), "error_max": dist.max(),
-                "error_p95": np.percentile(dist, 95), "repair_voxels": repair,
-                "mask_volume": solid.sum() * voxel_mm3, "border_voxels": border_voxels(solid)}
 
     # the vertices that carry the momenta: all of a mesh of up to max_controls (the paper's
     # flow), else that many spread over it. A registration's cost grows with the square of
@@ -384,7 +409,8 @@ def track_frames(
             state.add(t, mesh.vertices.copy(), np.eye(4),
                       np.zeros((len(control_points(mesh.vertices)), 3)), loss=0.0,
                       attachment=0.0, iterations=0, seconds=time.perf_counter() - started,
-                      retries=0, inverted_quads=0, **figures(dist, solid, repair))
+                      retries=0, inverted_quads=0,
+                      **frame_figures(dist, solid, repair, seq.spacing))
             if on_frame:
                 on_frame(state)
             continue
@@ -422,7 +448,8 @@ def track_frames(
                   result.momenta.double().cpu().numpy(), loss=result.loss,
                   attachment=result.attachment, iterations=result.iterations,
                   seconds=time.perf_counter() - started, retries=result.retries,
-                  inverted_quads=len(inverted), **figures(dist, solid, repair))
+                  inverted_quads=len(inverted),
+                  **frame_figures(dist, solid, repair, seq.spacing))
         if not anchored:
             reference, reference_frame = target, t
         if on_frame:
