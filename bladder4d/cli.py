@@ -138,10 +138,11 @@ def score(track_path, truth_path, output, **_):
               help="Text/CSV file of x y z world points (mm) instead of a mesh.")
 @click.option("--frames", "frames_text", default=None, help="Frames K, A:B or A:B:S of the track.")
 @click.option("--label", type=int, default=None, help="Organ label of a label map.")
+@click.option("--resume", is_flag=True, help="Continue an interrupted run from its checkpoint.")
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu")
 @common
-def feature(source, track_path, mesh_path, points_path, frames_text, label, device, output,
-            config_path, progress, **_):
+def feature(source, track_path, mesh_path, points_path, frames_text, label, resume, device,
+            output, config_path, progress, **_):
     """Geodesic feature f = R/G, thickness, covariance features and strain -> features.h5."""
     if sum(p is not None for p in (track_path, mesh_path, points_path)) != 1:
         raise click.UsageError("give exactly one of -t/--track, -m/--mesh, --points")
@@ -153,7 +154,7 @@ def feature(source, track_path, mesh_path, points_path, frames_text, label, devi
     cfg = config_mod.load(config_path)
     output = Path(output) if output else default_output(source, "_features.h5")
     return pipeline.feature_stage(Path(source), output, cfg, track_path, mesh_path, points_path,
-                                  frames_text, label, device, progress)
+                                  frames_text, label, device, progress, resume=resume)
 
 
 

@@ -112,7 +112,7 @@ SCHEMA: dict[str, dict[str, Domain]] = {
         "length_tolerance": _positive(), "max_iterations": _range(1),
         "margin": _range(1, 64), "resample_ratio": _range(0, 100),
         "max_cells": _range(0), "dtype": _choice("float32", "float64"),
-        "knn": _range(3, 1000),
+        "knn": _range(3, 1000), "checkpoint_seconds": _range(0),
     },
     "correlate": {"reference": _range(0), "ring": _range(0, 20)},
     "phantom": {

@@ -327,3 +327,93 @@ def test_thread_bounds_set_twice_leave_numba_compiling():
                           env=env, timeout=120)
     assert done.returncode == 0, done.stderr.strip().splitlines()[-1]
     assert done.stdout.split() == ["1", "1"]
+
+
+def test_a_feature_run_stopped_after_a_segment_continues_with_the_numbers_of_one_run(
+        tracked, tmp_path, monkeypatch):
+    """What a feature stage stopped after its first segment leaves (that segment's rows in
+    OUT.partial) is continued by `--resume` (and by `run`) with the numbers of an
+    uninterrupted run, the rows it holds not computed again, the rest in worker processes;
+    a checkpoint of other parameters is refused by `--resume`."""
+    import json
+
+    from bladder4d.features import working_voxel
+    from bladder4d.io import open_sequence
+    from bladder4d.pipeline import feature as feature_module
+    from bladder4d.pipeline.feature import _write_checkpoint, segment_features
+    from bladder4d.pipeline.parallel import single_thread
+
+    # segments of 4 of the 12 frames: two are left after the first, for two workers
+    monkeypatch.setattr(feature_module, "FIELD_SEGMENT_FRAMES", 4)
+
+    out, _, seq_path, _, cfg = tracked
+    quick = ("--config", "configs/quick.toml", "--threads", 2)
+    result = invoke("feature", seq_path, "-t", out / "track.h5", "-o", tmp_path / "whole.h5",
+                    *quick, "-q")
+    assert result.exit_code == 0, result.output
+    whole = read_stage(tmp_path / "whole.h5", "features")  # uninterrupted
+    track = read_stage(out / "track.h5", "track")
+    seq = open_sequence(seq_path)
+    traj = track["trajectories"]
+    voxel_mm = working_voxel(seq.frame(0), seq.affine,
+                             radius_factor=cfg["feature"]["radius_factor"],
+                             max_cells=cfg["feature"]["max_cells"])
+    first = range(4)
+    with single_thread():  # as the stage runs each of several segments
+        rows = dict(segment_features(seq, cfg, [(i, i, traj[i]) for i in first], traj[0],
+                                     track["faces"], "cpu", None, voxel_mm))
+    output = tmp_path / "features.h5"
+    partial = tmp_path / "features.h5.partial"
+    _write_checkpoint(partial, rows, list(first), track["frames"], cfg,
+                      [seq_path, out / "track.h5"], {"working_voxel_mm": voxel_mm})
+
+    other = tmp_path / "other.toml"
+    other.write_text(open("configs/quick.toml").read() + "\n[feature]\nknn = 5\n")
+    check_refused(tmp_path, "feature", seq_path, "-t", out / "track.h5", "-o", output,
+                  "--resume", "--config", other, needles=("other parameters",))
+
+    result = invoke("feature", seq_path, "-t", out / "track.h5", "-o", output, "--resume",
+                    *quick, "--json", "-v")
+    assert result.exit_code == 0, result.output
+    assert f"resuming: {len(first)} of {len(traj)} frames done" in result.output
+    assert not partial.exists()
+    resumed = read_stage(output, "features")
+    timings = {k for k in whole.data if k.endswith("seconds")}
+    for key in set(whole.data) - timings - {"time"}:
+        assert np.array_equal(resumed[key], whole[key]), key
+    # the checkpoint's rows were read back, not computed again (their timings are its own)
+    kept = np.array([rows[i]["diagnostics/seconds"] for i in first])
+    assert np.array_equal(resumed["diagnostics/seconds"][:len(first)], kept)
+    assert json.loads(result.output.strip().splitlines()[-1])["frames"] == len(traj)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_worker_processes_end_with_their_parent_however_it_is_killed(tmp_path):
+    """A stage killed outright (SIGKILL, or SIGTERM, which runs no cleanup) leaves no worker
+    computing on for nobody."""
+    import signal
+    import time
+
+    code = ("import time\n"
+            "from bladder4d.pipeline.parallel import run_segments\n"
+            "run_segments(time.sleep, [(120,), (120,)], expected=2, workers=2, threads=1,\n"
+            "             on_result=print)\n")
+    for sig in (signal.SIGKILL, signal.SIGTERM):
+        parent = subprocess.Popen([sys.executable, "-c", code])
+        children = f"/proc/{parent.pid}/task/{parent.pid}/children"
+        workers: list[int] = []
+        deadline = time.time() + 60
+        while len(workers) < 3 and time.time() < deadline:  # 2 workers + the resource tracker
+            time.sleep(0.2)
+            workers = [int(p) for p in open(children).read().split()]
+        assert len(workers) >= 3, workers
+        time.sleep(3)  # the workers have started their jobs
+        parent.send_signal(sig)
+        parent.wait(timeout=30)
+        deadline = time.time() + 20
+        alive = workers
+        while alive and time.time() < deadline:
+            time.sleep(0.2)
+            alive = [p for p in alive if os.path.exists(f"/proc/{p}") and
+                     open(f"/proc/{p}/stat").read().split()[2] != "Z"]
+        assert not alive, (sig, alive)

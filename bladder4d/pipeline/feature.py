@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import time
 import warnings
 from collections.abc import Iterator
@@ -16,6 +17,7 @@ from bladder4d.features import covariance_features, geodesic_field, strain, work
 from bladder4d.geometry import TriangleSurface
 from bladder4d.io import open_sequence, read_stage, write_stage
 from bladder4d.io.nifti import frame_range
+from bladder4d.io.stagefile import sha256
 from bladder4d.mesh import QuadMesh
 from bladder4d.mesh.surface import solid_surface
 from bladder4d.mesh.topology import LUMEN, fill_lumen
@@ -27,6 +29,8 @@ from bladder4d.pipeline.common import (
     warnings_once,
 )
 from bladder4d.pipeline.mesh import mesh_frame, read_mesh
+
+log = logging.getLogger("bladder4d")
 
 
 def _read_points(path: Path) -> np.ndarray:
@@ -77,16 +81,26 @@ FIELD_SEGMENT_FRAMES = 10
 def feature_stage(source: Path, output: Path, config: dict, track_path: Path | None,
                   mesh_path: Path | None, points_path: Path | None, frames_text: str | None,
                   label: int | None, device: str = "cpu", progress: bool = True,
-                  workers: int | None = None) -> dict:
+                  workers: int | None = None, resume: bool = False,
+                  strict_resume: bool = True) -> dict:
     """The geodesic feature, thickness, covariance features and strain at the points of every
     selected frame, plus each frame's mask volume (mm^3) and, from a track, its contour
     error (mm) and mesh quality for the report. On a CPU, segments of
     :data:`FIELD_SEGMENT_FRAMES` run in up to ``workers`` processes (default: the thread
-    bound, ``--threads``), the threads shared among them."""
-    from bladder4d.pipeline.parallel import run_segments, segments, thread_budget
+    bound, ``--threads``), one thread each: a sequence of several segments gives the same
+    features for any ``--threads``.
+
+    The finished segments are checkpointed in ``output.partial`` (at most every
+    ``feature.checkpoint_seconds``); ``resume`` continues one made from the same inputs (content
+    hashes), parameters and frames, with the numbers of an uninterrupted run (a segment is
+    redone whole: its frames' Laplace solves start from each other). Another checkpoint is
+    refused (``strict_resume``) or replaced with a warning."""
+    from bladder4d.pipeline.parallel import run_segments, segments, single_thread, thread_budget
 
     started = time.perf_counter()
-    check_outputs([output], [source, track_path, mesh_path, points_path])
+    checkpoint = output.with_name(output.name + ".partial")
+    check_outputs([output, checkpoint], [source, track_path, mesh_path, points_path])
+    sources = [source] + [p for p in (track_path, mesh_path, points_path) if p is not None]
     threshold = config["input"]["threshold"]
     seq = open_sequence(source, label=label, threshold=threshold)
     traj, frame_ids, faces, tr, quality = _points(source, seq, track_path, mesh_path,
@@ -101,28 +115,42 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
                              max_cells=config["feature"]["max_cells"])
     selected = list(frame_range(frames_text, len(frame_ids)))
     traj, frame_ids = traj[selected], frame_ids[selected]
-    rows: dict[int, dict] = {}
-    bar = Progress(len(frame_ids), "feature", progress)
+    attrs = {"voxel_size_mm": [float(s) for s in seq.spacing], "working_voxel_mm": voxel_mm}
+    rows = _resumed_rows(checkpoint, config, sources, frame_ids, resume=resume,
+                         strict=strict_resume)
+    parts = segments(range(len(frame_ids)), FIELD_SEGMENT_FRAMES)
+    bar = Progress(len(frame_ids), "feature", progress, done=len(rows))
+    last_checkpoint = time.perf_counter()
 
     def collect(row: tuple[int, dict]) -> None:
+        nonlocal last_checkpoint
         rows[row[0]] = row[1]
         bar.update(int(frame_ids[row[0]]), f_mean=float(row[1]["geodesic"].mean()))
+        finished = [i for part in parts if all(j in rows for j in part) for i in part]
+        every = config["feature"]["checkpoint_seconds"]
+        if finished and time.perf_counter() - last_checkpoint >= every:
+            _write_checkpoint(checkpoint, rows, finished, frame_ids, config, sources, attrs)
+            last_checkpoint = time.perf_counter()
 
+    # a segment partly done when the run stopped is redone whole (its warm starts)
     jobs = [(source, label, threshold, config, [(i, int(frame_ids[i]), traj[i]) for i in part],
-             traj[0], faces, device, lumen_mm, voxel_mm) for part in segments(range(len(frame_ids)),
-                                                          FIELD_SEGMENT_FRAMES)]
+             traj[0], faces, device, lumen_mm, voxel_mm) for part in parts
+            if not all(i in rows for i in part)]
     threads = thread_budget() if workers is None else workers
     workers = min(threads, len(jobs)) if device == "cpu" else 1
     try:
-        with warnings_once("feature"):
+        # one thread per segment where the sequence has several (resumed or not): the
+        # round-off, and so the result, is then that of any --threads; a sequence of one
+        # segment takes all threads
+        with warnings_once("feature"), single_thread(len(parts) > 1 and device == "cpu"):
             _check_points(seq, int(frame_ids[0]), traj[0])
             if workers <= 1:
                 for job in jobs:
                     for row in segment_features(seq, *job[3:]):
                         collect(row)
             else:
-                run_segments(_feature_job, jobs, expected=len(frame_ids), workers=workers,
-                             threads=max(1, threads // workers), on_result=collect)
+                run_segments(_feature_job, jobs, expected=sum(len(job[4]) for job in jobs),
+                             workers=workers, threads=1, on_result=collect)
     finally:
         bar.close()
     out: dict[str, list] = {}
@@ -131,20 +159,59 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
             out.setdefault(key, []).append(value)
     data = {k: np.asarray(v, dtype=np.float64) for k, v in out.items()}
     data.update({"frames": frame_ids, "vertices": traj, "time": frame_times(seq, frame_ids)})
-    attrs = {"voxel_size_mm": [float(s) for s in seq.spacing], "working_voxel_mm": voxel_mm}
     if faces is not None:
         data["faces"] = faces
     if tr is not None:  # the tracking's quality travels on to the report
         data["track_error"] = tr["error"][selected]
         attrs["mesh_quality"] = json.loads(tr.attrs.get("mesh_quality", "{}"))
-    sources = [source] + [p for p in (track_path, mesh_path, points_path) if p is not None]
     write_stage(output, "features", data, config=config, sources=sources, attrs=attrs,
                 units={"time": time_unit(seq)})
+    checkpoint.unlink(missing_ok=True)
     return {"output": str(output), "frames": len(frame_ids), "points": int(traj.shape[1]),
             "geodesic_mean": float(data["geodesic"].mean()),
             "radius_mm": float(data["radius"][0]),
             "seconds_per_frame": float(data["diagnostics/seconds"].mean()),
             "seconds": time.perf_counter() - started}
+
+
+def _write_checkpoint(path: Path, rows: dict[int, dict], finished: list[int],
+                      frame_ids: np.ndarray, config: dict, sources: list[Path],
+                      attrs: dict) -> None:
+    """The ``finished`` rows' values, and the frames they are rows of, in ``path``."""
+    data = {key: np.asarray([rows[i][key] for i in finished]) for key in rows[finished[0]]}
+    data.update({"checkpoint_rows": np.asarray(finished, dtype=np.int64), "frames": frame_ids})
+    write_stage(path, "features", data, config=config, sources=sources, attrs=attrs,
+                units={"checkpoint_rows": "index"})
+
+
+def _resumed_rows(checkpoint: Path, config: dict, sources: list[Path], frame_ids: np.ndarray,
+                  *, resume: bool, strict: bool) -> dict[int, dict]:
+    """The rows (row -> values) of the checkpoint to continue: none without ``resume``, or
+    when it was made from other inputs (content hashes), parameters or frames (refused when
+    ``strict``, else replaced with a warning)."""
+    if not checkpoint.exists():
+        return {}
+    if not resume:
+        log.warning("%s: an unfinished run exists; --resume continues it", checkpoint)
+        return {}
+    ck = read_stage(checkpoint, "features")
+    foreign = None
+    if ck.attrs.get("config") != json.dumps(config, sort_keys=True):
+        foreign = "a run with other parameters"
+    elif ck.attrs.get("source_sha256") != json.dumps([sha256(p) for p in sources]):
+        foreign = "another input (its content differs)"
+    elif not np.array_equal(ck["frames"], frame_ids):
+        foreign = "other frames"
+    if foreign and strict:
+        raise BadInput(f"{checkpoint}: a checkpoint of {foreign}; delete it (or rerun without "
+                       "--resume) to start afresh")
+    if foreign:
+        log.warning("%s: a checkpoint of %s; starting afresh", checkpoint, foreign)
+        return {}
+    keys = [k for k in ck.data if k not in ("checkpoint_rows", "frames")]
+    rows = {int(r): {k: ck[k][n] for k in keys} for n, r in enumerate(ck["checkpoint_rows"])}
+    log.info("resuming: %d of %d frames done (%s)", len(rows), len(frame_ids), checkpoint)
+    return rows
 
 
 def _check_points(seq, t: int, points: np.ndarray) -> None:

@@ -17,6 +17,7 @@ import multiprocessing
 import os
 import pickle
 import queue
+import threading
 import traceback
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any
@@ -128,9 +129,20 @@ class _Forward(logging.Handler):
         _results.put(("log", record.levelno, record.msg, record.args))
 
 
+def _exit_with_parent() -> None:
+    """End this worker when its parent process ends, however it ends: a parent killed
+    (SIGKILL, or SIGTERM, which runs no cleanup) would otherwise leave its workers computing
+    for nobody, each holding its memory, and then waiting forever on a full queue."""
+    parent = multiprocessing.parent_process()
+    if parent is not None:
+        parent.join()  # returns when the parent is gone
+        os._exit(1)
+
+
 def _work(function: Callable, tasks, results, threads: int, level: int) -> None:
     global _results
     _results = results
+    threading.Thread(target=_exit_with_parent, daemon=True).start()
     limit_threads(threads)
     log.handlers[:] = [_Forward()]
     log.setLevel(level)
@@ -184,6 +196,10 @@ def run_segments(function: Callable, jobs: Iterable[tuple], *, expected: int, wo
                                     "memory? try fewer --threads)") from None
                 continue
             kind = message[0]
+            if kind == "done" and finished + 1 == workers and received < expected:
+                # a worker sends its results before its "done": nothing more will come
+                raise RunFailed(f"the workers ended with {expected - received} of "
+                                f"{expected} results missing")
             if kind == "result":
                 received += 1
                 on_result(message[1])

@@ -64,7 +64,8 @@ def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: 
         track_stage(source, track_h5, config, mesh_h5, frames_text, label, True, progress,
                     strict_resume=False)
     if not fresh(feat_h5, "features", [source, track_h5]):
-        feature_stage(source, feat_h5, config, track_h5, None, None, None, label, "cpu", progress)
+        feature_stage(source, feat_h5, config, track_h5, None, None, None, label, "cpu", progress,
+                      resume=True, strict_resume=False)  # and its checkpoint, as the track's
     summary = correlate_stage([feat_h5], outdir / "correlate", "geodesic",
                               config["correlate"]["reference"], config["correlate"]["ring"],
                               truth=truth)
