@@ -3,16 +3,20 @@ and default output names (the subcommands are in :mod:`bladder4d.cli`).
 
 Conventions (every subcommand): ``-o/--output``, ``--config``, ``--threads``, ``-v/-q``, ``--json``
 (one-line JSON summary on stdout; logs and progress on stderr). Exit codes: 0 success, 2 usage
-error, 1 bad input or failed run (one-line message; traceback only with ``-v``).
+error, 1 bad input or failed run (one-line message; traceback only with ``-v``), 130 after
+Ctrl-C and 143 after SIGTERM (a cluster's time limit, ``kill``), each with one line.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import logging
 import os
+import signal
 import sys
+import threading
 import traceback
 from pathlib import Path
 
@@ -34,6 +38,29 @@ def thread_count(threads: int | None) -> int | None:
     if not text.strip().isdigit() or int(text) < 1:
         raise click.UsageError(f"SLURM_CPUS_PER_TASK={text!r} is not a positive whole number")
     return int(text)
+
+
+class Terminated(BaseException):
+    """SIGTERM arrived: raised in the main thread, so that the stage stops as after Ctrl-C
+    (its worker processes stopped, no half-written output, its checkpoint kept)."""
+
+
+def _terminated(signum, frame) -> None:
+    raise Terminated
+
+
+@contextlib.contextmanager
+def _sigterm_stops_the_stage():
+    """SIGTERM raises :class:`Terminated` within (the main thread only: elsewhere Python
+    takes no handler), the previous handler restored after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = signal.signal(signal.SIGTERM, _terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, before)
 
 
 def _setup(threads: int | None, verbose: int, quiet: bool) -> None:
@@ -71,7 +98,12 @@ def common(func):
         kwargs["progress"] = not quiet
         name = click.get_current_context().info_name
         try:
-            summary = func(*args, **kwargs)
+            with _sigterm_stops_the_stage():
+                summary = func(*args, **kwargs)
+        except Terminated:
+            click.echo(f"bladder4d {name}: terminated (SIGTERM); earlier outputs left intact",
+                       err=True)
+            sys.exit(143)
         except (BadInput, RunFailed) as exc:
             if verbose:
                 traceback.print_exc()

@@ -417,3 +417,33 @@ def test_worker_processes_end_with_their_parent_however_it_is_killed(tmp_path):
             alive = [p for p in alive if os.path.exists(f"/proc/{p}") and
                      open(f"/proc/{p}/stat").read().split()[2] != "Z"]
         assert not alive, (sig, alive)
+
+
+def test_a_stage_sent_sigterm_stops_with_one_line_and_keeps_its_checkpoint(tmp_path):
+    """SIGTERM (a cluster's time limit, `kill`) stops a stage as Ctrl-C does: one line on
+    stderr, exit 143, no output written, the checkpoint left for --resume."""
+    import signal
+    import time
+
+    config = tmp_path / "long.toml"
+    config.write_text("[phantom]\nframes = 40\nperiod = 10\nshape = [48, 48, 48]\n")
+    cli = [sys.executable, "-m", "bladder4d"]
+    seq = tmp_path / "seq.nii.gz"
+    made = subprocess.run([*cli, "phantom", str(seq), "--config", str(config), "-q"],
+                          capture_output=True, text=True, timeout=300)
+    assert made.returncode == 0, made.stderr
+    out = tmp_path / "track.h5"
+    stage = subprocess.Popen([*cli, "track", str(seq), "-o", str(out), "--config", str(config),
+                              "--threads", "2", "-q"], stderr=subprocess.PIPE, text=True)
+    partial = tmp_path / "track.h5.partial"
+    deadline = time.time() + 240
+    while not partial.exists() and stage.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert partial.exists(), "no checkpoint written"
+    stage.send_signal(signal.SIGTERM)
+    _, stderr = stage.communicate(timeout=60)
+    lines = [line for line in stderr.strip().splitlines() if line]
+    assert stage.returncode == 143, stderr
+    assert "terminated (SIGTERM)" in lines[-1] and "Traceback" not in stderr, stderr
+    assert not out.exists() and partial.exists()
+    assert not list(tmp_path.glob("*.tmp"))

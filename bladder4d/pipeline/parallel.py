@@ -216,3 +216,6 @@ def run_segments(function: Callable, jobs: Iterable[tuple], *, expected: int, wo
                 process.terminate()
         for process in processes:
             process.join()
+        # jobs that no worker will read (a stage stopped early) must not hold this process
+        # at its exit, where the queue's feeder thread would wait to write them
+        tasks.cancel_join_thread()
