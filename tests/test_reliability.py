@@ -419,19 +419,45 @@ def test_worker_processes_end_with_their_parent_however_it_is_killed(tmp_path):
         assert not alive, (sig, alive)
 
 
+CLI = [sys.executable, "-m", "bladder4d"]
+
+
+def long_phantom(folder):
+    """A 40-frame phantom (four segments of tracking) and its config, made by the CLI."""
+    config = folder / "long.toml"
+    config.write_text("[phantom]\nframes = 40\nperiod = 10\nshape = [48, 48, 48]\n")
+    seq = folder / "seq.nii.gz"
+    made = subprocess.run([*CLI, "phantom", str(seq), "--config", str(config), "-q"],
+                          capture_output=True, text=True, timeout=300)
+    assert made.returncode == 0, made.stderr
+    return seq, config
+
+
+def test_a_worker_error_early_in_a_long_sequence_ends_the_command(tmp_path):
+    """A bad frame in the first segment fails its worker while the later segments' jobs are
+    still queued: the command prints its one line and exits (it used to hang at exit,
+    its queue waiting to hand those jobs on)."""
+    seq, config = long_phantom(tmp_path)
+    image = nib.load(str(seq))
+    data = np.asarray(image.dataobj).copy()
+    data[0, 0, 0, 3] = 2  # frame 3 now reads as a label map
+    bad = tmp_path / "bad.nii.gz"
+    nib.save(nib.Nifti1Image(data, image.affine, image.header), str(bad))
+    done = subprocess.run([*CLI, "track", str(bad), "-o", str(tmp_path / "t.h5"), "--config",
+                           str(config), "--threads", "2", "-q"], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 1, done.stderr
+    assert "frame 3 looks like a label map" in done.stderr.strip().splitlines()[-1]
+
+
 def test_a_stage_sent_sigterm_stops_with_one_line_and_keeps_its_checkpoint(tmp_path):
     """SIGTERM (a cluster's time limit, `kill`) stops a stage as Ctrl-C does: one line on
     stderr, exit 143, no output written, the checkpoint left for --resume."""
     import signal
     import time
 
-    config = tmp_path / "long.toml"
-    config.write_text("[phantom]\nframes = 40\nperiod = 10\nshape = [48, 48, 48]\n")
-    cli = [sys.executable, "-m", "bladder4d"]
-    seq = tmp_path / "seq.nii.gz"
-    made = subprocess.run([*cli, "phantom", str(seq), "--config", str(config), "-q"],
-                          capture_output=True, text=True, timeout=300)
-    assert made.returncode == 0, made.stderr
+    seq, config = long_phantom(tmp_path)
+    cli = CLI
     out = tmp_path / "track.h5"
     stage = subprocess.Popen([*cli, "track", str(seq), "-o", str(out), "--config", str(config),
                               "--threads", "2", "-q"], stderr=subprocess.PIPE, text=True)
