@@ -4,8 +4,9 @@ The tracking and the feature work on small tensors, where a second thread inside
 gains little (measured on 2 cores: 1.2x for the tracking); independent segments of frames in
 separate processes do better (1.4x). A stage splits its frames into segments whose
 results do not depend on which process runs them, and :func:`run_segments` spreads them over
-``workers`` spawned processes of ``threads // workers`` threads each. Spawned, not forked:
-torch's thread pools do not survive a fork.
+``workers`` spawned processes of ``threads`` threads each (both stages give each one thread).
+Spawned, not forked: torch's thread pools do not survive a fork. A worker ends with its
+parent, however the parent ends.
 """
 
 from __future__ import annotations
