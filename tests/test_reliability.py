@@ -435,8 +435,8 @@ def long_phantom(folder):
 
 def test_a_worker_error_early_in_a_long_sequence_ends_the_command(tmp_path):
     """A bad frame in the first segment fails its worker while the later segments' jobs are
-    still queued: the command prints its one line and exits (it used to hang at exit,
-    its queue waiting to hand those jobs on)."""
+    still queued: the command prints its one line and exits, not held at its exit by the
+    queue waiting to hand those jobs on."""
     seq, config = long_phantom(tmp_path)
     image = nib.load(str(seq))
     data = np.asarray(image.dataobj).copy()
