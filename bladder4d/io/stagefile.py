@@ -178,12 +178,20 @@ def read_stage(path: str | Path, stage: str | tuple[str, ...]) -> StageFile:
     return StageFile(path, found, data, attrs, units, descriptions)
 
 
+def inputs_differ(made: StageFile, config: dict, sources: list[Path]) -> str | None:
+    """Why the stage file ``made`` is not the work of this config on these inputs (their
+    content hashes), in a few words; None when it is."""
+    if made.attrs.get("config") != json.dumps(config, sort_keys=True):
+        return "a run with other parameters"
+    if made.attrs.get("source_sha256") != json.dumps([sha256(s) for s in sources]):
+        return "another input (its content differs)"
+    return None
+
+
 def same_inputs(path: str | Path, stage: str, config: dict, sources: list[Path]) -> bool:
     """True when ``path`` is a ``stage`` file made from these inputs with this config."""
     try:
         existing = read_stage(path, stage)
     except BadInput:
         return False
-    same_config = existing.attrs.get("config") == json.dumps(config, sort_keys=True)
-    return same_config and existing.attrs.get("source_sha256") == json.dumps(
-        [sha256(s) for s in sources])
+    return inputs_differ(existing, config, sources) is None

@@ -7,15 +7,18 @@ import logging
 import re
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import numpy as np
 
+from bladder4d.errors import BadInput
 from bladder4d.io.atomic import (
     refuse_input_as_output,
     writable_target,
 )
 from bladder4d.io.nifti import frame_files
+from bladder4d.io.stagefile import StageFile, inputs_differ, read_stage
 
 log = logging.getLogger("bladder4d")
 
@@ -31,6 +34,30 @@ def check_outputs(outputs, inputs) -> None:
         files = frame_files(source) if source is not None else None
         expanded += [source] + (files or [])
     refuse_input_as_output(outputs, expanded)
+
+
+def checkpoint_to_continue(checkpoint: Path, stage: str, config: dict, sources: list[Path],
+                           *, resume: bool, strict: bool,
+                           other_frames: Callable[[StageFile], str | None]
+                           ) -> StageFile | None:
+    """The ``stage`` checkpoint a stage continues, or None: none without ``resume`` (a
+    warning names one left by an unfinished run), or when it was made from other inputs
+    (content hashes), parameters or frames (``other_frames``: why its frames do not fit, or
+    None) - then refused when ``strict``, else replaced with a warning."""
+    if not checkpoint.exists():
+        return None
+    if not resume:
+        log.warning("%s: an unfinished run exists; --resume continues it", checkpoint)
+        return None
+    made = read_stage(checkpoint, stage)
+    foreign = inputs_differ(made, config, sources) or other_frames(made)
+    if foreign and strict:
+        raise BadInput(f"{checkpoint}: a checkpoint of {foreign}; delete it (or rerun "
+                       "without --resume) to start afresh")
+    if foreign:
+        log.warning("%s: a checkpoint of %s; starting afresh", checkpoint, foreign)
+        return None
+    return made
 
 
 class Progress:

@@ -17,13 +17,13 @@ from bladder4d.features import covariance_features, geodesic_field, strain, work
 from bladder4d.geometry import TriangleSurface
 from bladder4d.io import open_sequence, read_stage, write_stage
 from bladder4d.io.nifti import frame_range
-from bladder4d.io.stagefile import sha256
 from bladder4d.mesh import QuadMesh
 from bladder4d.mesh.surface import solid_surface
 from bladder4d.mesh.topology import LUMEN, fill_lumen
 from bladder4d.pipeline.common import (
     Progress,
     check_outputs,
+    checkpoint_to_continue,
     frame_times,
     time_unit,
     warnings_once,
@@ -126,9 +126,10 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
         nonlocal last_checkpoint
         rows[row[0]] = row[1]
         bar.update(int(frame_ids[row[0]]), f_mean=float(row[1]["geodesic"].mean()))
+        if time.perf_counter() - last_checkpoint < config["feature"]["checkpoint_seconds"]:
+            return
         finished = [i for part in parts if all(j in rows for j in part) for i in part]
-        every = config["feature"]["checkpoint_seconds"]
-        if finished and time.perf_counter() - last_checkpoint >= every:
+        if finished:
             _write_checkpoint(checkpoint, rows, finished, frame_ids, config, sources, attrs)
             last_checkpoint = time.perf_counter()
 
@@ -186,27 +187,13 @@ def _write_checkpoint(path: Path, rows: dict[int, dict], finished: list[int],
 
 def _resumed_rows(checkpoint: Path, config: dict, sources: list[Path], frame_ids: np.ndarray,
                   *, resume: bool, strict: bool) -> dict[int, dict]:
-    """The rows (row -> values) of the checkpoint to continue: none without ``resume``, or
-    when it was made from other inputs (content hashes), parameters or frames (refused when
-    ``strict``, else replaced with a warning)."""
-    if not checkpoint.exists():
-        return {}
-    if not resume:
-        log.warning("%s: an unfinished run exists; --resume continues it", checkpoint)
-        return {}
-    ck = read_stage(checkpoint, "features")
-    foreign = None
-    if ck.attrs.get("config") != json.dumps(config, sort_keys=True):
-        foreign = "a run with other parameters"
-    elif ck.attrs.get("source_sha256") != json.dumps([sha256(p) for p in sources]):
-        foreign = "another input (its content differs)"
-    elif not np.array_equal(ck["frames"], frame_ids):
-        foreign = "other frames"
-    if foreign and strict:
-        raise BadInput(f"{checkpoint}: a checkpoint of {foreign}; delete it (or rerun without "
-                       "--resume) to start afresh")
-    if foreign:
-        log.warning("%s: a checkpoint of %s; starting afresh", checkpoint, foreign)
+    """The rows (row -> values) of the checkpoint to continue (:func:`checkpoint_to_continue`:
+    it must hold rows of these very frames); none where there is none."""
+    ck = checkpoint_to_continue(
+        checkpoint, "features", config, sources, resume=resume, strict=strict,
+        other_frames=lambda made: None if np.array_equal(made["frames"], frame_ids)
+        else "other frames")
+    if ck is None:
         return {}
     keys = [k for k in ck.data if k not in ("checkpoint_rows", "frames")]
     rows = {int(r): {k: ck[k][n] for k in keys} for n, r in enumerate(ck["checkpoint_rows"])}

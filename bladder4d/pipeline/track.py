@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from pathlib import Path
@@ -10,13 +9,13 @@ from pathlib import Path
 import numpy as np
 
 from bladder4d.errors import BadInput
-from bladder4d.io import open_sequence, read_stage, write_stage
+from bladder4d.io import open_sequence, write_stage
 from bladder4d.io.nifti import frame_range
-from bladder4d.io.stagefile import sha256
 from bladder4d.mesh import QuadMesh
 from bladder4d.pipeline.common import (
     Progress,
     check_outputs,
+    checkpoint_to_continue,
     frame_times,
     time_unit,
     warnings_once,
@@ -56,14 +55,10 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
         mesh, mesh_record, _ = mesh_from(source, config, frames[0], label)
     sources = [source] + ([mesh_path] if mesh_path else [])
     state = None
-    ck = read_stage(checkpoint, "track") if resume and checkpoint.exists() else None
-    foreign = ck is not None and _foreign_checkpoint(ck, config, sources, frames)
-    if foreign and strict_resume:
-        raise BadInput(f"{checkpoint}: a checkpoint of {foreign}; delete it (or rerun "
-                       "without --resume) to start afresh")
-    if foreign:
-        log.warning("%s: a checkpoint of %s; starting afresh", checkpoint, foreign)
-    elif ck is not None:
+    ck = checkpoint_to_continue(checkpoint, "track", config, sources, resume=resume,
+                                strict=strict_resume,
+                                other_frames=lambda made: _other_frames(made, frames))
+    if ck is not None:
         n = len(ck["frames"])
         momenta = ck.data.get("momenta", np.zeros((n, 0, 3)))  # absent: varying grids
         state = TrackState(list(ck["frames"].astype(int)), list(ck["trajectories"]),
@@ -72,8 +67,6 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
                            list(ck["affine_start"]))
         mesh = QuadMesh(ck["trajectories"][0], ck["faces"])
         log.info("resuming: %d of %d frames done (%s)", n, len(frames), checkpoint)
-    elif checkpoint.exists() and not resume:
-        log.warning("%s: an unfinished run exists; --resume continues it", checkpoint)
 
     made_from = mesh_frame(mesh_path) if mesh_path is not None and state is None else frames[0]
     if made_from != frames[0]:
@@ -145,13 +138,9 @@ def _track_job(source: Path, label: int | None, threshold: float, vertices: np.n
                  on_frame=lambda st: report(st.only([st.latest])))
 
 
-def _foreign_checkpoint(ck, config: dict, sources: list[Path], frames: range) -> str | None:
-    """Why checkpoint ``ck`` cannot be continued here (None when it can): it must come from
-    the same input files (content hashes), parameters and first frames."""
-    if ck.attrs.get("config") != json.dumps(config, sort_keys=True):
-        return "a run with other parameters"
-    if ck.attrs.get("source_sha256") != json.dumps([sha256(s) for s in sources]):
-        return "another input (sequence or mesh: their content differs)"
+def _other_frames(ck, frames: range) -> str | None:
+    """Why checkpoint ``ck``'s frames cannot be continued by ``frames`` (None when they can):
+    the same first frame, and only frames of these."""
     done = [int(t) for t in ck["frames"]]
     if done[0] != frames[0] or not set(done) <= set(frames):
         return f"other frames ({min(done)}..{max(done)})"
