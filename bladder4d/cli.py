@@ -45,9 +45,13 @@ def main() -> None:
 @click.option("--motion", type=click.Choice(list(phantom_mod.MOTIONS)), default="breathing",
               show_default=True, help="Known motion of --from (README: the presets).")
 @click.option("--label", type=int, default=None, help="Organ label of --from's label map.")
+@click.option("--grid-offset", type=click.FloatRange(0, 1, max_open=True), default=None,
+              help="--from: the frames' voxels moved by this fraction of a voxel along each "
+                   "axis (default 0: the mask's own voxels). On thick slices, where the slices "
+                   "fall on the organ changes how well its motion can be tracked.")
 @common
 def phantom(destination, truth, frames, period, shape, voxel_size, noise, jitter, seed, source,
-            motion, label, config_path, output, **_):
+            motion, label, grid_offset, config_path, output, **_):
     """Write a 4D mask sequence with known motion (OUTPUT.nii.gz) and its truth file.
 
     By default a synthetic bladder-like organ; with --from, your own organ mask moved by a
@@ -56,7 +60,7 @@ def phantom(destination, truth, frames, period, shape, voxel_size, noise, jitter
     cfg = config_mod.load(config_path, {"phantom": {
         "frames": frames, "period": period, "shape": list(shape) if shape else None,
         "voxel_size": list(voxel_size) if voxel_size else None, "noise": noise,
-        "jitter": jitter, "seed": seed}})
+        "jitter": jitter, "seed": seed, "grid_offset": grid_offset}})
     target = Path(output) if output else destination
     if not str(target).endswith((".nii", ".nii.gz")):
         raise click.BadParameter("must end in .nii or .nii.gz", param_hint="OUTPUT")

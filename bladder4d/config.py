@@ -121,7 +121,7 @@ SCHEMA: dict[str, dict[str, Domain]] = {
         "semi_axes": _positive(length=3), "dome": _positive(), "skew": _range(-2, 2),
         "scaling": _range(-0.9, 0.9, length=3), "push": _range(0), "push_width": _positive(),
         "noise": _range(0, 1), "jitter": _range(0), "jitter_length": _positive(),
-        "seed": _range(0),
+        "seed": _range(0), "grid_offset": _range(0, 1, open_high=True),
     },
     "batch": {
         **{f"threads_{s}": _range(1, 1024) for s in ("mesh", "track", "feature", "correlate")},

@@ -266,7 +266,8 @@ def moving_frames(mask: np.ndarray, affine: np.ndarray, motion: Motion, *,
                   grid_affine: np.ndarray | None = None, smoothing_mm: float = 0.7,
                   margin_mm: float = 6.0, jitter_mm: float = 0.0,
                   jitter_length_mm: float = 5.0, flips: float = 0.0,
-                  seed: int = 0, resample_ratio: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+                  seed: int = 0, resample_ratio: float = 2.0,
+                  grid_offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Rasterise ``mask`` (X, Y, Z) on ``affine`` moved by every frame of ``motion``.
 
     Frame t is {x : m(Phi_t^-1(x)) > 0.5}, m the mask smoothed by a Gaussian of
@@ -279,8 +280,11 @@ def moving_frames(mask: np.ndarray, affine: np.ndarray, motion: Motion, *,
     not show the motion across the slices that the truth holds (on 1 x 1 x 3 mm slices the
     frames' centroids would miss a drift by up to 0.8 mm). The output lattice has the voxel axes
     of ``grid_affine`` (default ``affine``: the input's own grid, anisotropic or oblique as it
-    is), cropped to the organ's extent over all frames plus ``margin_mm``. Returns
-    (X', Y', Z', T) uint8 frames and their (4, 4) affine.
+    is), cropped to the organ's extent over all frames plus ``margin_mm``, and moved by
+    ``grid_offset`` (a fraction of a voxel, 0 <= offset < 1) along each of its axes: where
+    thick slices fall on the organ changes what they show of it, and with it how well the
+    motion can be tracked, so that a range of offsets tells the range a user's sequence may
+    meet. Returns (X', Y', Z', T) uint8 frames and their (4, 4) affine.
 
     Segmentation noise, drawn afresh for every frame (seeded by ``seed``: same seed, same
     frames), as a segmentation's frame-to-frame variation: ``jitter_mm`` > 0 moves the
@@ -290,7 +294,8 @@ def moving_frames(mask: np.ndarray, affine: np.ndarray, motion: Motion, *,
     layers with that probability (:func:`boundary_flips`). The truth stays the motion: the
     noise is what tracking must not follow.
     """
-    lattice = np.asarray(affine if grid_affine is None else grid_affine, dtype=np.float64)
+    lattice = np.array(affine if grid_affine is None else grid_affine, dtype=np.float64)
+    lattice[:3, 3] += lattice[:3, :3] @ np.full(3, float(grid_offset))
     if resample_ratio > 0:
         mask, affine = finer_grid(mask, np.asarray(affine, dtype=np.float64),
                                   max_ratio=resample_ratio)

@@ -2,7 +2,8 @@
 
     python scripts/bench_track_real.py [--organs heart,liver,brain,kidney]
         [--motions still,breathing,large,contraction,twist,tilt,drift,push] [--frames 5]
-        [--threads 2] [--config FILE] [--grid G [--own-grid]] [--jitter MM]
+        [--threads 2] [--config FILE] [--grid G [--own-grid]] [--grid-offsets 0,0.25,0.5]
+        [--jitter MM]
         [--ants ~/ants-env/bin/python] [--ants-runs 3] [--ants-frames peak|all]
         [--deformetrica ~/dfca-env/bin/python]
 
@@ -36,7 +37,11 @@ against the same truth, with their seconds per pair (with --ants-frames all, ANT
 samples the images at random, so that its figures move between runs: with --ants-runs K its
 median run of K is printed, with the range of the K means in brackets. With --jitter, every
 frame (frame 0, which the mesh is made from, included) carries segmentation noise, which the
-truth does not: the still frames then differ, and the peers run on them too.
+truth does not: the still frames then differ, and the peers run on them too. With
+--grid-offsets, each organ and motion is run again on the frames' lattice moved by each of
+those fractions of a voxel along every axis (`phantom --grid-offset`): on thick slices, where
+the slices fall on the organ changes what they show of it; a summary line then gives the
+median and range over the offsets.
 """
 
 import argparse
@@ -171,6 +176,9 @@ def main() -> None:
                     help="rasterise each organ on the grid first and move it there, as "
                          "`phantom --from` moves a user's mask on its own slices (with --grid "
                          "'aligned 1x1x3': a mask on 3 mm slices)")
+    ap.add_argument("--grid-offsets", default="0",
+                    help="fractions of a voxel to move the frames' lattice by along every axis, "
+                         "one run each (e.g. 0,0.25,0.5,0.75)")
     ap.add_argument("--jitter", type=float, default=0.0,
                     help="segmentation noise: each frame's boundary moved by a smooth random "
                          "offset of this rms, mm (`phantom --jitter`; correlation length 5 mm)")
@@ -188,6 +196,7 @@ def main() -> None:
                     help="boundary voxel centres given to Deformetrica, at most (random "
                          "subset; all of a liver's take it minutes per pair)")
     args = ap.parse_args()
+    offsets = [float(v) for v in args.grid_offsets.split(",")]
     labels, affine = frog_labels("the benchmark")
     torch.set_num_threads(args.threads)
     cfg = config.load(args.config)
@@ -207,62 +216,83 @@ def main() -> None:
         for motion in args.motions.split(","):
             n = 3 if motion == "still" else args.frames
             known = phantom.organ_motion(mask, mask_affine, motion, n, 2 * (n - 1))
-            frames, out_affine = phantom.moving_frames(
-                mask, mask_affine, known,
-                grid_affine=None if args.own_grid else lattice(grid), jitter_mm=args.jitter)
-            with tempfile.TemporaryDirectory() as tmp:
-                tmp = Path(tmp)
-                nib.save(nib.Nifti1Image(frames, out_affine), str(tmp / "seq.nii.gz"))
-                write_stage(tmp / "truth.h5", "phantom_truth",
-                            {**known.to_arrays(), "affine": out_affine}, config={},
-                            sources=[tmp / "seq.nii.gz"])
-                started = time.perf_counter()
-                pipeline.track_stage(tmp / "seq.nii.gz", tmp / "track.h5", cfg, None, None, None,
-                                     False, False)
-                total = time.perf_counter() - started
-                tr = read_stage(tmp / "track.h5", "track")
-                traj = tr["trajectories"]
-                truth = known.trajectories(traj[0])
-                err = np.linalg.norm(traj - truth, axis=-1)
-                worst = int(err.mean(1).argmax())
-                peak = n - 1
-                still = np.linalg.norm(truth[peak] - traj[0], axis=-1).mean()
-                # per frame in a long run: frame 1 also pays a process's start-up, shown apart
-                per_frame = tr["diagnostics/seconds"][1:]
-                steady = float(np.median(per_frame[1:] if len(per_frame) > 1 else per_frame))
-                row = (f"| {organ} ({grid}) | {motion} | {still:.2f} | "
-                       f"{err.mean(1).max():.3f} / {err.max():.2f} | "
-                       f"{tr['error'][worst]:.3f} | {steady:.2f} |")
-                targets = list(range(1, n)) if args.ants_frames == "all" else [peak]
-                peers = {"frame_0": frames[..., 0], "targets": np.array(targets),
-                         "affine": out_affine, "points": traj[0],
-                         **{f"frame_{t}": frames[..., t] for t in targets}}
-                for python, script, arrays in (
-                        (args.ants, "ants_pairs.py", peers),
-                        (args.deformetrica, "deformetrica_pairs.py", {
-                            "source": traj[0], "kernel_width": 8.0, "time_points": 15,
-                            "max_iterations": 100,
-                            "target_1": subsample(boundary_voxel_centres(
-                                frames[..., peak] > 0, out_affine), args.deformetrica_points)})):
-                    if python is None or (motion == "still" and not args.jitter):
-                        row += " – |"
-                        continue
-                    runs = args.ants_runs if script == "ants_pairs.py" else 1
-                    scored = targets if script == "ants_pairs.py" else [peak]
-                    results = []  # (worst-frame mean, max, mean seconds a pair) of each run
-                    for _ in range(runs):
-                        moved, seconds = run_peer(python, script, arrays, tmp, args.threads)
-                        # the scored pairs are the last rows (Deformetrica's first is frame 0)
-                        moved, seconds = moved[-len(scored):], seconds[-len(scored):]
-                        e = np.linalg.norm(moved - truth[scored], axis=-1)  # (K, N)
-                        results.append((e.mean(1).max(), e.max(), float(np.mean(seconds))))
-                    results.sort()
-                    mean, most, seconds = results[(len(results) - 1) // 2]  # the median run
-                    spread = (f" [{results[0][0]:.3f}-{results[-1][0]:.3f}]" if runs > 1
-                              else "")
-                    row += f" {mean:.3f}{spread} / {most:.2f} ({seconds:.1f} s) |"
-                print(row + f"  <!-- total {total:.1f} s, frame 1 {per_frame[0]:.2f} s, "
-                      f"peak-frame ours {err[peak].mean():.3f} -->", flush=True)
+            # ours by its worst frame and at the peak, ANTs as its column scores it
+            worst_by_offset = {"ours": [], "ours at the peak": [], "ANTs": []}
+            for offset in offsets:
+                frames, out_affine = phantom.moving_frames(
+                    mask, mask_affine, known, grid_affine=None if args.own_grid else lattice(grid),
+                    jitter_mm=args.jitter, grid_offset=offset)
+                where = f"{grid}, offset {offset:g}" if len(offsets) > 1 else grid
+                bench_case(args, cfg, organ, motion, where, n, known, frames, out_affine,
+                           worst_by_offset)
+            if len(offsets) > 1:
+                summary = "; ".join(
+                    f"{who} {np.median(v):.3f} [{min(v):.3f}-{max(v):.3f}]"
+                    for who, v in worst_by_offset.items() if v)
+                print(f"<!-- {organ} {motion} over offsets {args.grid_offsets}, mean vertex "
+                      f"error, median [range]: {summary} -->", flush=True)
+
+
+def bench_case(args, cfg: dict, organ: str, motion: str, where: str, n: int, known,
+               frames: np.ndarray, out_affine: np.ndarray, worst_by_offset: dict) -> None:
+    """One table row: ours and the peers on one sequence of known motion."""
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        nib.save(nib.Nifti1Image(frames, out_affine), str(tmp / "seq.nii.gz"))
+        write_stage(tmp / "truth.h5", "phantom_truth",
+                    {**known.to_arrays(), "affine": out_affine}, config={},
+                    sources=[tmp / "seq.nii.gz"])
+        started = time.perf_counter()
+        pipeline.track_stage(tmp / "seq.nii.gz", tmp / "track.h5", cfg, None, None, None,
+                             False, False)
+        total = time.perf_counter() - started
+        tr = read_stage(tmp / "track.h5", "track")
+        traj = tr["trajectories"]
+        truth = known.trajectories(traj[0])
+        err = np.linalg.norm(traj - truth, axis=-1)
+        worst = int(err.mean(1).argmax())
+        peak = n - 1
+        still = np.linalg.norm(truth[peak] - traj[0], axis=-1).mean()
+        # per frame in a long run: frame 1 also pays a process's start-up, shown apart
+        per_frame = tr["diagnostics/seconds"][1:]
+        steady = float(np.median(per_frame[1:] if len(per_frame) > 1 else per_frame))
+        worst_by_offset["ours"].append(float(err.mean(1).max()))
+        worst_by_offset["ours at the peak"].append(float(err[peak].mean()))
+        row = (f"| {organ} ({where}) | {motion} | {still:.2f} | "
+               f"{err.mean(1).max():.3f} / {err.max():.2f} | "
+               f"{tr['error'][worst]:.3f} | {steady:.2f} |")
+        targets = list(range(1, n)) if args.ants_frames == "all" else [peak]
+        peers = {"frame_0": frames[..., 0], "targets": np.array(targets),
+                 "affine": out_affine, "points": traj[0],
+                 **{f"frame_{t}": frames[..., t] for t in targets}}
+        for python, script, arrays in (
+                (args.ants, "ants_pairs.py", peers),
+                (args.deformetrica, "deformetrica_pairs.py", {
+                    "source": traj[0], "kernel_width": 8.0, "time_points": 15,
+                    "max_iterations": 100,
+                    "target_1": subsample(boundary_voxel_centres(
+                        frames[..., peak] > 0, out_affine), args.deformetrica_points)})):
+            if python is None or (motion == "still" and not args.jitter):
+                row += " – |"
+                continue
+            runs = args.ants_runs if script == "ants_pairs.py" else 1
+            scored = targets if script == "ants_pairs.py" else [peak]
+            results = []  # (worst-frame mean, max, mean seconds a pair) of each run
+            for _ in range(runs):
+                moved, seconds = run_peer(python, script, arrays, tmp, args.threads)
+                # the scored pairs are the last rows (Deformetrica's first is frame 0)
+                moved, seconds = moved[-len(scored):], seconds[-len(scored):]
+                e = np.linalg.norm(moved - truth[scored], axis=-1)  # (K, N)
+                results.append((e.mean(1).max(), e.max(), float(np.mean(seconds))))
+            results.sort()
+            mean, most, seconds = results[(len(results) - 1) // 2]  # the median run
+            if script == "ants_pairs.py":
+                worst_by_offset["ANTs"].append(float(mean))
+            spread = (f" [{results[0][0]:.3f}-{results[-1][0]:.3f}]" if runs > 1
+                      else "")
+            row += f" {mean:.3f}{spread} / {most:.2f} ({seconds:.1f} s) |"
+        print(row + f"  <!-- total {total:.1f} s, frame 1 {per_frame[0]:.2f} s, "
+              f"peak-frame ours {err[peak].mean():.3f} -->", flush=True)
 
 
 if __name__ == "__main__":

@@ -260,3 +260,52 @@ def test_a_phantom_converted_to_another_format_keeps_its_truth(tmp_path):
     path = tmp_path / "changed.nii.gz"
     with pytest.raises(BadInput, match="another sequence"):
         read_truth(tmp_path / "truth.h5", path, sha256(path), "changed")
+
+
+def test_the_frames_can_lie_on_the_masks_voxels_moved_by_part_of_a_voxel(tmp_path):
+    """`phantom --from --grid-offset 0.5`: the frames' lattice is the mask's own moved by half
+    a voxel along every axis, the truth still carries frame 0's surface onto each frame's
+    within a voxel, frame 0 is no longer the mask itself, and the truth file carries the
+    moved lattice."""
+    import nibabel as nib
+    from click.testing import CliRunner
+
+    from bladder4d.cli import main
+    from bladder4d.mesh.surface import finer_grid, solid_surface
+
+    h = np.array([1.0, 1.0, 3.0])
+    n = np.array([40, 40, 14])
+    centres = (np.indices(n).reshape(3, -1).T + 0.5) * h - n * h / 2
+    organ = ((centres**2).sum(1) <= 10.0**2).reshape(n)
+    affine = np.diag([*h, 1.0])
+    affine[:3, 3] = h / 2 - n * h / 2
+    known = phantom.organ_motion(organ, affine, "large", 3, 4)
+    frames = {offset: phantom.moving_frames(organ, affine, known, grid_offset=offset)
+              for offset in (0.0, 0.5)}
+    ijk = np.linalg.solve(frames[0.0][1], frames[0.5][1][:, 3])[:3]
+    assert np.allclose(ijk % 1, 0.5)  # the lattice moved by half a voxel, crop aside
+    assert np.allclose(frames[0.5][1][:3, :3], affine[:3, :3])
+    seq, out_affine = frames[0.5]
+    # the surfaces as tracking sees them: interpolated between the slices
+    v0, _ = solid_surface(*finer_grid(seq[..., 0] > 0, out_affine), 0.5)
+    mapped = known.forward(v0, 2)
+    surface = TriangleSurface(*solid_surface(*finer_grid(seq[..., 2] > 0, out_affine), 0.5))
+    assert surface.distance(mapped).mean() <= 0.25 * h.mean()
+    assert surface.distance(mapped).max() <= h.max()  # one thick slice
+    assert np.linalg.norm(mapped - v0, axis=1).max() > 3.0  # not the identity
+    assert int(frames[0.0][0][..., 0].sum()) == int(organ.sum())  # the mask's own voxels
+    assert int(seq[..., 0].sum()) != int(organ.sum())
+
+    nib.save(nib.Nifti1Image(organ.astype(np.uint8), affine), str(tmp_path / "organ.nii.gz"))
+    result = CliRunner().invoke(main, ["phantom", str(tmp_path / "seq.nii.gz"), "--from",
+                                       str(tmp_path / "organ.nii.gz"), "--motion", "large",
+                                       "--frames", "3", "--period", "4", "--grid-offset", "0.5",
+                                       "-q"])
+    assert result.exit_code == 0, result.output
+    truth = read_stage(tmp_path / "seq_truth.h5", "phantom_truth")
+    assert np.allclose(truth["affine"], out_affine)
+    assert np.array_equal(open_sequence(tmp_path / "seq.nii.gz").frame(2), seq[..., 2] > 0)
+    refused = CliRunner().invoke(main, ["phantom", str(tmp_path / "x.nii.gz"), "--from",
+                                        str(tmp_path / "organ.nii.gz"), "--grid-offset", "1"])
+    assert refused.exit_code == 2 and "--grid-offset" in refused.output
+    assert not (tmp_path / "x.nii.gz").exists()

@@ -22,7 +22,8 @@ def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = 
     mask, frame 0 of it, or ``label`` of a label map): that organ moved by the ``motion``
     preset of :data:`bladder4d.phantom.MOTIONS`, on the source's own grid (cropped to the
     organ's reach), for ``[phantom]`` frames and period. Both get the segmentation noise of
-    ``[phantom]`` (``jitter`` mm of smooth boundary offset, ``noise`` voxel flips).
+    ``[phantom]`` (``jitter`` mm of smooth boundary offset, ``noise`` voxel flips); the
+    source's frames lie on its voxels moved by ``grid_offset`` of a voxel along each axis.
     """
     p = config["phantom"]
     check_outputs([output, truth], [source])
@@ -41,7 +42,7 @@ def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = 
         known = phantom_mod.organ_motion(solid, seq.affine, motion, p["frames"], p["period"])
         frames, affine = phantom_mod.moving_frames(
             solid, seq.affine, known, jitter_mm=p["jitter"], jitter_length_mm=p["jitter_length"],
-            flips=p["noise"], seed=p["seed"])
+            flips=p["noise"], seed=p["seed"], grid_offset=p["grid_offset"])
         sources = [source, output]
     img = nib.Nifti1Image(frames, affine)
     img.header.set_xyzt_units("mm", "sec")
