@@ -308,4 +308,8 @@ def test_the_frames_can_lie_on_the_masks_voxels_moved_by_part_of_a_voxel(tmp_pat
     refused = CliRunner().invoke(main, ["phantom", str(tmp_path / "x.nii.gz"), "--from",
                                         str(tmp_path / "organ.nii.gz"), "--grid-offset", "1"])
     assert refused.exit_code == 2 and "--grid-offset" in refused.output
+    built_in = CliRunner().invoke(main, ["phantom", str(tmp_path / "x.nii.gz"),
+                                         "--grid-offset", "0.5"])
+    assert built_in.exit_code == 1 and "--from" in built_in.output
+    assert len(built_in.output.strip().splitlines()) == 1
     assert not (tmp_path / "x.nii.gz").exists()

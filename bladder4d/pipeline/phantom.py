@@ -30,6 +30,9 @@ def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = 
     if Path(output).resolve() == Path(truth).resolve():
         raise BadInput(f"{truth}: the truth file would overwrite the sequence; give --truth")
     if source is None:
+        if p["grid_offset"]:
+            raise BadInput("--grid-offset moves the frames of --from MASK; the built-in "
+                           "phantom is drawn on its own grid")
         if min(p["shape"]) < 16:
             raise BadInput("phantom: need a grid of at least 16 voxels a side")
         frames, affine, known = phantom_mod.make_frames(p)
