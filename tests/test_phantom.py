@@ -128,18 +128,24 @@ def test_drift_is_rigid_and_push_is_local():
     assert shift[across].max() < 0.5  # far from the push, nothing moves
 
 
+def _ball_on_slices() -> tuple[np.ndarray, np.ndarray]:
+    """A ball of radius 10 mm centred at the origin, as a mask of 1 x 1 x 3 mm voxels
+    (40 x 40 x 14) and its (4, 4) affine."""
+    h = np.array([1.0, 1.0, 3.0])
+    n = np.array([40, 40, 14])
+    centres = (np.indices(n).reshape(3, -1).T + 0.5) * h - n * h / 2
+    affine = np.diag([*h, 1.0])
+    affine[:3, 3] = h / 2 - n * h / 2
+    return ((centres**2).sum(1) <= 10.0**2).reshape(n), affine
+
+
 def test_a_mask_on_thick_slices_moves_across_them_in_its_frames():
     """`phantom --from` of a ball on its own 1 x 1 x 3 mm grid, drifting 5 mm along the
     slices' normal in 9 frames: with the source's surface interpolated between its slices,
     the frames' centroids follow the drift across the slices within 0.35 mm on average
     (without: the ball's staircase of whole slices moves in the frames only where a terrace
     passes a slice centre); frame 0 is the mask itself."""
-    h = np.array([1.0, 1.0, 3.0])
-    n = np.array([40, 40, 14])
-    centres = (np.indices(n).reshape(3, -1).T + 0.5) * h - n * h / 2
-    organ = ((centres**2).sum(1) <= 10.0**2).reshape(n)
-    affine = np.diag([*h, 1.0])
-    affine[:3, 3] = h / 2 - n * h / 2
+    organ, affine = _ball_on_slices()
     known = phantom.organ_motion(organ, affine, "drift", 9, 16)
     miss = {}
     for ratio in (2.0, 0.0):
@@ -273,12 +279,8 @@ def test_the_frames_can_lie_on_the_masks_voxels_moved_by_part_of_a_voxel(tmp_pat
     from bladder4d.cli import main
     from bladder4d.mesh.surface import finer_grid, solid_surface
 
+    organ, affine = _ball_on_slices()
     h = np.array([1.0, 1.0, 3.0])
-    n = np.array([40, 40, 14])
-    centres = (np.indices(n).reshape(3, -1).T + 0.5) * h - n * h / 2
-    organ = ((centres**2).sum(1) <= 10.0**2).reshape(n)
-    affine = np.diag([*h, 1.0])
-    affine[:3, 3] = h / 2 - n * h / 2
     known = phantom.organ_motion(organ, affine, "large", 3, 4)
     frames = {offset: phantom.moving_frames(organ, affine, known, grid_offset=offset)
               for offset in (0.0, 0.5)}
