@@ -301,11 +301,17 @@ def test_the_frames_can_lie_on_the_masks_voxels_moved_by_part_of_a_voxel(tmp_pat
     nib.save(nib.Nifti1Image(organ.astype(np.uint8), affine), str(tmp_path / "organ.nii.gz"))
     result = CliRunner().invoke(main, ["phantom", str(tmp_path / "seq.nii.gz"), "--from",
                                        str(tmp_path / "organ.nii.gz"), "--motion", "large",
-                                       "--frames", "3", "--period", "4", "--grid-offset", "0.5",
-                                       "-q"])
+                                       "--frames", "3", "--period", "4", "--grid-offset", "0.5"])
     assert result.exit_code == 0, result.output
+    assert "--grid-offset" not in result.output
     truth = read_stage(tmp_path / "seq_truth.h5", "phantom_truth")
     assert np.allclose(truth["affine"], out_affine)
+    # on these 3 mm slices, without an offset: said to flatter the tracking, in one line
+    plain = CliRunner().invoke(main, ["phantom", str(tmp_path / "plain.nii.gz"), "--from",
+                                      str(tmp_path / "organ.nii.gz"), "--frames", "2"])
+    assert plain.exit_code == 0, plain.output
+    said = [line for line in plain.output.splitlines() if "--grid-offset" in line]
+    assert len(said) == 1 and "frame 0 gives the mask back" in said[0]
     assert np.array_equal(open_sequence(tmp_path / "seq.nii.gz").frame(2), seq[..., 2] > 0)
     refused = CliRunner().invoke(main, ["phantom", str(tmp_path / "x.nii.gz"), "--from",
                                         str(tmp_path / "organ.nii.gz"), "--grid-offset", "1"])

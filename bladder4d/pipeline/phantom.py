@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import nibabel as nib
+import numpy as np
 
 from bladder4d import phantom as phantom_mod
 from bladder4d.errors import BadInput
 from bladder4d.io import atomic_path, open_sequence, write_stage
 from bladder4d.io.nifti import mask_digest
+from bladder4d.mesh.surface import finer_split
 from bladder4d.pipeline.common import check_outputs
 from bladder4d.pipeline.mesh import organ_of_frame
+
+log = logging.getLogger("bladder4d")
 
 
 def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = None,
@@ -47,6 +52,15 @@ def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = 
             solid, seq.affine, known, jitter_mm=p["jitter"], jitter_length_mm=p["jitter_length"],
             flips=p["noise"], seed=p["seed"], grid_offset=p["grid_offset"])
         sources = [source, output]
+        if not p["grid_offset"] and (finer_split(seq.spacing, 2.0) > 1).any():
+            # frame 0 then gives the mask back, whose contour is the source's own, without
+            # the resampling that every later frame, and every frame of a real scan, goes
+            # through (docs/accuracy.md, *Where the slices fall on the organ*)
+            log.warning("%s: on slices of %.3g mm against %.3g mm pixels, frame 0 gives the "
+                        "mask back, where tracking scores better than on frames placed elsewhere "
+                        "on the slices (by a median 16 %% on 5 mm slices): score --grid-offset "
+                        "0.25, 0.5 and 0.75 too", source, float(np.max(seq.spacing)),
+                        float(np.min(seq.spacing)))
     img = nib.Nifti1Image(frames, affine)
     img.header.set_xyzt_units("mm", "sec")
     img.header["pixdim"][4] = p["frame_interval"]
