@@ -303,7 +303,7 @@ def test_the_frames_can_lie_on_the_masks_voxels_moved_by_part_of_a_voxel(tmp_pat
                                        str(tmp_path / "organ.nii.gz"), "--motion", "large",
                                        "--frames", "3", "--period", "4", "--grid-offset", "0.5"])
     assert result.exit_code == 0, result.output
-    assert "--grid-offset" not in result.output
+    assert "--grid-offset" not in result.output and "grid_offset: 0.5" in result.output
     truth = read_stage(tmp_path / "seq_truth.h5", "phantom_truth")
     assert np.allclose(truth["affine"], out_affine)
     # on these 3 mm slices, without an offset: said to flatter the tracking, in one line

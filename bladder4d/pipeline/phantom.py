@@ -82,4 +82,5 @@ def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = 
                 attrs={"motion": motion if source is not None else "phantom",
                        "masks_sha256": masks})
     return {"output": str(output), "truth": str(truth), "frames": int(p["frames"]),
-            "shape": list(frames.shape[:3]), "voxels_frame0": int(frames[..., 0].sum())}
+            "shape": list(frames.shape[:3]), "voxels_frame0": int(frames[..., 0].sum()),
+            **({"grid_offset": float(p["grid_offset"])} if source is not None else {})}
