@@ -254,6 +254,10 @@ def organ_motion(mask: np.ndarray, affine: np.ndarray, preset: str, frames: int,
                   drift)
 
 
+# a source axis whose voxels are longer than this many times its smallest side is a thick
+# slice: the source is interpolated between such slices before it is moved
+THICK_SLICES = 2.0
+
 # the voxels of a frame are first placed to this many mm (the push's inverse converging to
 # it), and those whose smoothed-mask value lies within _BAND of neither 0 nor 1 again to
 # 1e-7 mm: the others are beyond the Gaussian's reach of the surface, where a 0.01 mm
@@ -266,7 +270,7 @@ def moving_frames(mask: np.ndarray, affine: np.ndarray, motion: Motion, *,
                   grid_affine: np.ndarray | None = None, smoothing_mm: float = 0.7,
                   margin_mm: float = 6.0, jitter_mm: float = 0.0,
                   jitter_length_mm: float = 5.0, flips: float = 0.0,
-                  seed: int = 0, resample_ratio: float = 2.0,
+                  seed: int = 0, resample_ratio: float = THICK_SLICES,
                   grid_offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Rasterise ``mask`` (X, Y, Z) on ``affine`` moved by every frame of ``motion``.
 

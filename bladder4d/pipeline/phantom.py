@@ -52,7 +52,7 @@ def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = 
             solid, seq.affine, known, jitter_mm=p["jitter"], jitter_length_mm=p["jitter_length"],
             flips=p["noise"], seed=p["seed"], grid_offset=p["grid_offset"])
         sources = [source, output]
-        if not p["grid_offset"] and (finer_split(seq.spacing, 2.0) > 1).any():
+        if not p["grid_offset"] and (finer_split(seq.spacing, phantom_mod.THICK_SLICES) > 1).any():
             # frame 0 then gives the mask back, whose contour is the source's own, without
             # the resampling that every later frame, and every frame of a real scan, goes
             # through (docs/accuracy.md, *Where the slices fall on the organ*)
