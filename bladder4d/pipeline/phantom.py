@@ -58,7 +58,7 @@ def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = 
             # through (docs/accuracy.md, *Where the slices fall on the organ*)
             log.warning("%s: on slices of %.3g mm against %.3g mm pixels, frame 0 gives the "
                         "mask back, where tracking scores better than on frames placed "
-                        "elsewhere on the slices (by a median 16-22 %% on 4-5 mm slices): "
+                        "elsewhere on the slices (by a median 10-22 %% on 3-5 mm slices): "
                         "score --grid-offset 0.25, 0.5 and 0.75 too", source,
                         float(np.max(seq.spacing)), float(np.min(seq.spacing)))
     img = nib.Nifti1Image(frames, affine)
