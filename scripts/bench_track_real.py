@@ -223,8 +223,10 @@ def main() -> None:
                     mask, mask_affine, known, grid_affine=None if args.own_grid else lattice(grid),
                     jitter_mm=args.jitter, grid_offset=offset)
                 where = f"{grid}, offset {offset:g}" if len(offsets) > 1 else grid
-                bench_case(args, cfg, organ, motion, where, n, known, frames, out_affine,
-                           worst_by_offset)
+                figures = bench_case(args, cfg, organ, motion, where, n, known, frames,
+                                     out_affine)
+                for who, value in figures.items():
+                    worst_by_offset[who].append(value)
             if len(offsets) > 1:
                 summary = "; ".join(
                     f"{who} {np.median(v):.3f} [{min(v):.3f}-{max(v):.3f}]"
@@ -234,8 +236,10 @@ def main() -> None:
 
 
 def bench_case(args, cfg: dict, organ: str, motion: str, where: str, n: int, known,
-               frames: np.ndarray, out_affine: np.ndarray, worst_by_offset: dict) -> None:
-    """One table row: ours and the peers on one sequence of known motion."""
+               frames: np.ndarray, out_affine: np.ndarray) -> dict[str, float]:
+    """One table row: ours and the peers on one sequence of known motion. Returns the mean
+    vertex errors (mm) of ours by its worst frame and at the peak, and of ANTs' median run
+    where it ran."""
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         nib.save(nib.Nifti1Image(frames, out_affine), str(tmp / "seq.nii.gz"))
@@ -256,8 +260,7 @@ def bench_case(args, cfg: dict, organ: str, motion: str, where: str, n: int, kno
         # per frame in a long run: frame 1 also pays a process's start-up, shown apart
         per_frame = tr["diagnostics/seconds"][1:]
         steady = float(np.median(per_frame[1:] if len(per_frame) > 1 else per_frame))
-        worst_by_offset["ours"].append(float(err.mean(1).max()))
-        worst_by_offset["ours at the peak"].append(float(err[peak].mean()))
+        figures = {"ours": float(err.mean(1).max()), "ours at the peak": float(err[peak].mean())}
         row = (f"| {organ} ({where}) | {motion} | {still:.2f} | "
                f"{err.mean(1).max():.3f} / {err.max():.2f} | "
                f"{tr['error'][worst]:.3f} | {steady:.2f} |")
@@ -287,12 +290,13 @@ def bench_case(args, cfg: dict, organ: str, motion: str, where: str, n: int, kno
             results.sort()
             mean, most, seconds = results[(len(results) - 1) // 2]  # the median run
             if script == "ants_pairs.py":
-                worst_by_offset["ANTs"].append(float(mean))
+                figures["ANTs"] = float(mean)
             spread = (f" [{results[0][0]:.3f}-{results[-1][0]:.3f}]" if runs > 1
                       else "")
             row += f" {mean:.3f}{spread} / {most:.2f} ({seconds:.1f} s) |"
         print(row + f"  <!-- total {total:.1f} s, frame 1 {per_frame[0]:.2f} s, "
               f"peak-frame ours {err[peak].mean():.3f} -->", flush=True)
+    return figures
 
 
 if __name__ == "__main__":
