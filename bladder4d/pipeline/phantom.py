@@ -47,20 +47,21 @@ def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = 
             raise BadInput(f"--motion {motion}: choose from {', '.join(phantom_mod.MOTIONS)}")
         seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
         solid, _, _ = organ_of_frame(seq, config, 0, source)
-        known = phantom_mod.organ_motion(solid, seq.affine, motion, p["frames"], p["period"])
-        frames, affine = phantom_mod.moving_frames(
-            solid, seq.affine, known, jitter_mm=p["jitter"], jitter_length_mm=p["jitter_length"],
-            flips=p["noise"], seed=p["seed"], grid_offset=p["grid_offset"])
-        sources = [source, output]
         if not p["grid_offset"] and (finer_split(seq.spacing, phantom_mod.THICK_SLICES) > 1).any():
-            # frame 0 then gives the mask back, whose contour is the source's own, without
-            # the resampling that every later frame, and every frame of a real scan, goes
-            # through (docs/accuracy.md, *Where the slices fall on the organ*)
+            # said before the frames are drawn (minutes for a large organ): frame 0 then
+            # gives the mask back, whose contour is the source's own, without the resampling
+            # that every later frame, and every frame of a real scan, goes through
+            # (docs/accuracy.md, *Where the slices fall on the organ*)
             log.warning("%s: on slices of %.3g mm against %.3g mm pixels, frame 0 gives the "
                         "mask back, where tracking scores better than on frames placed "
                         "elsewhere on the slices (by a median 10-22 %% on 3-5 mm slices): "
                         "score --grid-offset 0.25, 0.5 and 0.75 too", source,
                         float(np.max(seq.spacing)), float(np.min(seq.spacing)))
+        known = phantom_mod.organ_motion(solid, seq.affine, motion, p["frames"], p["period"])
+        frames, affine = phantom_mod.moving_frames(
+            solid, seq.affine, known, jitter_mm=p["jitter"], jitter_length_mm=p["jitter_length"],
+            flips=p["noise"], seed=p["seed"], grid_offset=p["grid_offset"])
+        sources = [source, output]
     img = nib.Nifti1Image(frames, affine)
     img.header.set_xyzt_units("mm", "sec")
     img.header["pixdim"][4] = p["frame_interval"]
