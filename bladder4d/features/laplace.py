@@ -163,9 +163,9 @@ def _pcg(fixed, values, spacing, init, tol, max_iter, preconditioner) -> Laplace
     free = (~fixed).to(init.dtype)
     operator = _Operator(free, spacing)
     boundary = values * fixed.to(init.dtype)
-    b = torch.zeros_like(init)
-    b[1:-1, 1:-1, 1:-1] = neighbour_sum(boundary, spacing)
-    b *= free
+    # b = the fixed neighbours' pull on the free voxels; boundary vanishes on the free
+    # voxels, so that A boundary is exactly -b there (one pass in place, no temporaries)
+    b = operator(boundary).neg()
     precondition = preconditioner(free) if preconditioner else None
     x = init * free
     r = b - operator(x)
