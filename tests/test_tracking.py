@@ -523,6 +523,31 @@ def test_a_sequence_that_comes_back_to_rest_returns_the_vertices(tmp_path):
     assert moved > 1.0  # it did move in between
 
 
+def test_a_handle_that_a_later_frame_alone_has_is_left_as_it_is(tmp_path):
+    """Later frames get the reference frame's repair and no other: a tunnel through one
+    frame's mask is not closed (a closing between thick slices can move the target by mm),
+    and the mesh stays on the organ there."""
+    import nibabel as nib
+
+    from tests.conftest import ball, quick_config
+    from tests.test_mesh import _euler
+
+    organ = ball(40, 14.0)
+    tunnel = organ.copy()
+    tunnel[19:21, 19:21, :] = False  # a handle: genus 1
+    assert _euler(tunnel) == 0
+    frames = np.stack([organ, tunnel, organ], -1).astype(np.uint8)
+    nib.save(nib.Nifti1Image(frames, np.eye(4)), str(tmp_path / "seq.nii.gz"))
+    pipeline.track_stage(tmp_path / "seq.nii.gz", tmp_path / "t.h5", quick_config(), None,
+                         None, None, False, False)
+    stored = read_stage(tmp_path / "t.h5", "track")
+    assert list(stored["diagnostics/repair_voxels"]) == [0, 0, 0]
+    traj = stored["trajectories"]
+    assert stored["error"][1] <= 0.5  # half a voxel from frame 1's own surface
+    assert np.linalg.norm(traj[1] - traj[0], axis=1).mean() <= 0.5
+    assert np.linalg.norm(traj[2] - traj[0], axis=1).mean() <= 0.05  # back at rest
+
+
 def test_a_frame_whose_segmentation_failed_is_named(tmp_path, caplog):
     """A frame with only part of the organ segmented is tracked onto what it shows; the volume
     jump into and out of it is named in a warning."""
@@ -625,9 +650,8 @@ def test_an_organ_small_for_its_slices_is_named(tmp_path, caplog):
 
 
 def test_a_resumed_run_repairs_its_frames_as_an_uninterrupted_one(tmp_path):
-    """Frames of a thick-slice kidney need closings of their own; a resumed run must give
-    them the same repair (the first frame's tried first, closings only) as a run that was
-    not interrupted."""
+    """A resumed run of a thick-slice kidney cleans its frames as a run that was not
+    interrupted: the reference frame is cleaned first, and the later frames get its repair."""
     import sys
     from pathlib import Path
 

@@ -172,11 +172,11 @@ def repair_topology(
     the change cap: the frames of a sequence then get the same repair as the frame the mesh
     was made from (consistent surfaces, one morphology instead of a search). ``operations``:
     the candidates (closing only adds voxels: it fills tunnels but never cuts the organ's
-    thin parts away). ``lumen``: where ``solid`` is a wall around a lumen, the solid with its
-    lumen filled (:func:`wall_lumen`). A wall is filled, genus 0 or not, by closings of
-    growing radius from none, each followed by :func:`slice_holes_filled`, until genus 0, in
-    modes ``auto`` and ``sphere``. Returns the mask and
-    a record: Euler characteristic before/after, voxels changed, the operation and its
+    thin parts away; none: the solid is returned as it is). ``lumen``: where ``solid`` is a
+    wall around a lumen, the solid with its lumen filled (:func:`wall_lumen`). A wall is
+    filled, genus 0 or not, by closings of growing radius from none, each followed by
+    :func:`slice_holes_filled`, until genus 0, in modes ``auto`` and ``sphere``. Returns
+    the mask and a record: Euler characteristic before/after, voxels changed, the operation and its
     radius (mm), the largest change (mm from the original surface). Raises BadInput in mode
     ``sphere``, or for a wall, when no candidate reaches genus 0.
     """
@@ -188,7 +188,7 @@ def repair_topology(
               "largest_change_mm": 0.0, "lumen_voxels": 0}
     spacing = voxel_sizes(affine)
     wall = lumen is not None
-    if mode == "keep" or (before >= 2 and not wall):
+    if mode == "keep" or (before >= 2 and not wall) or not operations:
         return solid, record
     # a wall around a lumen is meshed as the organ it bounds: its lumen filled, genus 0
     organ = lumen if wall else solid  # what the change is counted against

@@ -198,17 +198,21 @@ class _FrameTargets:
 
     def clean(self, t: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], int]:
         """Frame ``t`` cleaned as the mesh was made (one component): every frame gets the
-        reference frame's repair, needed or not, so that all targets are processed alike;
-        a frame that still has handles is closed further but never opened (an opening cuts
-        thin parts of the organ away, which moves the target far more than a tunnel does;
-        the attachment does not need genus 0). Returns (solid, surface, voxels changed)."""
+        reference frame's repair, needed or not, so that all targets are processed alike,
+        and no other: a handle that a later frame alone has is left as it is. The
+        attachment does not need genus 0, and a further repair moves the target more than
+        the handle does: an opening cuts thin parts of the organ away, and the closing that
+        fills a handle between two thick slices can reach mm from the surface (measured
+        on real organs under known motion; docs/choices.md). Returns (solid, surface,
+        voxels changed)."""
         options = {**self.options, "name": f"{self.seq.name} frame {t}",
                    "always": self.first_repair,
-                   "operations": ("closing",) if self.first_repair else MORPHOLOGY}
+                   "operations": () if self.first_repair else MORPHOLOGY}
         try:
             solid, surface, record = organ_surface(self.seq.frame(t), self.seq.affine,
                                                    topology=self.topology, **options)
-        except BadInput:  # a frame that cannot be made genus 0: the attachment does not need it
+        except BadInput:  # a reference frame that cannot be made genus 0: the attachment
+            # does not need it
             solid, surface, record = organ_surface(self.seq.frame(t), self.seq.affine,
                                                    topology="auto", **options)
         if self.first_repair is None:
