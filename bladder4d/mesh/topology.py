@@ -126,16 +126,29 @@ def apply_repair(mask: np.ndarray, spacing: np.ndarray, operation: str,
     return _largest(morphology(mask, spacing, radius_mm, operation))
 
 
+def repaired_as(mask: np.ndarray, affine: np.ndarray, repair: tuple[str, float],
+                name: str = "mask") -> tuple[np.ndarray, int]:
+    """The largest component of ``mask`` (X, Y, Z) bool, cavities filled, with one given
+    ``repair`` (operation, radius mm; as :func:`apply_repair`, "none" for none) and no
+    search: a later frame of a sequence cleaned as its reference frame was, whatever its
+    own topology. On the organ's box. Returns the solid (same shape) and the voxels the
+    repair changed."""
+    solid = largest_component(mask, name)
+    operation, radius = repair
+    if not (operation == LUMEN or (operation in MORPHOLOGY and radius > 0)):
+        return solid, 0
+    box = bounding_box(solid, pad=1)  # a closing stays within the box
+    original = solid[box]
+    part = apply_repair(original, voxel_sizes(affine), operation, float(radius))
+    return _in_place(solid, box, part, original), int((part ^ original).sum())
+
+
 def fill_lumen(mask: np.ndarray, affine: np.ndarray, radius_mm: float,
                name: str = "mask") -> np.ndarray:
     """A frame of a wall as the organ it bounds: the largest component of ``mask``
     (X, Y, Z) bool, closed by ``radius_mm`` and its lumen filled (:data:`LUMEN`, the repair
     the mesh was made with), on the organ's box. Same shape as ``mask``."""
-    solid = largest_component(mask, name)
-    box = bounding_box(solid, pad=1)  # a closing stays within the box
-    out = np.zeros_like(solid)
-    out[box] = apply_repair(solid[box], voxel_sizes(affine), LUMEN, radius_mm)
-    return out
+    return repaired_as(mask, affine, (LUMEN, radius_mm), name)[0]
 
 
 def _largest(mask: np.ndarray) -> np.ndarray:

@@ -15,7 +15,7 @@ from bladder4d.geometry import SMALL_ORGAN_VOXELS, TriangleSurface, voxels_acros
 from bladder4d.io.nifti import Sequence, voxel_sizes
 from bladder4d.mesh import QuadMesh, inverted_faces
 from bladder4d.mesh.surface import border_voxels, finer_grid, finer_split, solid_surface
-from bladder4d.mesh.topology import MORPHOLOGY, organ_surface
+from bladder4d.mesh.topology import organ_surface, repaired_as
 from bladder4d.tracking.attachments import Target
 from bladder4d.tracking.register import grid_control_points, register, spread_vertices
 
@@ -196,31 +196,35 @@ class _FrameTargets:
                         "edge_length_mm": edge_length_mm}
         self.first_repair: tuple[str, float] | None = None  # the reference frame's repair
 
-    def clean(self, t: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], int]:
-        """Frame ``t`` cleaned as the mesh was made (one component): every frame gets the
-        reference frame's repair, needed or not, so that all targets are processed alike,
-        and no other: a handle that a later frame alone has is left as it is. The
-        attachment does not need genus 0, and a further repair moves the target more than
-        the handle does: an opening cuts thin parts of the organ away, and the closing that
-        fills a handle between two thick slices can reach mm from the surface (measured
-        on real organs under known motion; docs/choices.md). Returns (solid, surface,
-        voxels changed)."""
-        options = {**self.options, "name": f"{self.seq.name} frame {t}",
-                   "always": self.first_repair,
-                   "operations": () if self.first_repair else MORPHOLOGY}
+    def clean(self, t: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | None, int]:
+        """Frame ``t`` cleaned as the mesh was made (one component). The reference frame (the
+        first cleaned) is repaired as the mesh was; every later frame gets its repair, needed
+        or not, so that all targets are processed alike, and no other: a handle that a later
+        frame alone has is left as it is. The attachment does not need genus 0, and a
+        further repair moves the target more than the handle does: an opening cuts thin
+        parts of the organ away, and the closing that fills a handle between two thick
+        slices can reach mm from the surface (measured on real organs under known motion;
+        docs/choices.md). Returns (solid, the smoothed surface judged for the reference
+        frame's repair or None, voxels changed)."""
+        name = f"{self.seq.name} frame {t}"
+        if self.first_repair is not None:
+            solid, changed = repaired_as(self.seq.frame(t), self.seq.affine, self.first_repair,
+                                         name=name)
+            return solid, None, changed
+        options = {**self.options, "name": name}
         try:
             solid, surface, record = organ_surface(self.seq.frame(t), self.seq.affine,
                                                    topology=self.topology, **options)
-        except BadInput:  # a reference frame that cannot be made genus 0: the attachment
-            # does not need it
+        except BadInput:  # a frame that cannot be made genus 0: the attachment does not need it
             solid, surface, record = organ_surface(self.seq.frame(t), self.seq.affine,
                                                    topology="auto", **options)
-        if self.first_repair is None:
-            self.first_repair = (record["operation"], record["radius_mm"])
+        self.first_repair = (record["operation"], record["radius_mm"])
         return solid, surface, record["voxels_changed"]
 
-    def contour(self, solid: np.ndarray, surface: tuple[np.ndarray, np.ndarray]) -> list:
-        """A cleaned frame's targets, one per attachment level (centred mm)."""
+    def contour(self, solid: np.ndarray,
+                surface: tuple[np.ndarray, np.ndarray] | None) -> list:
+        """A cleaned frame's targets, one per attachment level (centred mm); ``surface``: its
+        smoothed surface where :meth:`clean` made it."""
         seq = self.seq
         if self.thick:
             fine, fine_affine = finer_grid(solid, seq.affine, max_ratio=self.resample_ratio)
@@ -229,7 +233,8 @@ class _FrameTargets:
                                         fine_sigma)
         else:
             verts, tris = (solid_surface(solid, seq.affine, self.smoothing_mm, self.step,
-                                         self.sigma) if self.own_contour else surface)
+                                         self.sigma) if self.own_contour or surface is None
+                           else surface)
         return Target.levels_from_surface(verts - self.centre, tris, self.dtype, self.device,
                                           self.cells)
 
