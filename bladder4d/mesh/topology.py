@@ -126,6 +126,16 @@ def apply_repair(mask: np.ndarray, spacing: np.ndarray, operation: str,
     return _largest(morphology(mask, spacing, radius_mm, operation))
 
 
+def _given_repair(part: np.ndarray, spacing: np.ndarray,
+                  repair: tuple[str, float]) -> np.ndarray:
+    """``part`` with ``repair`` (operation, radius mm: :func:`apply_repair`) applied, or
+    ``part`` itself where the repair is none (no operation, or a morphology of radius 0)."""
+    operation, radius = repair
+    if operation == LUMEN or (operation in MORPHOLOGY and radius > 0):
+        return apply_repair(part, spacing, operation, float(radius))
+    return part
+
+
 def repaired_as(mask: np.ndarray, affine: np.ndarray, repair: tuple[str, float],
                 name: str = "mask") -> tuple[np.ndarray, int]:
     """The largest component of ``mask`` (X, Y, Z) bool, cavities filled, with one given
@@ -134,13 +144,11 @@ def repaired_as(mask: np.ndarray, affine: np.ndarray, repair: tuple[str, float],
     own topology. On the organ's box. Returns the solid (same shape) and the voxels the
     repair changed."""
     solid = largest_component(mask, name)
-    operation, radius = repair
-    if not (operation == LUMEN or (operation in MORPHOLOGY and radius > 0)):
-        return solid, 0
     box = bounding_box(solid, pad=1)  # a closing stays within the box
     original = solid[box]
-    part = apply_repair(original, voxel_sizes(affine), operation, float(radius))
-    return _in_place(solid, box, part, original), int((part ^ original).sum())
+    part = _given_repair(original, voxel_sizes(affine), repair)
+    changed = 0 if part is original else int((part ^ original).sum())
+    return _in_place(solid, box, part, original), changed
 
 
 def fill_lumen(mask: np.ndarray, affine: np.ndarray, radius_mm: float,
@@ -185,11 +193,11 @@ def repair_topology(
     the change cap: the frames of a sequence then get the same repair as the frame the mesh
     was made from (consistent surfaces, one morphology instead of a search). ``operations``:
     the candidates (closing only adds voxels: it fills tunnels but never cuts the organ's
-    thin parts away; none: the solid is returned as it is). ``lumen``: where ``solid`` is a
-    wall around a lumen, the solid with its lumen filled (:func:`wall_lumen`). A wall is
-    filled, genus 0 or not, by closings of growing radius from none, each followed by
-    :func:`slice_holes_filled`, until genus 0, in modes ``auto`` and ``sphere``. Returns
-    the mask and a record: Euler characteristic before/after, voxels changed, the operation and its
+    thin parts away). ``lumen``: where ``solid`` is a wall around a lumen, the solid with its
+    lumen filled (:func:`wall_lumen`). A wall is filled, genus 0 or not, by closings of
+    growing radius from none, each followed by :func:`slice_holes_filled`, until genus 0, in
+    modes ``auto`` and ``sphere``. Returns the mask and
+    a record: Euler characteristic before/after, voxels changed, the operation and its
     radius (mm), the largest change (mm from the original surface). Raises BadInput in mode
     ``sphere``, or for a wall, when no candidate reaches genus 0.
     """
@@ -201,7 +209,7 @@ def repair_topology(
               "largest_change_mm": 0.0, "lumen_voxels": 0}
     spacing = voxel_sizes(affine)
     wall = lumen is not None
-    if mode == "keep" or (before >= 2 and not wall) or not operations:
+    if mode == "keep" or (before >= 2 and not wall):
         return solid, record
     # a wall around a lumen is meshed as the organ it bounds: its lumen filled, genus 0
     organ = lumen if wall else solid  # what the change is counted against
@@ -322,9 +330,8 @@ def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, 
         return euler_characteristic(*judged[-1][1])
 
     original = part
-    if (always is not None and topology != "keep"
-            and (always[0] == LUMEN or (always[0] in MORPHOLOGY and always[1] > 0))):
-        part = apply_repair(part, spacing, always[0], float(always[1]))
+    if always is not None and topology != "keep":
+        part = _given_repair(part, spacing, always)
     verts, tris = solid_surface(part, box_affine, smoothing_mm)
     before = euler_characteristic(verts, tris)
     # a wall is found on the frame a mesh is made from (the others get its repair: a frame
