@@ -299,7 +299,13 @@ def test_slice_holes_are_filled_as_slice_by_slice_fills():
 
 
 def test_a_wall_around_a_lumen_is_meshed_as_the_organ_it_bounds():
-    from bladder4d.mesh.topology import LUMEN, describe_repair, organ_solid, wall_lumen
+    from bladder4d.mesh.topology import (
+        LUMEN,
+        describe_repair,
+        organ_solid,
+        repaired_as,
+        wall_lumen,
+    )
     from tests.conftest import ball
 
     wall, organ = _porous_shell()
@@ -329,11 +335,11 @@ def test_a_wall_around_a_lumen_is_meshed_as_the_organ_it_bounds():
     solid, record = organ_solid(cup, np.eye(4), smoothing_mm=0.5, topology="auto",
                                 vertices=342)
     assert record["operation"] == LUMEN and (solid ^ ((r <= 11) & (g[2] <= 2))).sum() == 0
-    # a frame given the reference frame's lumen fill gets the same solid
-    solid, record = organ_solid(wall, np.eye(4), smoothing_mm=0.5, topology="sphere",
-                                vertices=342, always=(LUMEN, record["radius_mm"]),
-                                operations=("closing",))
-    assert record["operation"] == LUMEN and record["lumen_voxels"] > 0.5 * wall.sum()
+    # a later frame given the reference frame's lumen fill gets the same solid
+    filled, record = organ_solid(wall, np.eye(4), smoothing_mm=0.5, topology="sphere",
+                                 vertices=342)
+    later, changed = repaired_as(wall, np.eye(4), (LUMEN, record["radius_mm"]))
+    assert (later == filled).all() and changed == record["voxels_changed"] > 0
 
 
 @pytest.mark.parametrize("small_ball", [0, 10**6])  # distance transforms only / elements only
@@ -442,18 +448,10 @@ def test_every_soft_frog_organ_meshes_on_its_grid_and_on_oblique_thick_slices(
         assert record["surface_to_mesh_p95_mm"] <= record["mean_edge_mm"]
 
 
-def test_frames_are_repaired_as_the_reference_and_never_cut():
-    from bladder4d.mesh.topology import organ_solid
-    from tests.conftest import ball
+def test_a_thin_loop_handle_is_cut_and_a_later_frame_gets_the_same_cut():
+    from bladder4d.mesh.topology import organ_solid, repaired_as
 
     options = {"smoothing_mm": 0.5, "vertices": 342}
-    organ = ball(40, 14.0)
-    organ[19:21, 19:21, :] = False  # a tunnel
-    _, searched = organ_solid(organ, np.eye(4), topology="auto", **options)
-    # the reference frame's repair is tried first, and kept when it reaches genus 0
-    wider = ("closing", 2 * searched["radius_mm"])
-    solid, record = organ_solid(organ, np.eye(4), topology="auto", first=wider, **options)
-    assert record["radius_mm"] == wider[1] and record["euler_after"] == 2 == _euler(solid)
     # a thin loop handle outside a ball: an opening cuts it away, a closing cannot fill it
     g = np.indices((56, 56, 56)).astype(float) - 27.5
     loop = (np.sqrt((g[0] - 12) ** 2 + g[1] ** 2) - 12) ** 2 + g[2] ** 2 <= 2.0**2
@@ -461,33 +459,33 @@ def test_frames_are_repaired_as_the_reference_and_never_cut():
     assert _euler(handled) == 0
     cut, record = organ_solid(handled, np.eye(4), topology="sphere", **options)
     assert record["operation"] == "opening" and (cut & ~handled).sum() == 0
-    kept, record = organ_solid(handled, np.eye(4), topology="auto", operations=("closing",),
-                               **options)
-    assert record["operation"] == "none" and (kept == handled).all()
+    assert _euler(cut) == 2
+    later, changed = repaired_as(handled, np.eye(4), (record["operation"], record["radius_mm"]))
+    assert (later == cut).all() and changed == record["voxels_changed"]
+    # no repair: the frame as it is, its largest component
+    kept, changed = repaired_as(handled, np.eye(4), ("none", 0.0))
+    assert (kept == handled).all() and changed == 0
 
 
 def test_every_frame_gets_the_reference_frames_repair_needed_or_not():
     """A frame with no handle still gets the reference frame's closing (so that all targets
-    are processed alike), and a frame that still has one is closed further."""
-    from bladder4d.mesh.topology import organ_solid
+    are processed alike), and a frame with a handle that closing leaves keeps it."""
+    from bladder4d.mesh.topology import organ_solid, repaired_as
     from tests.conftest import ball
 
-    options = {"smoothing_mm": 0.5, "vertices": 342, "operations": ("closing",)}
     organ = ball(40, 14.0)
     organ[19:21, 19:21, 30:] = False  # a narrow well: genus 0, but a closing fills it
     assert _euler(organ) == 2
-    solid, record = organ_solid(organ, np.eye(4), topology="sphere", **options)
+    solid, record = organ_solid(organ, np.eye(4), topology="sphere", smoothing_mm=0.5,
+                                vertices=342)
     assert record["voxels_changed"] == 0 and (solid == organ).all()
-    solid, record = organ_solid(organ, np.eye(4), topology="sphere",
-                                always=("closing", 2.0), **options)
-    assert record["operation"] == "closing" and record["radius_mm"] == 2.0
-    assert record["voxels_changed"] == int((solid ^ organ).sum()) > 0
+    solid, changed = repaired_as(organ, np.eye(4), ("closing", 2.0))
+    assert changed == int((solid ^ organ).sum()) > 0
     assert solid[19:21, 19:21, 30:33].all()  # the well is filled as the reference's was
     tunnel = ball(40, 14.0)
     tunnel[19:21, 19:21, :] = False
-    solid, record = organ_solid(tunnel, np.eye(4), topology="sphere",
-                                always=("closing", 0.5), **options)  # too small to fill it
-    assert record["euler_after"] == 2 == _euler(solid) and record["radius_mm"] > 0.5
+    solid, changed = repaired_as(tunnel, np.eye(4), ("closing", 0.5))  # too small to fill it
+    assert _euler(solid) == 0 and (solid == tunnel).all() and changed == 0
 
 
 def test_tracked_contours_are_smoothed_per_axis_up_to_a_share_of_the_attachment():

@@ -175,8 +175,6 @@ def repair_topology(
     mode: str = "auto",
     edge_length_mm: float = 5.0,
     before: int | None = None,
-    first: tuple[str, float] | None = None,
-    operations: tuple[str, ...] = MORPHOLOGY,
     lumen: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict]:
     """Close or cut the handles of ``solid`` (X, Y, Z) bool, one filled component.
@@ -188,16 +186,11 @@ def repair_topology(
     smallest change wins. Modes: ``sphere`` (genus 0, radius up to a quarter of the organ's
     smallest extent), ``auto`` (only handles smaller than about one edge: radius up to half of
     ``edge_length_mm``; larger handles, such as a torus's, stay), ``keep`` (no change).
-    ``before``: the solid's Euler characteristic when the caller knows it. ``first``: an
-    (operation, radius mm) tried before the search and kept when it reaches genus 0 within
-    the change cap: the frames of a sequence then get the same repair as the frame the mesh
-    was made from (consistent surfaces, one morphology instead of a search). ``operations``:
-    the candidates (closing only adds voxels: it fills tunnels but never cuts the organ's
-    thin parts away). ``lumen``: where ``solid`` is a wall around a lumen, the solid with its
-    lumen filled (:func:`wall_lumen`). A wall is filled, genus 0 or not, by closings of
-    growing radius from none, each followed by :func:`slice_holes_filled`, until genus 0, in
-    modes ``auto`` and ``sphere``. Returns the mask and
-    a record: Euler characteristic before/after, voxels changed, the operation and its
+    ``before``: the solid's Euler characteristic when the caller knows it. ``lumen``: where
+    ``solid`` is a wall around a lumen, the solid with its lumen filled (:func:`wall_lumen`).
+    A wall is filled, genus 0 or not, by closings of growing radius from none, each followed
+    by :func:`slice_holes_filled`, until genus 0, in modes ``auto`` and ``sphere``. Returns
+    the mask and a record: Euler characteristic before/after, voxels changed, the operation and its
     radius (mm), the largest change (mm from the original surface). Raises BadInput in mode
     ``sphere``, or for a wall, when no candidate reaches genus 0.
     """
@@ -213,8 +206,7 @@ def repair_topology(
         return solid, record
     # a wall around a lumen is meshed as the organ it bounds: its lumen filled, genus 0
     organ = lumen if wall else solid  # what the change is counted against
-    if wall:
-        operations = (LUMEN,)
+    operations = (LUMEN,) if wall else MORPHOLOGY
     extent = np.array([s.stop - s.start for s in ndimage.find_objects(solid.astype(np.uint8))[0]])
     limit = (edge_length_mm / 2 if mode == "auto" and not wall
              else max(0.25 * float((extent * spacing).min()), 2 * spacing.max()))
@@ -228,13 +220,6 @@ def repair_topology(
     best = None  # (euler, -changed, radius, operation, mask)
     done: set[str] = set()  # operations that reached genus 0 or the change cap
     cap = MAX_CHANGE * organ.sum()
-    if first is not None and first[0] in operations:
-        candidate = apply_repair(solid, spacing, first[0], float(first[1]))
-        changed = int((candidate ^ organ).sum())
-        euler = euler_of(candidate) if candidate.any() and changed <= cap else before
-        if euler >= 2:
-            best = (euler, -changed, float(first[1]), first[0], candidate)
-            radii = radii[:0]  # no search
     for radius in radii:
         for operation in operations:
             if operation in done:  # a larger radius only changes more
@@ -297,24 +282,16 @@ def describe_repair(record: dict) -> str:
 
 
 def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, topology: str,
-                  vertices: int, edge_length_mm: float = 0.0, name: str = "mask",
-                  first: tuple[str, float] | None = None,
-                  operations: tuple[str, ...] = MORPHOLOGY,
-                  always: tuple[str, float] | None = None):
+                  vertices: int, edge_length_mm: float = 0.0, name: str = "mask"):
     """The organ as one filled solid (X, Y, Z) bool with the topology its mesh can carry, and
     that solid's smoothed marching-cubes surface (vertices (V, 3) world mm, triangles (F, 3)).
 
     The largest component, cavities filled (:func:`largest_component`), then
     :func:`repair_topology` judged on the surface that is meshed (marching cubes after the
     ``smoothing_mm`` Gaussian). The mesh's edge is ``edge_length_mm`` or, when 0, the edge of
-    ``vertices`` quads over that surface's area; ``first`` a repair to try before the search
-    and ``operations`` the candidates (:func:`repair_topology`). ``always``: an (operation,
-    radius mm) applied first whatever the mask's topology, the search continuing from it
-    only where it is still needed: tracking gives every frame the reference frame's repair,
-    so that all frames are processed alike (a closing that one frame needs and the next does
-    not would otherwise differ between their targets by its filled voxels). Where ``always``
-    is None, a wall around a lumen (:func:`wall_lumen`) is filled whatever its topology (a cup
-    as a porous tube); with ``always`` the frame is taken as the reference frame was. Works
+    ``vertices`` quads over that surface's area. A wall around a lumen (:func:`wall_lumen`)
+    is filled whatever its topology (a cup as a porous tube). The frames of a sequence after
+    the one a mesh is made from get that frame's repair alone (:func:`repaired_as`). Works
     on the organ's box. Returns (solid, (verts, tris), repair record).
     """
     solid = largest_component(mask, name)
@@ -329,29 +306,20 @@ def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, 
         judged.append((m, solid_surface(m, box_affine, smoothing_mm)))
         return euler_characteristic(*judged[-1][1])
 
-    original = part
-    if always is not None and topology != "keep":
-        part = _given_repair(part, spacing, always)
     verts, tris = solid_surface(part, box_affine, smoothing_mm)
     before = euler_characteristic(verts, tris)
-    # a wall is found on the frame a mesh is made from (the others get its repair: a frame
-    # is not a wall when the reference frame was not), also without handles, as a cup is
-    lumen = wall_lumen(part, spacing) if topology != "keep" and always is None else None
+    # a wall is filled also without handles, as a cup is
+    lumen = wall_lumen(part, spacing) if topology != "keep" else None
     record = {"topology": topology, "euler_before": before, "euler_after": before,
-              "voxels_changed": int((part ^ original).sum()),
-              "operation": always[0] if part is not original else "none",
-              "radius_mm": float(always[1]) if part is not original else 0.0,
-              "largest_change_mm": 0.0,
-              "lumen_voxels": int((part & ~original).sum()) if part is not original
-              and always[0] == LUMEN else 0}
+              "voxels_changed": 0, "operation": "none", "radius_mm": 0.0,
+              "largest_change_mm": 0.0, "lumen_voxels": 0}
     if (before >= 2 and lumen is None) or topology == "keep":
-        return _in_place(solid, box, part, original), (verts, tris), record
+        return solid, (verts, tris), record
     if edge_length_mm <= 0:
         edge_length_mm = float(np.sqrt(surface_area(verts, tris) / max(vertices, 1)))
     try:
         repaired, searched = repair_topology(part, box_affine, euler_of, mode=topology,
                                              edge_length_mm=edge_length_mm, before=before,
-                                             first=first, operations=operations,
                                              lumen=lumen)
     except BadInput as exc:
         raise BadInput(f"{name}: {exc}") from None
@@ -359,8 +327,8 @@ def organ_surface(mask: np.ndarray, affine: np.ndarray, *, smoothing_mm: float, 
         found = next((surface for m, surface in judged if m is repaired), None)
         verts, tris = (found if found is not None
                        else solid_surface(repaired, box_affine, smoothing_mm))
-        record = {**searched, "voxels_changed": int((repaired ^ original).sum())}
-    return _in_place(solid, box, repaired, original), (verts, tris), record
+        record = {**searched, "voxels_changed": int((repaired ^ part).sum())}
+    return _in_place(solid, box, repaired, part), (verts, tris), record
 
 
 def _in_place(solid: np.ndarray, box, part: np.ndarray, original: np.ndarray) -> np.ndarray:
