@@ -120,14 +120,22 @@ def track(source, mesh_path, frames_text, label, resume, mode, attachment, devic
 @main.command()
 @click.argument("track_path", metavar="TRACK", type=click.Path(path_type=Path))
 @click.argument("truth_path", metavar="TRUTH", type=click.Path(path_type=Path))
+@click.option("--features", "with_features", is_flag=True,
+              help="Also the features: computed again at the true vertices (as long as the "
+                   "feature stage), to show what the tracking error does to f and to the "
+                   "correlation with frame 0. TRACK is then a features.h5 or a `run` folder.")
 @common
-def score(track_path, truth_path, output, **_):
-    """Per-frame vertex error (mm) of a track.h5 (or a `run` folder) against a phantom's
-    truth.h5."""
-    if track_path.is_dir():  # the output folder of `run`
-        track_path = track_path / "track.h5"
-    output = Path(output) if output else default_output(track_path, "_score.h5")
-    return pipeline.score_stage(track_path, truth_path, output)
+def score(track_path, truth_path, with_features, output, progress, **_):
+    """Per-frame vertex error (mm) of a track.h5, features.h5 or `run` folder against a
+    phantom's truth.h5, and what it does to the strain and the area ratio."""
+    if output:
+        output = Path(output)
+    else:
+        named = track_path / ("features.h5" if with_features else "track.h5") \
+            if track_path.is_dir() else track_path
+        output = default_output(named, "_score.h5")
+    return pipeline.score_stage(track_path, truth_path, output, features=with_features,
+                                progress=progress)
 
 
 

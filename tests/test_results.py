@@ -8,6 +8,7 @@ import shutil
 import h5py
 import nibabel as nib
 import numpy as np
+import pytest
 from click.testing import CliRunner
 
 from bladder4d import pipeline
@@ -137,3 +138,59 @@ def test_score_takes_a_run_folder_for_its_track(tracked, tmp_path):
     assert by_folder.exit_code == 0, by_folder.output
     assert json.loads(by_folder.output) == {**json.loads(by_file.output),
                                             "output": str(tmp_path / "a.h5")}
+
+
+def test_what_a_tracking_error_does_to_strain_and_maps_against_closed_forms():
+    from bladder4d.analysis.known_motion import map_errors, relative, strain_errors
+
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0],
+                  [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float) * 10.0
+    f = np.array([[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6],
+                  [3, 0, 4, 7]])
+    s = 1.2  # the true motion scales the cube; the tracked vertices stay where they were
+    true = np.stack([v, s * v])
+    still = np.stack([v, v])
+    got = strain_errors(f, still, true)
+    # Green-Lagrange strain of a uniform stretch s: (s^2 - 1) / 2 on every edge
+    assert np.allclose(got["strain_true"], [0.0, (s**2 - 1) / 2])
+    assert np.allclose(got["strain_error"], got["strain_true"])
+    assert np.allclose(got["area_change_true"], [0.0, s**2 - 1])
+    assert np.allclose(got["area_ratio_error"], [0.0, s**2 - 1])
+    assert relative(got["strain_error"], got["strain_true"]) == pytest.approx(1.0)
+    exact = strain_errors(f, true, true)
+    assert np.allclose(exact["strain_error"], 0) and np.allclose(exact["area_ratio_error"], 0)
+    assert np.isnan(relative(np.zeros(2), np.zeros(2)))  # no motion: nothing to compare with
+    # a map read 1 % high at every tracked vertex: a relative error of 0.01, and the same
+    # correlation with frame 0 (Pearson's r is blind to a scale)
+    rng = np.random.default_rng(0)
+    maps = 1 + 0.1 * rng.random((3, 50))
+    m = map_errors(1.01 * maps, maps)
+    assert np.allclose(m["error"], 0.01)
+    assert np.allclose(m["correlation_tracked"], m["correlation_true"])
+    assert np.allclose(m["change_true"][0], 0) and (m["change_true"][1:] > 0.01).all()
+
+
+def test_score_shows_what_the_tracking_error_does_to_the_features(tracked, tmp_path):
+    from bladder4d.pipeline.feature import features_at
+
+    out, _, _, truth, _ = tracked
+    made = read_stage(out / "features.h5", "features")
+    # the features computed again at the tracked vertices are the feature stage's own
+    again = features_at(made, made["vertices"])
+    assert np.allclose(again["geodesic"], made["geodesic"], rtol=1e-6)
+    result = invoke("score", out, truth, "--features", "-o", tmp_path / "s.h5", "--json", "-q")
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.output)
+    plain = pipeline.score_stage(out / "track.h5", truth, None)
+    # the same vertex error whether read from the track or the features file
+    assert summary["per_frame_mean_mm"] == plain["per_frame_mean_mm"]
+    assert summary["strain_error_relative"] == pytest.approx(plain["strain_error_relative"])
+    assert 0 < summary["geodesic_error_relative"] < 0.02  # f read ~0.3 mm off: ~0.1-1 %
+    assert summary["correlation_drop_true"] > 0 and summary["correlation_drop_tracked"] > 0
+    score = read_stage(tmp_path / "s.h5", "score")
+    assert score["geodesic_error"][0] < 1e-12 and score["strain_error"][0] < 1e-12  # frame 0
+    assert not without_units(tmp_path / "s.h5")
+    # the features are scored from a features file, not from the track alone
+    refused = invoke("score", out / "track.h5", truth, "--features", "-o", tmp_path / "t.h5")
+    assert refused.exit_code == 1 and "features file" in refused.output
+    assert not (tmp_path / "t.h5").exists()

@@ -16,7 +16,8 @@ from bladder4d.errors import BadInput
 from bladder4d.features import covariance_features, geodesic_field, strain, working_voxel
 from bladder4d.geometry import TriangleSurface
 from bladder4d.io import open_sequence, read_stage, write_stage
-from bladder4d.io.nifti import frame_range
+from bladder4d.io.nifti import frame_files, frame_range
+from bladder4d.io.stagefile import StageFile
 from bladder4d.mesh import QuadMesh
 from bladder4d.mesh.surface import solid_surface
 from bladder4d.mesh.topology import LUMEN, fill_lumen
@@ -95,7 +96,7 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
     hashes), parameters and frames, with the numbers of an uninterrupted run (a segment is
     redone whole: its frames' Laplace solves start from each other). Another checkpoint is
     refused (``strict_resume``) or replaced with a warning."""
-    from bladder4d.pipeline.parallel import run_segments, segments, single_thread, thread_budget
+    from bladder4d.pipeline.parallel import segments
 
     started = time.perf_counter()
     checkpoint = output.with_name(output.name + ".partial")
@@ -133,32 +134,16 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
             _write_checkpoint(checkpoint, rows, finished, frame_ids, config, sources, attrs)
             last_checkpoint = time.perf_counter()
 
-    # a segment partly done when the run stopped is redone whole (its warm starts)
-    jobs = [(source, label, threshold, config, [(i, int(frame_ids[i]), traj[i]) for i in part],
-             traj[0], faces, device, lumen_mm, voxel_mm) for part in parts
-            if not all(i in rows for i in part)]
-    threads = thread_budget() if workers is None else workers
-    workers = min(threads, len(jobs)) if device == "cpu" else 1
     try:
-        # one thread per segment where the sequence has several (resumed or not): the
-        # round-off, and so the result, is then that of any --threads; a sequence of one
-        # segment takes all threads
-        with warnings_once("feature"), single_thread(len(parts) > 1 and device == "cpu"):
+        with warnings_once("feature"):
             _check_points(seq, int(frame_ids[0]), traj[0])
-            if workers <= 1:
-                for job in jobs:
-                    for row in segment_features(seq, *job[3:]):
-                        collect(row)
-            else:
-                run_segments(_feature_job, jobs, expected=sum(len(job[4]) for job in jobs),
-                             workers=workers, threads=1, on_result=collect)
+        # a segment partly done when the run stopped is redone whole (its warm starts)
+        _compute_segments(seq, (source, label, threshold, config), parts, traj, frame_ids,
+                          faces, device, lumen_mm, voxel_mm, workers, collect,
+                          skip=lambda part: all(i in rows for i in part))
     finally:
         bar.close()
-    out: dict[str, list] = {}
-    for i in range(len(frame_ids)):
-        for key, value in rows[i].items():
-            out.setdefault(key, []).append(value)
-    data = {k: np.asarray(v, dtype=np.float64) for k, v in out.items()}
+    data = _stacked(rows, len(frame_ids))
     data.update({"frames": frame_ids, "vertices": traj, "time": frame_times(seq, frame_ids)})
     if faces is not None:
         data["faces"] = faces
@@ -173,6 +158,76 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
             "radius_mm": float(data["radius"][0]),
             "seconds_per_frame": float(data["diagnostics/seconds"].mean()),
             "seconds": time.perf_counter() - started}
+
+
+def _compute_segments(seq, opened: tuple, parts: list, traj: np.ndarray,
+                      frame_ids: np.ndarray, faces, device: str, lumen_mm: float | None,
+                      voxel_mm: float | None, workers: int | None, collect, *,
+                      skip=lambda part: False) -> None:
+    """:func:`segment_features` of each segment of rows ``parts`` (but those ``skip`` says are
+    done), each (row, values) given to ``collect``: in up to ``workers`` processes (default
+    the thread bound) of one thread each on a CPU. ``opened``: (source, label, threshold,
+    config), how a worker opens ``seq`` again."""
+    from bladder4d.pipeline.parallel import run_segments, single_thread, thread_budget
+
+    jobs = [(*opened, [(i, int(frame_ids[i]), traj[i]) for i in part], traj[0], faces, device,
+             lumen_mm, voxel_mm) for part in parts if not skip(part)]
+    threads = thread_budget() if workers is None else workers
+    workers = min(threads, len(jobs)) if device == "cpu" else 1
+    # one thread per segment where the sequence has several (resumed or not): the round-off,
+    # and so the result, is then that of any --threads; a sequence of one segment takes all
+    # threads
+    with warnings_once("feature"), single_thread(len(parts) > 1 and device == "cpu"):
+        if workers <= 1:
+            for job in jobs:
+                for row in segment_features(seq, *job[3:]):
+                    collect(row)
+        else:
+            run_segments(_feature_job, jobs, expected=sum(len(job[4]) for job in jobs),
+                         workers=workers, threads=1, on_result=collect)
+
+
+def _stacked(rows: dict[int, dict], n: int) -> dict[str, np.ndarray]:
+    """The rows 0..n-1 of per-frame values as arrays, one per key (frames first)."""
+    out: dict[str, list] = {}
+    for i in range(n):
+        for key, value in rows[i].items():
+            out.setdefault(key, []).append(value)
+    return {k: np.asarray(v, dtype=np.float64) for k, v in out.items()}
+
+
+def features_at(made: StageFile, points: np.ndarray, *, workers: int | None = None,
+                progress: bool = False) -> dict[str, np.ndarray]:
+    """The features of the features file ``made`` computed again, with its parameters and
+    working grid, at other ``points`` (T, N, 3) mm of its frames (the true vertices of a
+    phantom, to score what the tracking error does to the features). The sequence it was made
+    from must be where it was. Returns arrays (T, ...) as the file's."""
+    from bladder4d.pipeline.parallel import segments
+
+    source = Path(json.loads(made.attrs["source"])[0])
+    if not (source.exists() or frame_files(source)):
+        raise BadInput(f"{made.path}: the sequence it was made from, {source}, is not found "
+                       "(the features are computed again there)")
+    config, frame_ids = made.config, made["frames"].astype(int)
+    threshold = config["input"]["threshold"]
+    seq = open_sequence(source, label=None, threshold=threshold)
+    repair = json.loads(made.attrs.get("mesh_quality", "{}") or "{}").get("topology_repair", {})
+    lumen_mm = float(repair["radius_mm"]) if repair.get("operation") == LUMEN else None
+    rows: dict[int, dict] = {}
+    bar = Progress(len(frame_ids), "score", progress)
+
+    def collect(row: tuple[int, dict]) -> None:
+        rows[row[0]] = row[1]
+        bar.update(int(frame_ids[row[0]]))
+
+    try:
+        _compute_segments(seq, (source, None, threshold, config),
+                          segments(range(len(frame_ids)), FIELD_SEGMENT_FRAMES), points,
+                          frame_ids, made.data.get("faces"), "cpu", lumen_mm,
+                          float(made.attrs["working_voxel_mm"]), workers, collect)
+    finally:
+        bar.close()
+    return _stacked(rows, len(frame_ids))
 
 
 def _write_checkpoint(path: Path, rows: dict[int, dict], finished: list[int],

@@ -8,10 +8,12 @@ from pathlib import Path
 import numpy as np
 
 from bladder4d import phantom as phantom_mod
+from bladder4d.analysis.known_motion import map_errors, relative, strain_errors
 from bladder4d.errors import BadInput
 from bladder4d.io import open_sequence, read_stage, write_stage
 from bladder4d.io.nifti import frame_files, frame_masks, mask_digest
 from bladder4d.pipeline.common import check_outputs
+from bladder4d.pipeline.feature import features_at
 
 
 def read_truth(truth_path: Path, sequence: Path | None, sequence_sha256: str | None,
@@ -46,11 +48,11 @@ def _same_masks(truth, sequence: Path | None, threshold: float) -> bool:
         return False
 
 
-def vertex_errors(stage, truth_path: Path, positions: np.ndarray,
-                  frames: np.ndarray) -> np.ndarray:
-    """(T, N) mm: distance of tracked ``positions`` (T, N, 3) at ``frames`` from where the
-    known motion of the phantom truth file ``truth_path`` puts frame ``frames[0]``'s
-    points. ``stage`` (a track or features file) must come from that truth's sequence."""
+def true_positions(stage, truth_path: Path, positions: np.ndarray,
+                   frames: np.ndarray) -> np.ndarray:
+    """(T, N, 3) mm: where the known motion of the phantom truth file ``truth_path`` puts
+    frame ``frames[0]``'s points ``positions[0]`` at each of ``frames``. ``stage`` (a track or
+    features file) must come from that truth's sequence."""
     tracked = json.loads(stage.attrs.get("source_sha256", "[]"))[:1]
     source = Path(json.loads(stage.attrs["source"])[0]) if tracked else None
     threshold = json.loads(stage.attrs.get("config", "{}")).get("input", {}).get("threshold",
@@ -65,20 +67,58 @@ def vertex_errors(stage, truth_path: Path, positions: np.ndarray,
                        f"frame {frames.max()}: not this sequence's truth")
     reference = (motion.inverse(positions[0], int(frames[0])) if frames[0]
                  else positions[0])
-    true = np.stack([motion.forward(reference, int(t)) for t in frames])
-    return np.linalg.norm(positions - true, axis=-1)
+    return np.stack([motion.forward(reference, int(t)) for t in frames])
 
 
-def score_stage(track_path: Path, truth_path: Path, output: Path | None) -> dict:
-    """Per-frame vertex error (mm) of a track against a phantom's truth -> score.h5."""
+def vertex_errors(stage, truth_path: Path, positions: np.ndarray,
+                  frames: np.ndarray) -> np.ndarray:
+    """(T, N) mm: distance of tracked ``positions`` (T, N, 3) at ``frames`` from the true ones
+    (:func:`true_positions`)."""
+    return np.linalg.norm(positions - true_positions(stage, truth_path, positions, frames),
+                          axis=-1)
+
+
+def score_stage(track_path: Path, truth_path: Path, output: Path | None, *,
+                features: bool = False, workers: int | None = None,
+                progress: bool = False) -> dict:
+    """A track against a phantom's truth -> score.h5: per frame, the vertex error (mm) and
+    what it does to the strain and the area ratio (:func:`strain_errors`); with ``features``,
+    also to the features, computed again at the true vertices (as long as the feature stage
+    takes; :func:`map_errors`). ``track_path``: a track or features file, or a `run` folder
+    (its track.h5, or its features.h5 with ``features``)."""
+    if track_path.is_dir():  # the output folder of `run`
+        track_path = track_path / ("features.h5" if features else "track.h5")
     check_outputs([output], [track_path, truth_path])
-    tr = read_stage(track_path, "track")
-    frames = tr["frames"].astype(int)
-    err = vertex_errors(tr, truth_path, tr["trajectories"], frames)
-    data = {"frames": frames, "vertex_error_mean": err.mean(1), "vertex_error_max": err.max(1)}
+    made = read_stage(track_path, ("track", "features"))
+    if features and made.stage != "features":
+        raise BadInput(f"{track_path}: a track file; scoring the features takes the features "
+                       "file made from it (or the `run` folder)")
+    positions = made["trajectories" if made.stage == "track" else "vertices"]
+    frames = made["frames"].astype(int)
+    true = true_positions(made, truth_path, positions, frames)
+    err = np.linalg.norm(positions - true, axis=-1)
+    data = {"frames": frames, "vertex_error_mean": err.mean(1), "vertex_error_max": err.max(1),
+            **strain_errors(made["faces"], positions, true)}
+    summary = {"vertex_error_mean_mm": float(err.mean()),
+               "vertex_error_worst_frame_mean_mm": float(err.mean(1).max()),
+               "vertex_error_max_mm": float(err.max()),
+               "per_frame_mean_mm": [round(float(x), 4) for x in err.mean(1)],
+               "strain_error_relative": relative(data["strain_error"], data["strain_true"]),
+               "area_ratio_error_relative": relative(data["area_ratio_error"],
+                                                     data["area_change_true"])}
+    if features:
+        at_truth = features_at(made, true, workers=workers, progress=progress)
+        maps = map_errors(made["geodesic"], at_truth["geodesic"])
+        data.update({f"geodesic_{k}": v for k, v in maps.items()})
+        # the frame that the truth shows as most deformed, as `correlate` reports it
+        peak = int(np.nanargmin(maps["correlation_true"]))
+        summary.update({
+            "geodesic_error_relative": float(np.nanmean(maps["error"][1:])) if len(frames) > 1
+            else 0.0,
+            "geodesic_error_per_change": relative(maps["error"], maps["change_true"]),
+            "correlation_drop_tracked": float(1 - maps["correlation_tracked"][peak]),
+            "correlation_drop_true": float(1 - maps["correlation_true"][peak]),
+            "correlation_drop_frame": int(frames[peak])})
     if output is not None:
         write_stage(output, "score", data, sources=[track_path, truth_path])
-    return {"output": str(output) if output else None,
-            "vertex_error_mean_mm": float(err.mean()), "vertex_error_worst_frame_mean_mm":
-            float(err.mean(1).max()), "vertex_error_max_mm": float(err.max()),
-            "per_frame_mean_mm": [round(float(x), 4) for x in err.mean(1)]}
+    return {"output": str(output) if output else None, **summary}

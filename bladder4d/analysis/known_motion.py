@@ -1,0 +1,62 @@
+"""What a tracking error does to the results, where the true motion is known (a phantom).
+
+The vertex error alone does not say how far the strain, the area ratio or a feature map read
+at the tracked vertices are from their values at the true ones: an error along the surface
+moves a vertex to other material with little change of f, but stretches the mesh's edges.
+These functions compare each per-vertex result of the tracked vertices with the same result of
+the true vertices, frame by frame.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bladder4d.analysis.correlation import pearson_over_time
+from bladder4d.features.strain import strain
+from bladder4d.mesh.quadmesh import QuadMesh
+
+
+def strain_errors(faces: np.ndarray, tracked: np.ndarray,
+                  true: np.ndarray) -> dict[str, np.ndarray]:
+    """Per frame (T,): the Green-Lagrange strain and the area ratio of the ``tracked`` vertices
+    (T, N, 3) mm against those of the ``true`` ones (T, N, 3) mm, both relative to frame 0 of
+    ``tracked`` (the mesh; frame 0 of ``true`` is the same points) on the quads ``faces``.
+
+    Returns ``strain_error`` (the mean over vertices of |E - E*|), ``strain_true`` (mean |E*|),
+    ``area_ratio_error`` (mean |A - A*|) and ``area_change_true`` (mean |A* - 1|).
+    """
+    mesh = QuadMesh(np.asarray(tracked[0], dtype=np.float64), np.asarray(faces))
+    rows = []
+    for now, truth in zip(tracked, true, strict=True):
+        got, want = strain(mesh, now), strain(mesh, truth)
+        rows.append((np.abs(got["strain"] - want["strain"]).mean(),
+                     np.abs(want["strain"]).mean(),
+                     np.abs(got["area_ratio"] - want["area_ratio"]).mean(),
+                     np.abs(want["area_ratio"] - 1).mean()))
+    columns = np.array(rows, dtype=np.float64).T
+    return dict(zip(("strain_error", "strain_true", "area_ratio_error", "area_change_true"),
+                    columns, strict=True))
+
+
+def map_errors(tracked: np.ndarray, true: np.ndarray,
+               reference: int = 0) -> dict[str, np.ndarray]:
+    """Per frame (T,) for a per-vertex map (a feature) read at the tracked vertices,
+    ``tracked`` (T, N), and at the true ones, ``true`` (T, N):
+
+    ``error`` (mean |m - m*| / |m*|), ``change_true`` (mean |m*_t - m*_ref| / |m*_ref|: the
+    change the tracking is to show) and the Pearson r with frame ``reference``, as
+    ``correlate`` reports it, of both: ``correlation_tracked`` and ``correlation_true``.
+    """
+    tracked, true = np.asarray(tracked, dtype=np.float64), np.asarray(true, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        error = (np.abs(tracked - true) / np.abs(true)).mean(1)
+        change = (np.abs(true - true[reference]) / np.abs(true[reference])).mean(1)
+    return {"error": error, "change_true": change,
+            "correlation_tracked": pearson_over_time(tracked, reference),
+            "correlation_true": pearson_over_time(true, reference)}
+
+
+def relative(error: np.ndarray, true: np.ndarray) -> float:
+    """sum(error) / sum(true) over the frames (NaN where the truth does not change)."""
+    total = float(np.sum(true))
+    return float(np.sum(error)) / total if total > 0 else float("nan")
