@@ -5,7 +5,7 @@
         [--threads 2] [--config FILE] [--grid G [--own-grid]] [--grid-offsets 0,0.25,0.5]
         [--jitter MM]
         [--ants ~/ants-env/bin/python] [--ants-runs 3] [--ants-frames peak|all]
-        [--deformetrica ~/dfca-env/bin/python]
+        [--deformetrica ~/dfca-env/bin/python] [--effects]
 
 Each organ of the frog label map (../shared/data/frog, 1 x 1 x 1.5 mm) is cleaned (largest
 component, topology repair as `bladder4d mesh` does it) and moved by each preset of `bladder4d
@@ -41,7 +41,12 @@ truth does not: the still frames then differ, and the peers run on them too. Wit
 --grid-offsets, each organ and motion is run again on the frames' lattice moved by each of
 those fractions of a voxel along every axis (`phantom --grid-offset`): on thick slices, where
 the slices fall on the organ changes what they show of it; a summary line then gives the
-median and range over the offsets.
+median and range over the offsets. With --effects, what the tracking error does to the
+results at the peak (`bladder4d score --features`): the strain error relative to the true
+strain (mean |E - E*| / mean |E*|, ours and ANTs'), and the geodesic feature read at our
+tracked vertices against at the true ones, as the mean relative error over the true change
+since frame 0, with the correlation drop 1 - r from frame 0 that `correlate` reports, ours /
+the truth's.
 """
 
 import argparse
@@ -56,6 +61,9 @@ import numpy as np
 import torch
 
 from bladder4d import config, phantom, pipeline
+from bladder4d.analysis.known_motion import map_errors, relative, strain_errors
+from bladder4d.config import feature_options
+from bladder4d.features import geodesic_field, working_voxel
 from bladder4d.geometry import rotation
 from bladder4d.io import read_stage, write_stage
 from bladder4d.mesh.meshfile import load_mesh_file, surface_voxels
@@ -192,6 +200,9 @@ def main() -> None:
                     help="the pairs ANTs registers: 0 -> peak, or 0 -> t for every frame t, "
                          "scored as ours are, by the worst frame's mean (its median run by that)")
     ap.add_argument("--deformetrica", default=None, help="python of Deformetrica's venv")
+    ap.add_argument("--effects", action="store_true",
+                    help="what the tracking error does to the strain and the feature at the "
+                         "peak (ours and ANTs' strain; ours' feature)")
     ap.add_argument("--deformetrica-points", type=int, default=4000,
                     help="boundary voxel centres given to Deformetrica, at most (random "
                          "subset; all of a liver's take it minutes per pair)")
@@ -202,10 +213,12 @@ def main() -> None:
     cfg = config.load(args.config)
     ants_pairs = ("0->t, worst frame: mean / max (s a pair)" if args.ants_frames == "all"
                   else "0->peak: mean / max (s)")
+    effects = (" ours: strain error / true | ANTs: strain error / true | ours: f error / true "
+               "change (1 - r ours / true) |" if args.effects else "")
     print("| organ (grid) | motion | no-motion error | ours: worst-frame mean / max | ours: "
           f"contour | ours: s/frame | ANTs SyN {ants_pairs} | Deformetrica 0->peak: "
-          "mean / max (s) |")
-    print("|---|---|---|---|---|---|---|---|")
+          f"mean / max (s) |{effects}")
+    print("|---|---|---|---|---|---|---|---|" + "---|" * (3 if args.effects else 0))
     for organ in args.organs.split(","):
         label = "bunny" if organ == "bunny" else DYNPELVIS.get(organ) or ORGANS[organ]
         mask, mask_affine = organ_mask(labels, affine, label, cfg,
@@ -268,6 +281,7 @@ def bench_case(args, cfg: dict, organ: str, motion: str, where: str, n: int, kno
         peers = {"frame_0": frames[..., 0], "targets": np.array(targets),
                  "affine": out_affine, "points": traj[0],
                  **{f"frame_{t}": frames[..., t] for t in targets}}
+        peer_peak = None  # ANTs' vertices at the peak (its median run)
         for python, script, arrays in (
                 (args.ants, "ants_pairs.py", peers),
                 (args.deformetrica, "deformetrica_pairs.py", {
@@ -280,23 +294,55 @@ def bench_case(args, cfg: dict, organ: str, motion: str, where: str, n: int, kno
                 continue
             runs = args.ants_runs if script == "ants_pairs.py" else 1
             scored = targets if script == "ants_pairs.py" else [peak]
-            results = []  # (worst-frame mean, max, mean seconds a pair) of each run
+            results = []  # (worst-frame mean, max, mean seconds a pair, peak) of each run
             for _ in range(runs):
                 moved, seconds = run_peer(python, script, arrays, tmp, args.threads)
                 # the scored pairs are the last rows (Deformetrica's first is frame 0)
                 moved, seconds = moved[-len(scored):], seconds[-len(scored):]
                 e = np.linalg.norm(moved - truth[scored], axis=-1)  # (K, N)
-                results.append((e.mean(1).max(), e.max(), float(np.mean(seconds))))
-            results.sort()
-            mean, most, seconds = results[(len(results) - 1) // 2]  # the median run
+                results.append((e.mean(1).max(), e.max(), float(np.mean(seconds)), moved[-1]))
+            results.sort(key=lambda r: r[:3])
+            mean, most, seconds, at_peak = results[(len(results) - 1) // 2]  # the median run
             if script == "ants_pairs.py":
                 figures["ANTs"] = float(mean)
+                peer_peak = at_peak
             spread = (f" [{results[0][0]:.3f}-{results[-1][0]:.3f}]" if runs > 1
                       else "")
             row += f" {mean:.3f}{spread} / {most:.2f} ({seconds:.1f} s) |"
+        if args.effects:
+            row += effects_cells(cfg, tr["faces"], frames, out_affine, traj, truth, peak,
+                                 peer_peak)
         print(row + f"  <!-- total {total:.1f} s, frame 1 {per_frame[0]:.2f} s, "
               f"peak-frame ours {err[peak].mean():.3f} -->", flush=True)
     return figures
+
+
+def effects_cells(cfg: dict, faces: np.ndarray, frames: np.ndarray, affine: np.ndarray,
+                  traj: np.ndarray, truth: np.ndarray, peak: int,
+                  peer_peak: np.ndarray | None) -> str:
+    """The --effects cells of a row: the strain error relative to the true strain at the peak
+    (ours, ANTs'), and the feature's error there relative to its true change since frame 0
+    with the correlation drops (ours / the truth's), on the feature stage's working grid."""
+    def strain_share(moved):  # of the true strain, or the mean error itself (rigid motion)
+        e = strain_errors(faces, np.stack([traj[0], moved]), truth[[0, peak]])
+        share = relative(e["strain_error"], e["strain_true"])
+        return f"{share:.2f}" if np.isfinite(share) else f"{e['strain_error'][1]:.4f} (rigid)"
+
+    options = feature_options(cfg)
+    voxel = working_voxel(frames[..., 0] > 0, affine, radius_factor=options["radius_factor"],
+                          max_cells=cfg["feature"]["max_cells"])
+    f0 = geodesic_field(frames[..., 0] > 0, affine, **options,
+                        working_voxel_mm=voxel).sample(traj[0])["geodesic"]
+    field = geodesic_field(frames[..., peak] > 0, affine, **options, working_voxel_mm=voxel)
+    maps = map_errors(np.stack([f0, field.sample(traj[peak])["geodesic"]]),
+                      np.stack([f0, field.sample(truth[peak])["geodesic"]]))
+    peer = strain_share(peer_peak) if peer_peak is not None else "–"
+    share = relative(maps["error"][1:], maps["change_true"][1:])
+    feature = (f"{share:.2f}" if np.isfinite(share)
+               else f"{maps['error'][1]:.4f} (no change)")
+    return (f" {strain_share(traj[peak])} | {peer} | {feature} "
+            f"({1 - maps['correlation_tracked'][1]:.2e} / {1 - maps['correlation_true'][1]:.2e})"
+            " |")
 
 
 if __name__ == "__main__":

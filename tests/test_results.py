@@ -127,8 +127,10 @@ def test_a_truth_file_adds_the_vertex_error_to_the_report(tracked, tmp_path):
     corr = read_stage(tmp_path / "c" / "correlation.h5", "correlation")
     score = pipeline.score_stage(out / "track.h5", truth, None)
     assert np.allclose(corr["truth_error"], score["per_frame_mean_mm"], atol=1e-4)
-    assert "Vertex error against the known motion" in (tmp_path / "c" / "report.html"
-                                                        ).read_text()
+    report = (tmp_path / "c" / "report.html").read_text()
+    assert "Vertex error against the known motion" in report
+    share = 100 * score["strain_error_relative"]
+    assert f"off by {share:.3g} % of the true strain" in report
 
 
 def test_score_takes_a_run_folder_for_its_track(tracked, tmp_path):
@@ -194,3 +196,17 @@ def test_score_shows_what_the_tracking_error_does_to_the_features(tracked, tmp_p
     refused = invoke("score", out / "track.h5", truth, "--features", "-o", tmp_path / "t.h5")
     assert refused.exit_code == 1 and "features file" in refused.output
     assert not (tmp_path / "t.h5").exists()
+
+
+def test_a_rigid_motion_has_no_strain_to_be_relative_to():
+    from bladder4d.analysis.known_motion import relative, strain_errors
+    from bladder4d.geometry import rotation
+
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0],
+                  [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float) * 10.0
+    f = np.array([[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6],
+                  [3, 0, 4, 7]])
+    turned = v @ rotation(np.array([0.0, 0.0, 1.0]), 20.0).T + [1.0, -2.0, 0.5]
+    got = strain_errors(f, np.stack([v, v + 0.1]), np.stack([v, turned]))
+    assert got["strain_true"][1] < 1e-12 and got["strain_error"][1] < 1e-12
+    assert np.isnan(relative(got["strain_error"], got["strain_true"]))

@@ -56,7 +56,14 @@ def map_errors(tracked: np.ndarray, true: np.ndarray,
             "correlation_true": pearson_over_time(true, reference)}
 
 
+# a true change below this (a strain, an area ratio's or a map's relative change) is a rigid
+# motion's round-off: no change to be relative to
+NO_CHANGE = 1e-9
+
+
 def relative(error: np.ndarray, true: np.ndarray) -> float:
-    """sum(error) / sum(true) over the frames (NaN where the truth does not change)."""
+    """sum(error) / sum(true) over the frames; NaN where the truth does not change (a rigid
+    motion: the mean true change below :data:`NO_CHANGE`)."""
+    true = np.asarray(true, dtype=np.float64)
     total = float(np.sum(true))
-    return float(np.sum(error)) / total if total > 0 else float("nan")
+    return float(np.sum(error)) / total if total > NO_CHANGE * max(len(true), 1) else float("nan")

@@ -54,9 +54,22 @@ def _page(title: str, body: str) -> str:
             f'<p class="small">bladder4d {html.escape(__version__)}</p></body></html>')
 
 
+def _strain_text(truth_strain: dict | None) -> str:
+    """What the vertex error does to the strain, for the report's row (`score` has more)."""
+    if not truth_strain:
+        return ""
+    share = truth_strain["strain_error_relative"]
+    if np.isfinite(share):
+        return (f"; the strain from the tracked vertices off by {number(100 * share, '%')} "
+                "of the true strain (`bladder4d score` also for the feature)")
+    return (f"; a rigid motion, with no true strain: the tracked vertices' strain off by "
+            f"{number(truth_strain['strain_error_mean'], digits=2)} on average")
+
+
 def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str]],
                  times: np.ndarray, unit: str, correlation: np.ndarray,
-                 truth_error: np.ndarray | None = None) -> Path:
+                 truth_error: np.ndarray | None = None,
+                 truth_strain: dict | None = None) -> Path:
     """One subject: the summary with units, tracking and mesh quality, the figures with
     captions, a per-frame table, links to the data files and the parameters (folded)."""
     data = stage.data
@@ -110,7 +123,8 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
         worst = int(np.argmax(truth_error))
         rows.append(("Vertex error against the known motion",
                      f"{number(float(np.mean(truth_error)), 'mm')} mean; worst frame "
-                     f"{number(float(truth_error[worst]), 'mm')} at {_when(times, unit, worst)}"))
+                     f"{number(float(truth_error[worst]), 'mm')} at {_when(times, unit, worst)}"
+                     + _strain_text(truth_strain)))
     quality = json.loads(stage.attrs.get("mesh_quality", "{}") or "{}")
     if quality:
         repair = quality.get("topology_repair") or {}

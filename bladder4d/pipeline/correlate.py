@@ -19,6 +19,7 @@ from bladder4d.analysis.correlation import (
     spread_over_vertices,
     stable_and_deforming,
 )
+from bladder4d.analysis.known_motion import relative, strain_errors
 from bladder4d.analysis.report import write_report, write_subjects_report
 from bladder4d.errors import BadInput
 from bladder4d.geometry import signed_volume
@@ -31,7 +32,7 @@ from bladder4d.io.atomic import (
 from bladder4d.io.series import write_series
 from bladder4d.io.stagefile import StageFile
 from bladder4d.mesh import QuadMesh
-from bladder4d.pipeline.score import vertex_errors
+from bladder4d.pipeline.score import true_positions
 
 PER_VERTEX_SKIP = ("vertices", "faces", "frames", "time", "radius", "l0", "l1",
                    "mask_volume", "track_error")
@@ -103,9 +104,12 @@ def subject_names(paths: list[Path]) -> list[str]:
 
 
 def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: int, ring: int,
-                      vertex_ids=(), points=(), truth_error: np.ndarray | None = None) -> dict:
+                      vertex_ids=(), points=(), truth_error: np.ndarray | None = None,
+                      truth_strain: dict | None = None) -> dict:
     """Curves, regional evolution, phases, pictures, VTU series and report of one features
-    file, written into ``outdir`` (an existing folder)."""
+    file, written into ``outdir`` (an existing folder). ``truth_error`` (T,) mm: the mean
+    vertex error against a phantom's known motion; ``truth_strain``: what it does to the
+    strain (``score``'s ``strain_error_relative`` and ``strain_error_mean``)."""
     started = time.perf_counter()
     path = stage.path
     maps = feature_maps(stage)
@@ -209,7 +213,7 @@ def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: i
     if n_frames == 1:
         summary["note"] = "one frame: the correlation of a frame with itself is 1 by definition"
     write_report(outdir / "report.html", stage, summary, figures, times, unit, corr,
-                 truth_error)
+                 truth_error, truth_strain)
     return summary
 
 
@@ -272,13 +276,21 @@ def correlate_stage(paths: list[Path], outdir: Path, feature: str, reference: in
     stages = [read_features(p, feature, reference, vertex_ids, points) for p in paths]
     if truth is not None and len(paths) > 1:
         raise BadInput("--truth: one features file at a time (the truth is one sequence's)")
-    truth_error = (vertex_errors(stages[0], truth, stages[0]["vertices"],
-                                 stages[0]["frames"]).mean(1) if truth is not None else None)
+    truth_error = truth_strain = None
+    if truth is not None:
+        positions = stages[0]["vertices"]
+        true = true_positions(stages[0], truth, positions, stages[0]["frames"])
+        truth_error = np.linalg.norm(positions - true, axis=-1).mean(1)
+        if "faces" in stages[0].data and len(positions) > 1:
+            strained = strain_errors(stages[0]["faces"], positions, true)
+            truth_strain = {"strain_error_relative": relative(strained["strain_error"],
+                                                              strained["strain_true"]),
+                            "strain_error_mean": float(strained["strain_error"][1:].mean())}
     _check_outdir(outdir, [*paths, *([truth] if truth else [])])
     with atomic_folder(outdir) as folder:
         if len(paths) == 1:
             summary = correlate_subject(stages[0], folder, feature, reference, ring,
-                                        vertex_ids, points, truth_error)
+                                        vertex_ids, points, truth_error, truth_strain)
             return {**summary, "output": str(outdir)}
         names = subject_names(paths)
         summaries = []

@@ -70,14 +70,6 @@ def true_positions(stage, truth_path: Path, positions: np.ndarray,
     return np.stack([motion.forward(reference, int(t)) for t in frames])
 
 
-def vertex_errors(stage, truth_path: Path, positions: np.ndarray,
-                  frames: np.ndarray) -> np.ndarray:
-    """(T, N) mm: distance of tracked ``positions`` (T, N, 3) at ``frames`` from the true ones
-    (:func:`true_positions`)."""
-    return np.linalg.norm(positions - true_positions(stage, truth_path, positions, frames),
-                          axis=-1)
-
-
 def score_stage(track_path: Path, truth_path: Path, output: Path | None, *,
                 features: bool = False, workers: int | None = None,
                 progress: bool = False) -> dict:
@@ -103,6 +95,8 @@ def score_stage(track_path: Path, truth_path: Path, output: Path | None, *,
                "vertex_error_worst_frame_mean_mm": float(err.mean(1).max()),
                "vertex_error_max_mm": float(err.max()),
                "per_frame_mean_mm": [round(float(x), 4) for x in err.mean(1)],
+               "strain_error_mean": float(data["strain_error"][1:].mean()) if len(frames) > 1
+               else 0.0,
                "strain_error_relative": relative(data["strain_error"], data["strain_true"]),
                "area_ratio_error_relative": relative(data["area_ratio_error"],
                                                      data["area_change_true"])}
