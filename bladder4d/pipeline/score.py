@@ -70,6 +70,12 @@ def true_positions(stage, truth_path: Path, positions: np.ndarray,
     return np.stack([motion.forward(reference, int(t)) for t in frames])
 
 
+def _finite(value: float) -> float | None:
+    """``value``, or None (JSON null) where it is not defined: a share of a true change that
+    a rigid motion does not have."""
+    return value if np.isfinite(value) else None
+
+
 def score_stage(track_path: Path, truth_path: Path, output: Path | None, *,
                 features: bool = False, workers: int | None = None,
                 progress: bool = False) -> dict:
@@ -89,27 +95,31 @@ def score_stage(track_path: Path, truth_path: Path, output: Path | None, *,
     frames = made["frames"].astype(int)
     true = true_positions(made, truth_path, positions, frames)
     err = np.linalg.norm(positions - true, axis=-1)
-    data = {"frames": frames, "vertex_error_mean": err.mean(1), "vertex_error_max": err.max(1),
-            **strain_errors(made["faces"], positions, true)}
+    data = {"frames": frames, "vertex_error_mean": err.mean(1), "vertex_error_max": err.max(1)}
     summary = {"vertex_error_mean_mm": float(err.mean()),
                "vertex_error_worst_frame_mean_mm": float(err.mean(1).max()),
                "vertex_error_max_mm": float(err.max()),
-               "per_frame_mean_mm": [round(float(x), 4) for x in err.mean(1)],
-               "strain_error_mean": float(data["strain_error"][1:].mean()) if len(frames) > 1
-               else 0.0,
-               "strain_error_relative": relative(data["strain_error"], data["strain_true"]),
-               "area_ratio_error_relative": relative(data["area_ratio_error"],
-                                                     data["area_change_true"])}
+               "per_frame_mean_mm": [round(float(x), 4) for x in err.mean(1)]}
+    if "faces" in made.data:  # a mesh's vertices (points of a --points file have no edges)
+        data.update(strain_errors(made["faces"], positions, true))
+        summary.update({
+            "strain_error_mean": float(data["strain_error"][1:].mean()) if len(frames) > 1
+            else 0.0,
+            "strain_error_relative": _finite(relative(data["strain_error"],
+                                                      data["strain_true"])),
+            "area_ratio_error_relative": _finite(relative(data["area_ratio_error"],
+                                                          data["area_change_true"]))})
     if features:
         at_truth = features_at(made, true, workers=workers, progress=progress)
         maps = map_errors(made["geodesic"], at_truth["geodesic"])
         data.update({f"geodesic_{k}": v for k, v in maps.items()})
         # the frame that the truth shows as most deformed, as `correlate` reports it
-        peak = int(np.nanargmin(maps["correlation_true"]))
+        defined = np.isfinite(maps["correlation_true"])
+        peak = int(np.nanargmin(maps["correlation_true"])) if defined.any() else 0
         summary.update({
             "geodesic_error_relative": float(np.nanmean(maps["error"][1:])) if len(frames) > 1
             else 0.0,
-            "geodesic_error_per_change": relative(maps["error"], maps["change_true"]),
+            "geodesic_error_per_change": _finite(relative(maps["error"], maps["change_true"])),
             "correlation_drop_tracked": float(1 - maps["correlation_tracked"][peak]),
             "correlation_drop_true": float(1 - maps["correlation_true"][peak]),
             "correlation_drop_frame": int(frames[peak])})
