@@ -210,3 +210,31 @@ def test_a_rigid_motion_has_no_strain_to_be_relative_to():
     got = strain_errors(f, np.stack([v, v + 0.1]), np.stack([v, turned]))
     assert got["strain_true"][1] < 1e-12 and got["strain_error"][1] < 1e-12
     assert np.isnan(relative(got["strain_error"], got["strain_true"]))
+
+
+def test_score_of_a_rigid_drift_gives_the_strain_error_and_no_share_of_it(tmp_path):
+    from bladder4d import phantom
+    from bladder4d.io import write_stage
+    from tests.conftest import ball, quick_config
+
+    organ = ball(36, 11.0) | ball(36, 7.0, centre=(17.5, 17.5, 26.0))  # a domed ball
+    affine = np.diag([1.0, 1.0, 1.5, 1.0])
+    motion = phantom.organ_motion(organ, affine, "drift", 3, 4)
+    frames, out_affine = phantom.moving_frames(organ, affine, motion)
+    nib.save(nib.Nifti1Image(frames, out_affine), str(tmp_path / "seq.nii.gz"))
+    write_stage(tmp_path / "truth.h5", "phantom_truth",
+                {**motion.to_arrays(), "affine": out_affine}, sources=[tmp_path / "seq.nii.gz"])
+    pipeline.track_stage(tmp_path / "seq.nii.gz", tmp_path / "t.h5", quick_config(), None,
+                         None, None, False, False)
+    result = invoke("score", tmp_path / "t.h5", tmp_path / "truth.h5", "-o",
+                    tmp_path / "s.h5", "--json")
+    assert result.exit_code == 0, result.output
+    def no_constant(name):
+        raise AssertionError(f"{name} in the JSON summary")
+
+    summary = json.loads(result.output, parse_constant=no_constant)  # strict JSON: no NaN
+    assert summary["strain_error_relative"] is None  # a rigid motion has no strain
+    assert summary["area_ratio_error_relative"] is None
+    assert 0 < summary["strain_error_mean"] < 0.05
+    score = read_stage(tmp_path / "s.h5", "score")
+    assert np.all(score["strain_true"] < 1e-9)
