@@ -326,7 +326,7 @@ def effects_cells(cfg: dict, faces: np.ndarray, frames: np.ndarray, affine: np.n
     def strain_share(moved):  # of the true strain, or the mean error itself (rigid motion)
         e = strain_errors(faces, np.stack([traj[0], moved]), truth[[0, peak]])
         share = relative(e["strain_error"], e["strain_true"])
-        return f"{share:.2f}" if np.isfinite(share) else f"{e['strain_error'][1]:.4f} (rigid)"
+        return f"{share:.2f}" if share is not None else f"{e['strain_error'][1]:.4f} (rigid)"
 
     options = feature_options(cfg)
     voxel = working_voxel(frames[..., 0] > 0, affine, radius_factor=options["radius_factor"],
@@ -338,7 +338,7 @@ def effects_cells(cfg: dict, faces: np.ndarray, frames: np.ndarray, affine: np.n
                       np.stack([f0, field.sample(truth[peak])["geodesic"]]))
     peer = strain_share(peer_peak) if peer_peak is not None else "–"
     share = relative(maps["error"][1:], maps["change_true"][1:])
-    feature = (f"{share:.2f}" if np.isfinite(share)
+    feature = (f"{share:.2f}" if share is not None
                else f"{maps['error'][1]:.4f} (no change)")
     return (f" {strain_share(traj[peak])} | {peer} | {feature} "
             f"({1 - maps['correlation_tracked'][1]:.2e} / {1 - maps['correlation_true'][1]:.2e})"

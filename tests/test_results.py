@@ -122,11 +122,15 @@ def test_progress_lines_and_warnings_once_off_a_terminal(tracked, tmp_path):
 def test_a_truth_file_adds_the_vertex_error_to_the_report(tracked, tmp_path):
     out, _, _, truth, _ = tracked
     result = invoke("correlate", out / "features.h5", "--truth", truth, "-o", tmp_path / "c",
-                    "-q")
+                    "--json")
     assert result.exit_code == 0, result.output
     corr = read_stage(tmp_path / "c" / "correlation.h5", "correlation")
     score = pipeline.score_stage(out / "track.h5", truth, None)
     assert np.allclose(corr["truth_error"], score["per_frame_mean_mm"], atol=1e-4)
+    summary = json.loads(result.output)  # also in `run --truth`'s summary
+    assert summary["vertex_error_worst_frame_mean_mm"] == pytest.approx(
+        score["vertex_error_worst_frame_mean_mm"])
+    assert summary["strain_error_relative"] == pytest.approx(score["strain_error_relative"])
     report = (tmp_path / "c" / "report.html").read_text()
     assert "Vertex error against the known motion" in report
     share = 100 * score["strain_error_relative"]
@@ -161,7 +165,7 @@ def test_what_a_tracking_error_does_to_strain_and_maps_against_closed_forms():
     assert relative(got["strain_error"], got["strain_true"]) == pytest.approx(1.0)
     exact = strain_errors(f, true, true)
     assert np.allclose(exact["strain_error"], 0) and np.allclose(exact["area_ratio_error"], 0)
-    assert np.isnan(relative(np.zeros(2), np.zeros(2)))  # no motion: nothing to compare with
+    assert relative(np.zeros(2), np.zeros(2)) is None  # no motion: nothing to compare with
     # a map read 1 % high at every tracked vertex: a relative error of 0.01, and the same
     # correlation with frame 0 (Pearson's r is blind to a scale)
     rng = np.random.default_rng(0)
@@ -209,7 +213,7 @@ def test_a_rigid_motion_has_no_strain_to_be_relative_to():
     turned = v @ rotation(np.array([0.0, 0.0, 1.0]), 20.0).T + [1.0, -2.0, 0.5]
     got = strain_errors(f, np.stack([v, v + 0.1]), np.stack([v, turned]))
     assert got["strain_true"][1] < 1e-12 and got["strain_error"][1] < 1e-12
-    assert np.isnan(relative(got["strain_error"], got["strain_true"]))
+    assert relative(got["strain_error"], got["strain_true"]) is None
 
 
 def test_score_of_a_rigid_drift_gives_the_strain_error_and_no_share_of_it(tmp_path):

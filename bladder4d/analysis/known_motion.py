@@ -61,9 +61,9 @@ def map_errors(tracked: np.ndarray, true: np.ndarray,
 NO_CHANGE = 1e-9
 
 
-def relative(error: np.ndarray, true: np.ndarray) -> float:
-    """sum(error) / sum(true) over the frames; NaN where the truth does not change (a rigid
-    motion: the mean true change below :data:`NO_CHANGE`)."""
+def relative(error: np.ndarray, true: np.ndarray) -> float | None:
+    """sum(error) / sum(true) over the frames; None where the truth does not change (a rigid
+    motion: the mean true change below :data:`NO_CHANGE`), which has nothing to share."""
     true = np.asarray(true, dtype=np.float64)
     total = float(np.sum(true))
-    return float(np.sum(error)) / total if total > NO_CHANGE * max(len(true), 1) else float("nan")
+    return float(np.sum(error)) / total if total > NO_CHANGE * max(len(true), 1) else None

@@ -59,7 +59,7 @@ def _strain_text(truth_strain: dict | None) -> str:
     if not truth_strain:
         return ""
     share = truth_strain["strain_error_relative"]
-    if np.isfinite(share):
+    if share is not None:
         return (f"; the strain from the tracked vertices off by {number(100 * share, '%')} "
                 "of the true strain (`bladder4d score` also for the feature)")
     return (f"; a rigid motion, with no true strain: the tracked vertices' strain off by "

@@ -210,6 +210,9 @@ def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: i
         "stable_vertex": stable,
         "deforming_vertex": deforming, "seconds": time.perf_counter() - started,
     }
+    if truth_error is not None:  # against a phantom's known motion (`run --truth`)
+        summary["vertex_error_worst_frame_mean_mm"] = float(np.max(truth_error))
+        summary.update(truth_strain or {})
     if n_frames == 1:
         summary["note"] = "one frame: the correlation of a frame with itself is 1 by definition"
     write_report(outdir / "report.html", stage, summary, figures, times, unit, corr,

@@ -70,12 +70,6 @@ def true_positions(stage, truth_path: Path, positions: np.ndarray,
     return np.stack([motion.forward(reference, int(t)) for t in frames])
 
 
-def _finite(value: float) -> float | None:
-    """``value``, or None (JSON null) where it is not defined: a share of a true change that
-    a rigid motion does not have."""
-    return value if np.isfinite(value) else None
-
-
 def score_stage(track_path: Path, truth_path: Path, output: Path | None, *,
                 features: bool = False, workers: int | None = None,
                 progress: bool = False) -> dict:
@@ -105,10 +99,9 @@ def score_stage(track_path: Path, truth_path: Path, output: Path | None, *,
         summary.update({
             "strain_error_mean": float(data["strain_error"][1:].mean()) if len(frames) > 1
             else 0.0,
-            "strain_error_relative": _finite(relative(data["strain_error"],
-                                                      data["strain_true"])),
-            "area_ratio_error_relative": _finite(relative(data["area_ratio_error"],
-                                                          data["area_change_true"]))})
+            "strain_error_relative": relative(data["strain_error"], data["strain_true"]),
+            "area_ratio_error_relative": relative(data["area_ratio_error"],
+                                                  data["area_change_true"])})
     if features:
         at_truth = features_at(made, true, workers=workers, progress=progress)
         maps = map_errors(made["geodesic"], at_truth["geodesic"])
@@ -119,7 +112,7 @@ def score_stage(track_path: Path, truth_path: Path, output: Path | None, *,
         summary.update({
             "geodesic_error_relative": float(np.nanmean(maps["error"][1:])) if len(frames) > 1
             else 0.0,
-            "geodesic_error_per_change": _finite(relative(maps["error"], maps["change_true"])),
+            "geodesic_error_per_change": relative(maps["error"], maps["change_true"]),
             "correlation_drop_tracked": float(1 - maps["correlation_tracked"][peak]),
             "correlation_drop_true": float(1 - maps["correlation_true"][peak]),
             "correlation_drop_frame": int(frames[peak])})
