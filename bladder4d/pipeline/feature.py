@@ -106,9 +106,7 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
     seq = open_sequence(source, label=label, threshold=threshold)
     traj, frame_ids, faces, tr, quality = _points(source, seq, track_path, mesh_path,
                                                   points_path)
-    # a wall's features are those of the organ it bounds, as its mesh is: the lumen filled
-    repair = quality.get("topology_repair", {})
-    lumen_mm = float(repair["radius_mm"]) if repair.get("operation") == LUMEN else None
+    lumen_mm = _lumen_of(quality)
     # one working grid for every frame, sized on the first tracked frame (the same for any
     # --frames), so that the frames' features differ by the shape alone
     voxel_mm = working_voxel(_organ_frame(seq, int(frame_ids[0]), lumen_mm), seq.affine,
@@ -158,6 +156,14 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
             "radius_mm": float(data["radius"][0]),
             "seconds_per_frame": float(data["diagnostics/seconds"].mean()),
             "seconds": time.perf_counter() - started}
+
+
+def _lumen_of(quality: dict) -> float | None:
+    """The closing radius (mm) before a wall's lumen was filled for its mesh, from the mesh's
+    quality record; None for an organ that is not a wall. A wall's features are those of the
+    organ it bounds, as its mesh is: every frame is filled the same way."""
+    repair = quality.get("topology_repair", {})
+    return float(repair["radius_mm"]) if repair.get("operation") == LUMEN else None
 
 
 def _compute_segments(seq, opened: tuple, parts: list, traj: np.ndarray,
@@ -211,8 +217,7 @@ def features_at(made: StageFile, points: np.ndarray, *, workers: int | None = No
     config, frame_ids = made.config, made["frames"].astype(int)
     threshold = config["input"]["threshold"]
     seq = open_sequence(source, label=None, threshold=threshold)
-    repair = json.loads(made.attrs.get("mesh_quality", "{}") or "{}").get("topology_repair", {})
-    lumen_mm = float(repair["radius_mm"]) if repair.get("operation") == LUMEN else None
+    lumen_mm = _lumen_of(json.loads(made.attrs.get("mesh_quality", "{}") or "{}"))
     rows: dict[int, dict] = {}
     bar = Progress(len(frame_ids), "score", progress)
 
