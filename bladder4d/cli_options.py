@@ -143,6 +143,10 @@ def _json_default(value):
     raise TypeError(type(value).__name__)
 
 
+# a per-frame list longer than this is shown by its ends on stderr (all of it with --json)
+SHOWN_VALUES = 12
+
+
 def _human(summary: dict) -> str:
     lines = []
     for key, value in summary.items():
@@ -150,6 +154,11 @@ def _human(summary: dict) -> str:
             value = f"{value:.4g}"
         elif isinstance(value, dict):
             value = json.dumps(value, default=_json_default)
+        elif isinstance(value, list) and len(value) > SHOWN_VALUES:
+            half = SHOWN_VALUES // 2
+            value = (f"[{', '.join(map(str, value[:half]))}, ..., "
+                     f"{', '.join(map(str, value[-half:]))}] ({len(value)} values; --json "
+                     "for all)")
         lines.append(f"  {key}: {value}")
     return "\n".join(lines)
 

@@ -119,3 +119,14 @@ def test_python_m_bladder4d_runs_worker_processes(phantom_files, tmp_path):
                            "-q", "--json"], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert json.loads(done.stdout)["frames"] == 3 and out.exists()
+
+
+def test_a_long_per_frame_list_is_shown_by_its_ends_on_stderr():
+    from bladder4d.cli_options import SHOWN_VALUES, _human
+
+    text = _human({"per_frame_mean_mm": [round(0.001 * t, 4) for t in range(400)],
+                   "frames": [0, 1, 2]})
+    assert "0.0, 0.001" in text and "0.398, 0.399] (400 values; --json for all)" in text
+    assert "0.2," not in text and len(text.splitlines()[0]) < 200
+    assert "  frames: [0, 1, 2]" in text  # a short list as it is
+    assert SHOWN_VALUES < 400
