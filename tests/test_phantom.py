@@ -194,6 +194,36 @@ def test_phantom_from_a_users_mask_on_the_command_line(tmp_path):
     assert not (tmp_path / "x.nii.gz").exists()
 
 
+def test_an_organ_too_small_for_its_motion_is_refused_not_lost_from_its_frames(tmp_path):
+    """A speck a few voxels across is smoothed and pushed out of its frames (the push is mm,
+    at least 8 mm wide): `phantom --from` refuses it in one line and writes nothing, where
+    the frames of an organ keep the volume the motion gives them."""
+    import nibabel as nib
+    from click.testing import CliRunner
+
+    from bladder4d.cli import main
+    from bladder4d.pipeline.phantom import KEPT_VOLUME, check_organ_kept
+    from tests.conftest import ball
+
+    speck = np.zeros((24, 24, 24), dtype=np.uint8)
+    speck[11, 11:13, 5:19] = 1  # a plate one voxel thick: smoothed away in every frame
+    nib.save(nib.Nifti1Image(speck, np.diag([1.0, 1.0, 1.5, 1.0])), str(tmp_path / "s.nii.gz"))
+    result = CliRunner().invoke(main, ["phantom", str(tmp_path / "seq.nii.gz"), "--from",
+                                       str(tmp_path / "s.nii.gz"), "--frames", "5", "--period",
+                                       "8"])
+    assert result.exit_code == 1, result.output
+    assert "too small for this motion" in result.output
+    assert len([line for line in result.output.splitlines() if "error" in line]) == 1
+    assert not (tmp_path / "seq.nii.gz").exists() and not (tmp_path / "seq_truth.h5").exists()
+    # an organ of 10 voxels' radius keeps its volume under the motion that empties a bladder
+    organ = ball(40, 10.0)
+    voiding = phantom.organ_motion(organ, np.eye(4), "voiding", 5, 8)
+    frames, _ = phantom.moving_frames(organ, np.eye(4), voiding)
+    check_organ_kept(frames, voiding, int(organ.sum()), "organ")
+    kept = frames[..., 4].sum() / frames[..., 0].sum()
+    assert KEPT_VOLUME * 0.12 < kept < 0.2  # an eighth of the volume at the peak, as said
+
+
 def test_segmentation_jitter_moves_the_boundary_by_its_rms_and_nothing_else():
     """`phantom --jitter`: each frame's boundary moved along its normal by a smooth random
     offset of the given rms (measured radially on a ball at 0.6 mm voxels, where the binary

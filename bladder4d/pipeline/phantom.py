@@ -19,6 +19,29 @@ from bladder4d.pipeline.mesh import organ_of_frame
 log = logging.getLogger("bladder4d")
 
 
+# a frame holding less than this share of the volume the motion gives it has lost the organ
+KEPT_VOLUME = 0.5
+
+
+def check_organ_kept(frames: np.ndarray, motion: phantom_mod.Motion, mask_voxels: int,
+                     name: str) -> None:
+    """Refuse frames (X, Y, Z, T) of a known ``motion`` that lose the organ, a mask of
+    ``mask_voxels`` voxels of the frames' size: a frame with fewer than :data:`KEPT_VOLUME`
+    of the voxels that the motion's linear part leaves it (the volume ratio det L(t); a push
+    moves volume about rather than making it). An organ a few voxels across is smoothed and
+    pushed out of its frames (the push is mm, at least 8 mm wide), and such frames do not
+    show the truth's motion."""
+    counts = frames.reshape(-1, frames.shape[-1]).astype(bool).sum(0)
+    ratio = np.abs(np.linalg.det(motion.linear))
+    lost = np.nonzero(counts < KEPT_VOLUME * ratio * mask_voxels)[0]
+    if len(lost):
+        t = int(lost[0])
+        raise BadInput(f"{name}: frame {t} keeps {counts[t]} of the mask's {mask_voxels} "
+                       f"voxels where the motion keeps {100 * ratio[t]:.0f} % of its volume: "
+                       "the organ is too small for this motion (its push and the frames' "
+                       "smoothing are mm), and the frames would not show it")
+
+
 def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = None,
                  motion: str = "breathing", label: int | None = None) -> dict:
     """Write a phantom 4D NIfTI and its ground-truth motion file.
@@ -61,6 +84,7 @@ def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = 
         frames, affine = phantom_mod.moving_frames(
             solid, seq.affine, known, jitter_mm=p["jitter"], jitter_length_mm=p["jitter_length"],
             flips=p["noise"], seed=p["seed"], grid_offset=p["grid_offset"])
+        check_organ_kept(frames, known, int(solid.sum()), f"{source}: --motion {motion}")
         sources = [source, output]
     img = nib.Nifti1Image(frames, affine)
     img.header.set_xyzt_units("mm", "sec")
