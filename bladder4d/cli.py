@@ -128,12 +128,10 @@ def track(source, mesh_path, frames_text, label, resume, mode, attachment, devic
 def score(track_path, truth_path, with_features, output, progress, **_):
     """Per-frame vertex error (mm) of a track.h5, features.h5 or `run` folder against a
     phantom's truth.h5, and what it does to the strain and the area ratio."""
-    if output:
-        output = Path(output)
-    else:
-        named = track_path / ("features.h5" if with_features else "track.h5") \
-            if track_path.is_dir() else track_path
-        output = default_output(named, "_score.h5")
+    from bladder4d.pipeline.score import scored_file
+
+    output = (Path(output) if output
+              else default_output(scored_file(track_path, with_features), "_score.h5"))
     return pipeline.score_stage(track_path, truth_path, output, features=with_features,
                                 progress=progress)
 

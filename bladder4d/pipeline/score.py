@@ -70,6 +70,14 @@ def true_positions(stage, truth_path: Path, positions: np.ndarray,
     return np.stack([motion.forward(reference, int(t)) for t in frames])
 
 
+def scored_file(path: Path, features: bool) -> Path:
+    """The file that ``score`` reads for TRACK ``path``: the file itself, or in a `run` folder
+    its track.h5 (its features.h5 where the ``features`` are scored too)."""
+    if path.is_dir():
+        return path / ("features.h5" if features else "track.h5")
+    return path
+
+
 def score_stage(track_path: Path, truth_path: Path, output: Path | None, *,
                 features: bool = False, workers: int | None = None,
                 progress: bool = False) -> dict:
@@ -78,8 +86,7 @@ def score_stage(track_path: Path, truth_path: Path, output: Path | None, *,
     also to the features, computed again at the true vertices (as long as the feature stage
     takes; :func:`map_errors`). ``track_path``: a track or features file, or a `run` folder
     (its track.h5, or its features.h5 with ``features``)."""
-    if track_path.is_dir():  # the output folder of `run`
-        track_path = track_path / ("features.h5" if features else "track.h5")
+    track_path = scored_file(track_path, features)
     check_outputs([output], [track_path, truth_path])
     made = read_stage(track_path, ("track", "features"))
     if features and made.stage != "features":
