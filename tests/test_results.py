@@ -242,3 +242,15 @@ def test_score_of_a_rigid_drift_gives_the_strain_error_and_no_share_of_it(tmp_pa
     assert 0 < summary["strain_error_mean"] < 0.05
     score = read_stage(tmp_path / "s.h5", "score")
     assert np.all(score["strain_true"] < 1e-9)
+
+
+def test_score_of_the_features_needs_the_sequence_they_were_made_from(tracked, tmp_path):
+    out, _, _, truth, _ = tracked
+    moved = tmp_path / "features.h5"
+    shutil.copy(out / "features.h5", moved)
+    with h5py.File(moved, "r+") as fh:  # as if the sequence had been moved away since
+        sources = json.loads(fh.attrs["source"])
+        fh.attrs["source"] = json.dumps([str(tmp_path / "gone.nii.gz"), *sources[1:]])
+    result = invoke("score", moved, truth, "--features", "-o", tmp_path / "s.h5")
+    assert result.exit_code == 1 and "gone.nii.gz" in result.output
+    assert "is not found" in result.output and not (tmp_path / "s.h5").exists()
