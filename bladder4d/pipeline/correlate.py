@@ -19,7 +19,6 @@ from bladder4d.analysis.correlation import (
     spread_over_vertices,
     stable_and_deforming,
 )
-from bladder4d.analysis.known_motion import relative, strain_errors
 from bladder4d.analysis.report import write_report, write_subjects_report
 from bladder4d.errors import BadInput
 from bladder4d.geometry import signed_volume
@@ -32,7 +31,7 @@ from bladder4d.io.atomic import (
 from bladder4d.io.series import write_series
 from bladder4d.io.stagefile import StageFile
 from bladder4d.mesh import QuadMesh
-from bladder4d.pipeline.score import true_positions
+from bladder4d.pipeline.score import against_truth
 
 PER_VERTEX_SKIP = ("vertices", "faces", "frames", "time", "radius", "l0", "l1",
                    "mask_volume", "track_error")
@@ -281,14 +280,11 @@ def correlate_stage(paths: list[Path], outdir: Path, feature: str, reference: in
         raise BadInput("--truth: one features file at a time (the truth is one sequence's)")
     truth_error = truth_strain = None
     if truth is not None:
-        positions = stages[0]["vertices"]
-        true = true_positions(stages[0], truth, positions, stages[0]["frames"])
-        truth_error = np.linalg.norm(positions - true, axis=-1).mean(1)
-        if "faces" in stages[0].data and len(positions) > 1:
-            strained = strain_errors(stages[0]["faces"], positions, true)
-            truth_strain = {"strain_error_relative": relative(strained["strain_error"],
-                                                              strained["strain_true"]),
-                            "strain_error_mean": float(strained["strain_error"][1:].mean())}
+        _, data, scored = against_truth(stages[0], truth)
+        truth_error = data["vertex_error_mean"]
+        if "strain_error" in data and len(truth_error) > 1:
+            truth_strain = {k: scored[k] for k in ("strain_error_relative",
+                                                   "strain_error_mean")}
     _check_outdir(outdir, [*paths, *([truth] if truth else [])])
     with atomic_folder(outdir) as folder:
         if len(paths) == 1:

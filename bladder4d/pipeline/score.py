@@ -78,6 +78,31 @@ def scored_file(path: Path, features: bool) -> Path:
     return path
 
 
+def against_truth(stage, truth_path: Path) -> tuple[np.ndarray, dict, dict]:
+    """A track or features file's vertices against the phantom truth file ``truth_path``:
+    (the true positions (T, N, 3) mm, per-frame arrays for score.h5, the summary). Per frame
+    the vertex error and, for a mesh's vertices, what it does to the strain and the area
+    ratio (:func:`strain_errors`)."""
+    positions = stage["trajectories" if stage.stage == "track" else "vertices"]
+    frames = stage["frames"].astype(int)
+    true = true_positions(stage, truth_path, positions, frames)
+    err = np.linalg.norm(positions - true, axis=-1)
+    data = {"frames": frames, "vertex_error_mean": err.mean(1), "vertex_error_max": err.max(1)}
+    summary = {"vertex_error_mean_mm": float(err.mean()),
+               "vertex_error_worst_frame_mean_mm": float(err.mean(1).max()),
+               "vertex_error_max_mm": float(err.max()),
+               "per_frame_mean_mm": [round(float(x), 4) for x in err.mean(1)]}
+    if "faces" in stage.data:  # a mesh's vertices (points of a --points file have no edges)
+        data.update(strain_errors(stage["faces"], positions, true))
+        summary.update({
+            "strain_error_mean": float(data["strain_error"][1:].mean()) if len(frames) > 1
+            else 0.0,
+            "strain_error_relative": relative(data["strain_error"], data["strain_true"]),
+            "area_ratio_error_relative": relative(data["area_ratio_error"],
+                                                  data["area_change_true"])})
+    return true, data, summary
+
+
 def score_stage(track_path: Path, truth_path: Path, output: Path | None, *,
                 features: bool = False, workers: int | None = None,
                 progress: bool = False) -> dict:
@@ -92,23 +117,8 @@ def score_stage(track_path: Path, truth_path: Path, output: Path | None, *,
     if features and made.stage != "features":
         raise BadInput(f"{track_path}: a track file; scoring the features takes the features "
                        "file made from it (or the `run` folder)")
-    positions = made["trajectories" if made.stage == "track" else "vertices"]
     frames = made["frames"].astype(int)
-    true = true_positions(made, truth_path, positions, frames)
-    err = np.linalg.norm(positions - true, axis=-1)
-    data = {"frames": frames, "vertex_error_mean": err.mean(1), "vertex_error_max": err.max(1)}
-    summary = {"vertex_error_mean_mm": float(err.mean()),
-               "vertex_error_worst_frame_mean_mm": float(err.mean(1).max()),
-               "vertex_error_max_mm": float(err.max()),
-               "per_frame_mean_mm": [round(float(x), 4) for x in err.mean(1)]}
-    if "faces" in made.data:  # a mesh's vertices (points of a --points file have no edges)
-        data.update(strain_errors(made["faces"], positions, true))
-        summary.update({
-            "strain_error_mean": float(data["strain_error"][1:].mean()) if len(frames) > 1
-            else 0.0,
-            "strain_error_relative": relative(data["strain_error"], data["strain_true"]),
-            "area_ratio_error_relative": relative(data["area_ratio_error"],
-                                                  data["area_change_true"])})
+    true, data, summary = against_truth(made, truth_path)
     if features:
         at_truth = features_at(made, true, workers=workers, progress=progress)
         maps = map_errors(made["geodesic"], at_truth["geodesic"])
