@@ -43,6 +43,16 @@ def tracked(phantom_files, tmp_path_factory):
     return out, summary, seq, truth, cfg
 
 
+def cube(offset=(0.0, 0.0, 0.0), edge: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """A closed quad cube of ``edge`` mm with a corner at ``offset`` * edge: vertices (8, 3)
+    and outward quads (6, 4)."""
+    v = (np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0],
+                   [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float) + offset) * edge
+    f = np.array([[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6],
+                  [3, 0, 4, 7]])
+    return v, f
+
+
 def ball(n: int, radius: float, centre=None) -> np.ndarray:
     c = (n - 1) / 2 if centre is None else centre
     g = np.indices((n, n, n)).astype(float)

@@ -19,6 +19,7 @@ from bladder4d.features.lengths import upwind_table
 from bladder4d.geometry import TriangleSurface
 from bladder4d.mesh import QuadMesh, inverted_faces
 from bladder4d.tracking.sequence import contour_tolerance
+from tests.conftest import cube
 from tests.test_api import moving_ellipsoid
 
 FEATURE = config.feature_options(config.defaults())
@@ -147,14 +148,6 @@ def test_the_feature_on_an_oblique_grid_matches_the_analytic_value():
     # within (largest voxel side) / G of its value (measured 5.3 % against 12.7 % here)
     thickness = field.radius / expected
     assert np.abs(f - expected).max() / expected <= 1.5 / thickness
-
-
-def cube(offset=(0.0, 0.0, 0.0)):
-    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0],
-                  [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float) + offset
-    f = np.array([[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6],
-                  [3, 0, 4, 7]])
-    return v, f
 
 
 def test_closed_manifold_means_one_fan_at_every_vertex():

@@ -14,6 +14,7 @@ from click.testing import CliRunner
 from bladder4d import pipeline
 from bladder4d.cli import main
 from bladder4d.io import read_stage
+from tests.conftest import cube
 
 
 def invoke(*args):
@@ -149,10 +150,7 @@ def test_score_takes_a_run_folder_for_its_track(tracked, tmp_path):
 def test_what_a_tracking_error_does_to_strain_and_maps_against_closed_forms():
     from bladder4d.analysis.known_motion import map_errors, relative, strain_errors
 
-    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0],
-                  [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float) * 10.0
-    f = np.array([[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6],
-                  [3, 0, 4, 7]])
+    v, f = cube(edge=10.0)
     s = 1.2  # the true motion scales the cube; the tracked vertices stay where they were
     true = np.stack([v, s * v])
     still = np.stack([v, v])
@@ -206,10 +204,7 @@ def test_a_rigid_motion_has_no_strain_to_be_relative_to():
     from bladder4d.analysis.known_motion import relative, strain_errors
     from bladder4d.geometry import rotation
 
-    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0],
-                  [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float) * 10.0
-    f = np.array([[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6],
-                  [3, 0, 4, 7]])
+    v, f = cube(edge=10.0)
     turned = v @ rotation(np.array([0.0, 0.0, 1.0]), 20.0).T + [1.0, -2.0, 0.5]
     got = strain_errors(f, np.stack([v, v + 0.1]), np.stack([v, turned]))
     assert got["strain_true"][1] < 1e-12 and got["strain_error"][1] < 1e-12

@@ -712,12 +712,9 @@ def test_length_scales_never_fall_below_the_voxel_scale():
         KERNEL_VOXELS,
         tracking_scales,
     )
+    from tests.conftest import cube
 
-    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0],
-                  [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float) * 2.0  # 2 mm edges
-    f = np.array([[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6],
-                  [3, 0, 4, 7]])
-    mesh = QuadMesh(v, f)
+    mesh = QuadMesh(*cube(edge=2.0))  # 2 mm edges
     options = {"kernel_width": 0.0, "attachment_width": 4.0, "cell": 3.0, "max_cells": 1500}
     fine = tracking_scales(mesh, voxel_mm=1.0, **options)
     # on a fine grid the scales follow the mesh: 0.85 edges and KERNEL_EDGES edges
