@@ -27,8 +27,9 @@ mm as `bladder4d mesh` reads a surface file).
 Printed per organ and motion: the worst-frame mean and the max vertex error against the
 truth (mm), the mean contour error of the worst frame, seconds per frame (track stage: the
 median over frames 2.., as in a long run; frame 1, which also pays a one-off import, is
-printed in the row's comment), and the no-motion error (frame 0's vertices left in place)
-at the peak. With
+printed in the row's comment, with the vertex error's parts across and along the true
+surface, ours at the worst frame and ANTs' at the peak), and the no-motion error (frame 0's
+vertices left in place) at the peak. With
 --ants / --deformetrica (their own virtual environments, ../shared/peers), the same mesh
 vertices are carried by ANTs SyN and by Deformetrica (the authors' settings, kernel width 8,
 15 time points, PointCloud on at most 4000 boundary voxel centres) on the pair 0 -> peak, scored
@@ -61,7 +62,7 @@ import numpy as np
 import torch
 
 from bladder4d import config, phantom, pipeline
-from bladder4d.analysis.known_motion import map_errors, relative, strain_errors
+from bladder4d.analysis.known_motion import across_and_along, map_errors, relative, strain_errors
 from bladder4d.config import feature_options
 from bladder4d.features import geodesic_field, working_voxel
 from bladder4d.geometry import rotation
@@ -313,8 +314,17 @@ def bench_case(args, cfg: dict, organ: str, motion: str, where: str, n: int, kno
             row += effects_cells(cfg, tr["faces"], frames, out_affine, traj, truth, peak,
                                  peer_peak)
         print(row + f"  <!-- total {total:.1f} s, frame 1 {per_frame[0]:.2f} s, "
-              f"peak-frame ours {err[peak].mean():.3f} -->", flush=True)
+              f"peak-frame ours {err[peak].mean():.3f}; across / along the surface: "
+              f"{split(tr['faces'], traj[worst], truth[worst])} ours (worst frame)"
+              + (f", {split(tr['faces'], peer_peak, truth[peak])} ANTs (peak)"
+                 if peer_peak is not None else "") + " -->", flush=True)
     return figures
+
+
+def split(faces: np.ndarray, moved: np.ndarray, true: np.ndarray) -> str:
+    """The mean vertex error (mm) across and along the true surface (`score`'s split)."""
+    parts = across_and_along(faces, moved[None], true[None])
+    return f"{parts['vertex_error_across'][0]:.3f} / {parts['vertex_error_along'][0]:.3f}"
 
 
 def effects_cells(cfg: dict, faces: np.ndarray, frames: np.ndarray, affine: np.ndarray,

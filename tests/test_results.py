@@ -174,6 +174,20 @@ def test_what_a_tracking_error_does_to_strain_and_maps_against_closed_forms():
     assert np.allclose(m["change_true"][0], 0) and (m["change_true"][1:] > 0.01).all()
 
 
+def test_the_vertex_error_splits_across_and_along_the_surface_in_closed_form():
+    from bladder4d.analysis.known_motion import across_and_along
+
+    v, f = cube(offset=(-0.5, -0.5, -0.5), edge=10.0)  # centred: every normal is radial
+    normal = v / np.linalg.norm(v, axis=1, keepdims=True)
+    tangent = np.cross(normal, [0.0, 0.0, 1.0])
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    true = np.stack([v, v, v])
+    tracked = np.stack([v, v + 0.3 * normal, v + 0.3 * normal - 0.4 * tangent])
+    got = across_and_along(f, tracked, true)
+    assert np.allclose(got["vertex_error_across"], [0.0, 0.3, 0.3])
+    assert np.allclose(got["vertex_error_along"], [0.0, 0.0, 0.4])
+
+
 def test_score_shows_what_the_tracking_error_does_to_the_features(tracked, tmp_path):
     from bladder4d.pipeline.feature import features_at
 
@@ -188,6 +202,11 @@ def test_score_shows_what_the_tracking_error_does_to_the_features(tracked, tmp_p
     plain = pipeline.score_stage(out / "track.h5", truth, None)
     # the same vertex error whether read from the track or the features file
     assert summary["per_frame_mean_mm"] == plain["per_frame_mean_mm"]
+    # the worst frame's error, split across and along the surface: each part at most the
+    # whole, and the whole at most their sum
+    worst = summary["vertex_error_worst_frame_mean_mm"]
+    across, along = summary["vertex_error_across_mm"], summary["vertex_error_along_mm"]
+    assert 0 < across <= worst and 0 < along <= worst <= across + along
     assert summary["strain_error_relative"] == pytest.approx(plain["strain_error_relative"])
     assert 0 < summary["geodesic_error_relative"] < 0.02  # f read ~0.3 mm off: ~0.1-1 %
     assert summary["correlation_drop_true"] > 0 and summary["correlation_drop_tracked"] > 0

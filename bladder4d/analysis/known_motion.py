@@ -13,7 +13,7 @@ import numpy as np
 
 from bladder4d.analysis.correlation import pearson_over_time
 from bladder4d.features.strain import strain
-from bladder4d.mesh.quadmesh import QuadMesh
+from bladder4d.mesh.quadmesh import QuadMesh, vertex_normals
 
 
 def strain_errors(faces: np.ndarray, tracked: np.ndarray,
@@ -36,6 +36,26 @@ def strain_errors(faces: np.ndarray, tracked: np.ndarray,
     columns = np.array(rows, dtype=np.float64).T
     return dict(zip(("strain_error", "strain_true", "area_ratio_error", "area_change_true"),
                     columns, strict=True))
+
+
+def across_and_along(faces: np.ndarray, tracked: np.ndarray,
+                     true: np.ndarray) -> dict[str, np.ndarray]:
+    """Per frame (T,): the vertex error split across the true surface and along it, mm.
+
+    ``vertex_error_across`` is the mean |e . n|, ``vertex_error_along`` the mean |e - (e . n) n|,
+    for the errors e of the ``tracked`` vertices (T, N, 3) mm against the ``true`` ones (T, N,
+    3) mm and n the unit normals of the true vertices on the quads ``faces``. A mask shows
+    where its surface is: the part across it is what the contours left unfitted; the part along
+    it is where the deformation's prior put each point of the surface, which no contour shows.
+    """
+    tracked, true = np.asarray(tracked, dtype=np.float64), np.asarray(true, dtype=np.float64)
+    across, along = [], []
+    for now, truth in zip(tracked, true, strict=True):
+        error, unit = now - truth, vertex_normals(truth, faces)
+        normal = (error * unit).sum(1)
+        across.append(np.abs(normal).mean())
+        along.append(np.linalg.norm(error - normal[:, None] * unit, axis=1).mean())
+    return {"vertex_error_across": np.array(across), "vertex_error_along": np.array(along)}
 
 
 def map_errors(tracked: np.ndarray, true: np.ndarray,

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from bladder4d import phantom as phantom_mod
-from bladder4d.analysis.known_motion import map_errors, relative, strain_errors
+from bladder4d.analysis.known_motion import across_and_along, map_errors, relative, strain_errors
 from bladder4d.errors import BadInput
 from bladder4d.io import open_sequence, read_stage, write_stage
 from bladder4d.io.nifti import frame_files, frame_masks, mask_digest
@@ -81,8 +81,9 @@ def scored_file(path: Path, features: bool) -> Path:
 def against_truth(stage, truth_path: Path) -> tuple[np.ndarray, dict, dict]:
     """A track or features file's vertices against the phantom truth file ``truth_path``:
     (the true positions (T, N, 3) mm, per-frame arrays for score.h5, the summary). Per frame
-    the vertex error and, for a mesh's vertices, what it does to the strain and the area
-    ratio (:func:`strain_errors`)."""
+    the vertex error and, for a mesh's vertices, its parts across and along the surface
+    (:func:`across_and_along`) and what it does to the strain and the area ratio
+    (:func:`strain_errors`)."""
     positions = stage["trajectories" if stage.stage == "track" else "vertices"]
     frames = stage["frames"].astype(int)
     true = true_positions(stage, truth_path, positions, frames)
@@ -93,8 +94,12 @@ def against_truth(stage, truth_path: Path) -> tuple[np.ndarray, dict, dict]:
                "vertex_error_max_mm": float(err.max()),
                "per_frame_mean_mm": [round(float(x), 4) for x in err.mean(1)]}
     if "faces" in stage.data:  # a mesh's vertices (points of a --points file have no edges)
+        data.update(across_and_along(stage["faces"], positions, true))
         data.update(strain_errors(stage["faces"], positions, true))
+        worst = int(err.mean(1).argmax())
         summary.update({
+            "vertex_error_across_mm": float(data["vertex_error_across"][worst]),
+            "vertex_error_along_mm": float(data["vertex_error_along"][worst]),
             "strain_error_mean": float(data["strain_error"][1:].mean()) if len(frames) > 1
             else 0.0,
             "strain_error_relative": relative(data["strain_error"], data["strain_true"]),
