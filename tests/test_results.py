@@ -136,6 +136,10 @@ def test_a_truth_file_adds_the_vertex_error_to_the_report(tracked, tmp_path):
     assert "Vertex error against the known motion" in report
     share = 100 * score["strain_error_relative"]
     assert f"off by {share:.3g} % of the true strain" in report
+    for part in ("across", "along"):
+        assert summary[f"vertex_error_{part}_mm"] == pytest.approx(
+            score[f"vertex_error_{part}_mm"])
+    assert f"{score['vertex_error_along_mm']:.3g} mm along it" in report
 
 
 def test_score_takes_a_run_folder_for_its_track(tracked, tmp_path):

@@ -54,22 +54,30 @@ def _page(title: str, body: str) -> str:
             f'<p class="small">bladder4d {html.escape(__version__)}</p></body></html>')
 
 
-def _strain_text(truth_strain: dict | None) -> str:
-    """What the vertex error does to the strain, for the report's row (`score` has more)."""
-    if not truth_strain:
+def _split_text(truth_scores: dict | None) -> str:
+    """The worst frame's vertex error across and along the surface, for the report's row."""
+    if not truth_scores:
         return ""
-    share = truth_strain["strain_error_relative"]
+    return (f" ({number(truth_scores['vertex_error_across_mm'], 'mm')} across the surface, "
+            f"{number(truth_scores['vertex_error_along_mm'], 'mm')} along it)")
+
+
+def _strain_text(truth_scores: dict | None) -> str:
+    """What the vertex error does to the strain, for the report's row (`score` has more)."""
+    if not truth_scores:
+        return ""
+    share = truth_scores["strain_error_relative"]
     if share is not None:
         return (f"; the strain from the tracked vertices off by {number(100 * share, '%')} "
                 "of the true strain (`bladder4d score` also for the feature)")
     return (f"; a rigid motion, with no true strain: the tracked vertices' strain off by "
-            f"{number(truth_strain['strain_error_mean'], digits=2)} on average")
+            f"{number(truth_scores['strain_error_mean'], digits=2)} on average")
 
 
 def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str]],
                  times: np.ndarray, unit: str, correlation: np.ndarray,
                  truth_error: np.ndarray | None = None,
-                 truth_strain: dict | None = None) -> Path:
+                 truth_scores: dict | None = None) -> Path:
     """One subject: the summary with units, tracking and mesh quality, the figures with
     captions, a per-frame table, links to the data files and the parameters (folded)."""
     data = stage.data
@@ -124,7 +132,7 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
         rows.append(("Vertex error against the known motion",
                      f"{number(float(np.mean(truth_error)), 'mm')} mean; worst frame "
                      f"{number(float(truth_error[worst]), 'mm')} at {_when(times, unit, worst)}"
-                     + _strain_text(truth_strain)))
+                     + _split_text(truth_scores) + _strain_text(truth_scores)))
     quality = json.loads(stage.attrs.get("mesh_quality", "{}") or "{}")
     if quality:
         repair = quality.get("topology_repair") or {}

@@ -31,7 +31,7 @@ from bladder4d.io.atomic import (
 from bladder4d.io.series import write_series
 from bladder4d.io.stagefile import StageFile
 from bladder4d.mesh import QuadMesh
-from bladder4d.pipeline.score import against_truth
+from bladder4d.pipeline.score import TRUTH_SCORES, against_truth
 
 PER_VERTEX_SKIP = ("vertices", "faces", "frames", "time", "radius", "l0", "l1",
                    "mask_volume", "track_error")
@@ -104,11 +104,13 @@ def subject_names(paths: list[Path]) -> list[str]:
 
 def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: int, ring: int,
                       vertex_ids=(), points=(), truth_error: np.ndarray | None = None,
-                      truth_strain: dict | None = None) -> dict:
+                      truth_scores: dict | None = None) -> dict:
     """Curves, regional evolution, phases, pictures, VTU series and report of one features
     file, written into ``outdir`` (an existing folder). ``truth_error`` (T,) mm: the mean
-    vertex error against a phantom's known motion; ``truth_strain``: what it does to the
-    strain (``score``'s ``strain_error_relative`` and ``strain_error_mean``)."""
+    vertex error against a phantom's known motion; ``truth_scores``: its worst frame's parts
+    across and along the surface and what it does to the strain (``score``'s
+    ``vertex_error_across_mm``, ``vertex_error_along_mm``, ``strain_error_relative`` and
+    ``strain_error_mean``)."""
     started = time.perf_counter()
     path = stage.path
     maps = feature_maps(stage)
@@ -211,11 +213,11 @@ def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: i
     }
     if truth_error is not None:  # against a phantom's known motion (`run --truth`)
         summary["vertex_error_worst_frame_mean_mm"] = float(np.max(truth_error))
-        summary.update(truth_strain or {})
+        summary.update(truth_scores or {})
     if n_frames == 1:
         summary["note"] = "one frame: the correlation of a frame with itself is 1 by definition"
     write_report(outdir / "report.html", stage, summary, figures, times, unit, corr,
-                 truth_error, truth_strain)
+                 truth_error, truth_scores)
     return summary
 
 
@@ -278,18 +280,17 @@ def correlate_stage(paths: list[Path], outdir: Path, feature: str, reference: in
     stages = [read_features(p, feature, reference, vertex_ids, points) for p in paths]
     if truth is not None and len(paths) > 1:
         raise BadInput("--truth: one features file at a time (the truth is one sequence's)")
-    truth_error = truth_strain = None
+    truth_error = truth_scores = None
     if truth is not None:
         _, data, scored = against_truth(stages[0], truth)
         truth_error = data["vertex_error_mean"]
         if "strain_error" in data and len(truth_error) > 1:
-            truth_strain = {k: scored[k] for k in ("strain_error_relative",
-                                                   "strain_error_mean")}
+            truth_scores = {k: scored[k] for k in TRUTH_SCORES}
     _check_outdir(outdir, [*paths, *([truth] if truth else [])])
     with atomic_folder(outdir) as folder:
         if len(paths) == 1:
             summary = correlate_subject(stages[0], folder, feature, reference, ring,
-                                        vertex_ids, points, truth_error, truth_strain)
+                                        vertex_ids, points, truth_error, truth_scores)
             return {**summary, "output": str(outdir)}
         names = subject_names(paths)
         summaries = []

@@ -17,7 +17,7 @@ from bladder4d.pipeline.common import check_outputs
 from bladder4d.pipeline.correlate import correlate_stage
 from bladder4d.pipeline.feature import feature_stage
 from bladder4d.pipeline.mesh import mesh_frame, mesh_stage
-from bladder4d.pipeline.score import read_truth
+from bladder4d.pipeline.score import TRUTH_SCORES, read_truth
 from bladder4d.pipeline.track import track_stage
 
 
@@ -71,8 +71,7 @@ def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: 
                               truth=truth)
     done["correlation"] = "computed"
     tr = read_stage(track_h5, "track")
-    against_truth = {k: summary[k] for k in ("vertex_error_worst_frame_mean_mm",
-                                             "strain_error_relative", "strain_error_mean")
+    against_truth = {k: summary[k] for k in ("vertex_error_worst_frame_mean_mm", *TRUTH_SCORES)
                      if k in summary}
     return {"output": str(outdir), "stages": done, "frames": int(len(tr["frames"])),
             "tracking_error_mean_mm": float(np.mean(tr["error"][1:])),

@@ -48,6 +48,11 @@ def _same_masks(truth, sequence: Path | None, threshold: float) -> bool:
         return False
 
 
+# what `run --truth` and `correlate --truth` report of `score`'s summary (a mesh's vertices)
+TRUTH_SCORES = ("vertex_error_across_mm", "vertex_error_along_mm", "strain_error_relative",
+                "strain_error_mean")
+
+
 def true_positions(stage, truth_path: Path, positions: np.ndarray,
                    frames: np.ndarray) -> np.ndarray:
     """(T, N, 3) mm: where the known motion of the phantom truth file ``truth_path`` puts
