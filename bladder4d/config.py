@@ -98,7 +98,8 @@ SCHEMA: dict[str, dict[str, Domain]] = {
         "control_spacing": _positive(),
         "mode": _choice("anchored", "sequential"), "contour_step": _range(1, 16),
         "contour_smoothing": _range(0, 10), "resample_ratio": _range(0, 100),
-        "max_iterations": _range(1, 100_000), "tolerance": _range(0, 1, open_high=True),
+        "grid_weighting": _range(0), "max_iterations": _range(1, 100_000),
+        "tolerance": _range(0, 1, open_high=True),
         "dtype": _choice("float32", "float64"), "checkpoint_every": _range(1),
         "segment_frames": _range(0),
     },
@@ -168,7 +169,7 @@ def track_options(config: dict) -> dict[str, Any]:
             "control_spacing_mm": t["control_spacing"], "mode": t["mode"],
             "contour_step_voxels": t["contour_step"],
             "contour_smoothing_voxels": t["contour_smoothing"],
-            "resample_ratio": t["resample_ratio"],
+            "resample_ratio": t["resample_ratio"], "grid_weighting": t["grid_weighting"],
             "max_iterations": t["max_iterations"], "segment_frames": t["segment_frames"],
             "tolerance": t["tolerance"], "dtype": t["dtype"], "smoothing_mm": m["smoothing"],
             "topology": m["topology"], "edge_length_mm": m["edge_length"]}

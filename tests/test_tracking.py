@@ -160,6 +160,74 @@ def test_varifold_tensor_form_and_cell_summary_against_a_direct_sum():
         pytest.approx(0.0, abs=1e-9)
 
 
+def test_grid_weights_count_each_element_by_how_precisely_the_grid_places_it():
+    from bladder4d.geometry import rotation
+    from bladder4d.mesh import mask_surface
+    from bladder4d.tracking.attachments import Target, grid_weights
+    from tests.conftest import ball
+
+    slices = np.diag([1.0, 1.0, 3.0])  # 3 mm slices of 1 mm pixels
+    normals = torch.tensor([[2.0, 0, 0], [0, 0, 0.5], [1.0, 0, 1.0]], dtype=torch.float64)
+    # across the slices: a pixel (1); along them: a slice (1/3); at 45 degrees sqrt(1/5)
+    assert np.allclose(grid_weights(normals, slices).numpy(), [1, 1 / 3, 1 / np.sqrt(5)])
+    # the slices counted as at most twice the pixels
+    assert np.allclose(grid_weights(normals, slices, max_ratio=2.0).numpy(),
+                       [1, 1 / 2, 1 / np.sqrt(2.5)])
+    turn = rotation([0.3, -1.0, 0.5], 35)  # an oblique grid and the normals turned with it
+    assert np.allclose(grid_weights(normals @ torch.as_tensor(turn).T, turn @ slices),
+                       grid_weights(normals, slices))
+    assert np.allclose(grid_weights(normals, 0.8 * turn).numpy(), 1)  # isotropic: all alike
+    # the weighted varifold by its definition: the elements' weights multiply
+    verts, tris = mask_surface(ball(28, 8.0), np.eye(4), 0.5)
+    weighted = Target.levels_from_surface(verts, tris, torch.float64,
+                                          voxel_axes_mm=slices)[0]
+    c, n = weighted.cell_centres.numpy(), weighted.cell_normals.numpy()
+    w = grid_weights(torch.as_tensor(n), slices).numpy()
+    k = np.exp(-((c[:, None] - c[None]) ** 2).sum(-1) / 4.0**2)
+    norms = np.linalg.norm(n, axis=1)
+    direct = (k * np.outer(w, w) * (n @ n.T) ** 2 / np.outer(norms, norms)).sum()
+    assert weighted.self_product("varifold", 4.0) == pytest.approx(direct, rel=1e-10)
+
+
+def test_contours_weighted_by_how_the_slices_place_them_track_better(tmp_path):
+    """The frog kidney as a mask of oblique 0.8 x 0.8 x 5 mm slices, moved by breathing-like
+    motion on them (as `phantom --from` moves a user's mask): with each contour element
+    counted by how precisely the slices place it (``track.grid_weighting``), the worst-frame
+    mean vertex error is lower than with every element alike (0.58 against 0.67 mm when
+    measured; docs/choices.md)."""
+    import sys
+    from pathlib import Path
+
+    import nibabel as nib
+
+    from bladder4d import config, phantom
+    from bladder4d.io import write_stage
+    from tests.conftest import shared_file
+
+    labels_path = shared_file("frog/frog_labels.nii.gz")
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    from bench_track_real import lattice, organ_mask
+
+    cfg = config.load()
+    image = nib.load(str(labels_path))
+    mask, mask_affine = organ_mask(np.asarray(image.dataobj), image.affine, 8, cfg)
+    mask, mask_affine = phantom.rasterised(mask, mask_affine, lattice("oblique 0.8x0.8x5"))
+    known = phantom.organ_motion(mask, mask_affine, "breathing", 5, 8)
+    frames, out_affine = phantom.moving_frames(mask, mask_affine, known)
+    nib.save(nib.Nifti1Image(frames, out_affine), str(tmp_path / "seq.nii.gz"))
+    write_stage(tmp_path / "truth.h5", "phantom_truth",
+                {**known.to_arrays(), "affine": out_affine}, sources=[tmp_path / "seq.nii.gz"])
+    worst = {}
+    assert cfg["track"]["grid_weighting"] > 1  # the default weighs them
+    for weighting in (cfg["track"]["grid_weighting"], 0.0):
+        cfg["track"]["grid_weighting"] = weighting
+        out = tmp_path / f"t{weighting}.h5"
+        pipeline.track_stage(tmp_path / "seq.nii.gz", out, cfg, None, None, None, False, False)
+        worst[weighting > 0] = max(pipeline.score_stage(out, tmp_path / "truth.h5",
+                                                        None)["per_frame_mean_mm"])
+    assert worst[True] < worst[False]
+
+
 def test_transported_elements_equal_the_elements_of_the_mapped_surface():
     # each triangle its own (flat) element: the Jacobian transport is exact for an affine map
     from bladder4d.mesh import mask_surface

@@ -15,6 +15,7 @@ slide them (its chords lie inside the surface).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -100,13 +101,20 @@ class Target:
 
     @classmethod
     def levels_from_surface(cls, verts: np.ndarray, tris: np.ndarray, dtype=torch.float32,
-                            device="cpu", cells: Sequence[float] = (0.0,)) -> list[Target]:
+                            device="cpu", cells: Sequence[float] = (0.0,),
+                            voxel_axes_mm: np.ndarray | None = None,
+                            max_ratio: float = math.inf) -> list[Target]:
         """One summary per cell size of ``cells`` (mm) of one surface (:meth:`from_surface`),
-        its triangles' elements computed once."""
+        its triangles' elements computed once. ``voxel_axes_mm`` (3, 3), the voxel axes (as
+        columns, mm) of the image the surface was drawn from: each triangle's tensor is
+        weighted by how precisely that grid places it, its sides counted up to ``max_ratio``
+        times the smallest (:func:`grid_weights`)."""
         points = torch.as_tensor(np.ascontiguousarray(verts), dtype=dtype, device=device)
         faces = torch.as_tensor(np.ascontiguousarray(tris), dtype=torch.int64, device=device)
         centres, normals = triangle_elements(points, faces)
         tensors = normal_tensors(normals)
+        if voxel_axes_mm is not None:
+            tensors = tensors * grid_weights(normals, voxel_axes_mm, max_ratio)[:, None]
         return [cls(*summed_per_cell(centres, tensors, normals, cell)) for cell in cells]
 
     def self_product(self, kind: str, width: float) -> float:
@@ -118,6 +126,27 @@ class Target:
                 self._self[key] = float(_varifold_product(c, t, c, t, width) if kind == "varifold"
                                         else gaussian(c, c, width).mean())
         return self._self[key]
+
+
+def grid_weights(normals: torch.Tensor, voxel_axes_mm: np.ndarray,
+                 max_ratio: float = math.inf) -> torch.Tensor:
+    """(K,) weights h_min / sigma(n) of surface elements (area vectors ``normals`` (K, 3)) by
+    how precisely a voxel grid places each along its normal: a mask's boundary facing along
+    voxel axis k sits to within that axis's side h_k, so that an element of unit normal n is
+    placed to sigma(n)^2 = sum_k (n . a_k)^2 h_k^2 (a_k the unit axes, the columns of
+    ``voxel_axes_mm`` (3, 3) divided by their lengths h_k; each h_k counted up to
+    ``max_ratio`` times the smallest). On thick slices the surface facing along the slices
+    (whose position is known to a slice, and changes by one as the organ moves through them)
+    weighs less than the surface facing across them (known to a pixel). In a varifold
+    product two elements' weights multiply, so that an element's squared distance counts
+    1 / sigma^2, as in a likelihood. All ones on isotropic voxels; at most one."""
+    axes = torch.as_tensor(np.asarray(voxel_axes_mm, dtype=np.float64), dtype=normals.dtype,
+                           device=normals.device)
+    lengths = axes.norm(dim=0)
+    sides = lengths.clamp_max(float(lengths.min()) * max_ratio)
+    unit = normals / normals.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    spread = ((unit @ (axes / lengths)) ** 2 * sides**2).sum(1)
+    return (sides.min() / spread.clamp_min(1e-12).sqrt()).clamp_max(1.0)
 
 
 def triangle_elements(points: torch.Tensor, tris: torch.Tensor):

@@ -178,8 +178,14 @@ class _FrameTargets:
                  levels: list[float], smoothing_mm: float, topology: str,
                  edge_length_mm: float, contour_step_voxels: int,
                  contour_smoothing_voxels: float, resample_ratio: float,
-                 torch_dtype: torch.dtype, device: str):
+                 grid_weighting: float, torch_dtype: torch.dtype, device: str):
         self.seq, self.centre, self.smoothing_mm = seq, centre, smoothing_mm
+        # on anisotropic voxels, the contours' elements weighted by how precisely the grid
+        # places them (attachments.grid_weights); isotropic ones are all alike
+        anisotropic = float(np.max(seq.spacing)) > float(np.min(seq.spacing)) * (1 + 1e-6)
+        self.voxel_axes = (np.asarray(seq.affine, dtype=np.float64)[:3, :3]
+                           if grid_weighting > 0 and anisotropic else None)
+        self.weight_ratio = grid_weighting
         self.step, self.resample_ratio = contour_step_voxels, resample_ratio
         self.dtype, self.device = torch_dtype, device
         self.cells = [scales["attachment_cell_mm"] * f for f in levels]
@@ -236,7 +242,8 @@ class _FrameTargets:
                                          self.sigma) if self.own_contour or surface is None
                            else surface)
         return Target.levels_from_surface(verts - self.centre, tris, self.dtype, self.device,
-                                          self.cells)
+                                          self.cells, voxel_axes_mm=self.voxel_axes,
+                                          max_ratio=self.weight_ratio)
 
 
 def frame_figures(dist: np.ndarray, solid: np.ndarray, repair: int,
@@ -275,6 +282,7 @@ def track_frames(
     contour_step_voxels: int = 1,
     contour_smoothing_voxels: float = 0.75,
     resample_ratio: float = 2.0,
+    grid_weighting: float = 2.5,
     max_iterations: int = 10,
     tolerance: float = 1e-3,
     dtype: str = "float32",
@@ -323,6 +331,11 @@ def track_frames(
         slices is interpolated (:func:`bladder4d.mesh.surface.finer_grid`), not a staircase
         that stays with the grid while the organ moves (0: on the image's grid). The contour
         step then counts steps of the finer grid; the smoothing stays in image voxels.
+    grid_weighting : on anisotropic voxels, each contour element counts in the varifold by
+        how precisely the image's grid places it along its normal (a surface facing along
+        thick slices is known to a slice, one facing across them to a pixel;
+        :func:`bladder4d.tracking.attachments.grid_weights`), the voxel sides counted up to
+        this many times the smallest (0: every element alike).
     max_iterations, tolerance : per stage and level; relative loss decrease over 5 steps.
     dtype : float32 | float64.
     smoothing_mm, topology, edge_length_mm : how each frame is cleaned, as the mesh was
@@ -362,8 +375,8 @@ def track_frames(
                             edge_length_mm=edge_length_mm,
                             contour_step_voxels=contour_step_voxels,
                             contour_smoothing_voxels=contour_smoothing_voxels,
-                            resample_ratio=resample_ratio, torch_dtype=torch_dtype,
-                            device=device)
+                            resample_ratio=resample_ratio, grid_weighting=grid_weighting,
+                            torch_dtype=torch_dtype, device=device)
     clean, contour = prepare.clean, prepare.contour
     as_t = lambda a: torch.as_tensor(a, dtype=torch_dtype, device=device)  # noqa: E731
 
