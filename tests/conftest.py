@@ -53,6 +53,21 @@ def cube(offset=(0.0, 0.0, 0.0), edge: float = 1.0) -> tuple[np.ndarray, np.ndar
     return v, f
 
 
+def known_motion_files(folder: Path, frames: np.ndarray, affine: np.ndarray, motion,
+                       name: str = "seq", truth_name: str = "truth") -> tuple[Path, Path]:
+    """Frames (X, Y, Z, T) of a known ``motion`` on ``affine`` written as ``name``.nii.gz
+    with their truth file ``truth_name``.h5 in ``folder``, as `phantom` writes them."""
+    import nibabel as nib
+
+    from bladder4d.io import write_stage
+
+    seq, truth = folder / f"{name}.nii.gz", folder / f"{truth_name}.h5"
+    nib.save(nib.Nifti1Image(frames, affine), str(seq))
+    write_stage(truth, "phantom_truth", {**motion.to_arrays(), "affine": affine},
+                sources=[seq])
+    return seq, truth
+
+
 def ball(n: int, radius: float, centre=None) -> np.ndarray:
     c = (n - 1) / 2 if centre is None else centre
     g = np.indices((n, n, n)).astype(float)

@@ -14,7 +14,7 @@ from click.testing import CliRunner
 from bladder4d import pipeline
 from bladder4d.cli import main
 from bladder4d.io import read_stage
-from tests.conftest import cube
+from tests.conftest import cube, known_motion_files
 
 
 def invoke(*args):
@@ -236,16 +236,13 @@ def test_a_rigid_motion_has_no_strain_to_be_relative_to():
 
 def test_score_of_a_rigid_drift_gives_the_strain_error_and_no_share_of_it(tmp_path):
     from bladder4d import phantom
-    from bladder4d.io import write_stage
     from tests.conftest import ball, quick_config
 
     organ = ball(36, 11.0) | ball(36, 7.0, centre=(17.5, 17.5, 26.0))  # a domed ball
     affine = np.diag([1.0, 1.0, 1.5, 1.0])
     motion = phantom.organ_motion(organ, affine, "drift", 3, 4)
     frames, out_affine = phantom.moving_frames(organ, affine, motion)
-    nib.save(nib.Nifti1Image(frames, out_affine), str(tmp_path / "seq.nii.gz"))
-    write_stage(tmp_path / "truth.h5", "phantom_truth",
-                {**motion.to_arrays(), "affine": out_affine}, sources=[tmp_path / "seq.nii.gz"])
+    known_motion_files(tmp_path, frames, out_affine, motion)
     pipeline.track_stage(tmp_path / "seq.nii.gz", tmp_path / "t.h5", quick_config(), None,
                          None, None, False, False)
     result = invoke("score", tmp_path / "t.h5", tmp_path / "truth.h5", "-o",

@@ -6,6 +6,7 @@ from bladder4d import pipeline
 from bladder4d.errors import BadInput
 from bladder4d.io import read_stage
 from bladder4d.tracking import hamiltonian, hamiltonian_rhs, shoot
+from tests.conftest import known_motion_files
 
 
 def test_gaussian_kernel_equals_the_direct_exponential():
@@ -201,7 +202,6 @@ def test_contours_weighted_by_how_the_slices_place_them_track_better(tmp_path):
     import nibabel as nib
 
     from bladder4d import config, phantom
-    from bladder4d.io import write_stage
     from tests.conftest import shared_file
 
     labels_path = shared_file("frog/frog_labels.nii.gz")
@@ -214,9 +214,7 @@ def test_contours_weighted_by_how_the_slices_place_them_track_better(tmp_path):
     mask, mask_affine = phantom.rasterised(mask, mask_affine, lattice("oblique 0.8x0.8x5"))
     known = phantom.organ_motion(mask, mask_affine, "breathing", 5, 8)
     frames, out_affine = phantom.moving_frames(mask, mask_affine, known)
-    nib.save(nib.Nifti1Image(frames, out_affine), str(tmp_path / "seq.nii.gz"))
-    write_stage(tmp_path / "truth.h5", "phantom_truth",
-                {**known.to_arrays(), "affine": out_affine}, sources=[tmp_path / "seq.nii.gz"])
+    known_motion_files(tmp_path, frames, out_affine, known)
     worst = {}
     assert cfg["track"]["grid_weighting"] > 1  # the default weighs them
     for weighting in (cfg["track"]["grid_weighting"], 0.0):
@@ -427,7 +425,6 @@ def test_a_round_organ_drifting_across_thick_slices_is_not_turned(tmp_path):
     import nibabel as nib
 
     from bladder4d import config, phantom
-    from bladder4d.io import write_stage
     from tests.conftest import shared_file
 
     labels_path = shared_file("frog/frog_labels.nii.gz")
@@ -440,9 +437,7 @@ def test_a_round_organ_drifting_across_thick_slices_is_not_turned(tmp_path):
     known = phantom.organ_motion(mask, mask_affine, "drift", 5, 8)
     frames, affine = phantom.moving_frames(mask, mask_affine, known,
                                            grid_affine=lattice(GRIDS["eye"]))
-    nib.save(nib.Nifti1Image(frames, affine), str(tmp_path / "seq.nii.gz"))
-    write_stage(tmp_path / "truth.h5", "phantom_truth", {**known.to_arrays(), "affine": affine},
-                sources=[tmp_path / "seq.nii.gz"])
+    known_motion_files(tmp_path, frames, affine, known)
     worst = {}
     for threshold in (0.075, 0.0):
         cfg["track"]["unseen_rotation"] = threshold
@@ -565,10 +560,8 @@ def test_the_kernel_product_by_blocks_of_rows_equals_the_whole_matrix_s():
 def test_a_sequence_that_comes_back_to_rest_returns_the_vertices(tmp_path):
     """Frames equal to frame 0 (a still sequence, and the end of a cycle) give zero motion,
     whatever the warm start of the frames before."""
-    import nibabel as nib
 
     from bladder4d import phantom
-    from bladder4d.io import write_stage
     from tests.conftest import ball, quick_config
 
     organ = ball(36, 11.0) | ball(36, 7.0, centre=(17.5, 17.5, 26.0))  # a domed ball
@@ -576,9 +569,7 @@ def test_a_sequence_that_comes_back_to_rest_returns_the_vertices(tmp_path):
     motion = phantom.organ_motion(organ, affine, "breathing", 5, 4)
     frames, out_affine = phantom.moving_frames(organ, affine, motion)
     assert (frames[..., 4] == frames[..., 0]).all()  # the cycle is back at rest
-    nib.save(nib.Nifti1Image(frames, out_affine), str(tmp_path / "seq.nii.gz"))
-    write_stage(tmp_path / "truth.h5", "phantom_truth",
-                {**motion.to_arrays(), "affine": out_affine}, sources=[tmp_path / "seq.nii.gz"])
+    known_motion_files(tmp_path, frames, out_affine, motion)
     cfg = quick_config()
     pipeline.track_stage(tmp_path / "seq.nii.gz", tmp_path / "t.h5", cfg, None, None, None,
                          False, False)
@@ -803,20 +794,15 @@ def test_length_scales_never_fall_below_the_voxel_scale():
 def _thick_slice_sequence(tmp_path, organ, affine, motion, slice_mm, period=8):
     """Five frames of a known motion of ``organ`` (``period`` frames a cycle) resampled onto
     oblique slices of 0.9 x 0.9 x ``slice_mm``."""
-    import nibabel as nib
 
     from bladder4d import phantom
     from bladder4d.geometry import rotation
-    from bladder4d.io import write_stage
 
     grid = np.eye(4)
     grid[:3, :3] = rotation([0.3, -1.0, 0.5], 35) @ np.diag([0.9, 0.9, slice_mm])
     known = phantom.organ_motion(organ, affine, motion, 5, period)
     frames, out_affine = phantom.moving_frames(organ, affine, known, grid_affine=grid)
-    nib.save(nib.Nifti1Image(frames, out_affine), str(tmp_path / "seq.nii.gz"))
-    write_stage(tmp_path / "truth.h5", "phantom_truth",
-                {**known.to_arrays(), "affine": out_affine}, sources=[tmp_path / "seq.nii.gz"])
-    return tmp_path / "seq.nii.gz", tmp_path / "truth.h5"
+    return known_motion_files(tmp_path, frames, out_affine, known)
 
 
 def test_thick_slices_are_tracked_on_interpolated_contours_and_rest_is_rest(tmp_path):
@@ -987,10 +973,8 @@ def test_a_wall_around_a_lumen_is_tracked_as_the_organ_it_bounds(tmp_path):
     """An open, porous shell (a hollow organ labelled by its wall): the mesh and every
     frame's target are the wall with its lumen filled, the breathing motion is tracked about
     as well as that of the solid the wall bounds, and back to rest at the end of the cycle."""
-    import nibabel as nib
 
     from bladder4d import phantom
-    from bladder4d.io import write_stage
     from tests.conftest import quick_config
     from tests.test_mesh import _porous_shell
 
@@ -999,10 +983,8 @@ def test_a_wall_around_a_lumen_is_tracked_as_the_organ_it_bounds(tmp_path):
         affine = np.diag([1.0, -1.0, 1.5, 1.0])
         motion = phantom.organ_motion(organ, affine, "breathing", 5, 4)
         frames, out_affine = phantom.moving_frames(organ, affine, motion)
-        seq = tmp_path / f"{name}.nii.gz"
-        nib.save(nib.Nifti1Image(frames, out_affine), str(seq))
-        write_stage(tmp_path / f"{name}_truth.h5", "phantom_truth",
-                    {**motion.to_arrays(), "affine": out_affine}, sources=[seq])
+        seq, _ = known_motion_files(tmp_path, frames, out_affine, motion, name,
+                                    f"{name}_truth")
         pipeline.track_stage(seq, tmp_path / f"{name}.h5", quick_config(), None, None, None,
                              False, False)
         stored = read_stage(tmp_path / f"{name}.h5", "track")
