@@ -71,9 +71,9 @@ def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: 
                               truth=truth)
     done["correlation"] = "computed"
     tr = read_stage(track_h5, "track")
-    against_truth = {k: summary[k] for k in ("vertex_error_worst_frame_mean_mm", *TRUTH_SCORES)
-                     if k in summary}
+    scored = {k: summary[k] for k in ("vertex_error_worst_frame_mean_mm", *TRUTH_SCORES)
+              if k in summary}
     return {"output": str(outdir), "stages": done, "frames": int(len(tr["frames"])),
             "tracking_error_mean_mm": float(np.mean(tr["error"][1:])),
-            "min_correlation": summary["min_correlation"], **against_truth,
+            "min_correlation": summary["min_correlation"], **scored,
             "report": str(outdir / "correlate" / "report.html")}

@@ -116,8 +116,9 @@ def against_truth(stage, truth_path: Path) -> tuple[np.ndarray, dict, dict]:
 def score_stage(track_path: Path, truth_path: Path, output: Path | None, *,
                 features: bool = False, workers: int | None = None,
                 progress: bool = False) -> dict:
-    """A track against a phantom's truth -> score.h5: per frame, the vertex error (mm) and
-    what it does to the strain and the area ratio (:func:`strain_errors`); with ``features``,
+    """A track against a phantom's truth -> score.h5: per frame, the vertex error (mm), its
+    parts across and along the surface and what it does to the strain and the area ratio
+    (:func:`against_truth`); with ``features``,
     also to the features, computed again at the true vertices (as long as the feature stage
     takes; :func:`map_errors`). ``track_path``: a track or features file, or a `run` folder
     (its track.h5, or its features.h5 with ``features``)."""
