@@ -226,6 +226,42 @@ def test_contours_weighted_by_how_the_slices_place_them_track_better(tmp_path):
     assert worst[True] < worst[False]
 
 
+def test_a_small_organ_on_thick_slices_is_tracked_better_by_a_kernel_of_four_slices(tmp_path):
+    """The frog spleen (6 mL) drifting 7 mm across oblique 1.2 x 1.2 x 3 mm slices: with the
+    automatic kernel (raised from 3.5 mesh edges, 8 mm, to four slices, 12 mm) the worst-frame
+    mean vertex error is lower than with three slices (9 mm), whose flow follows the
+    staircase that each frame's slices cut from the organ (0.57 against 0.67 mm when
+    measured; docs/choices.md)."""
+    import sys
+    from pathlib import Path
+
+    import nibabel as nib
+
+    from bladder4d import config, phantom
+    from tests.conftest import shared_file
+
+    labels_path = shared_file("frog/frog_labels.nii.gz")
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    from bench_track_real import lattice, organ_mask
+
+    cfg = config.load()
+    image = nib.load(str(labels_path))
+    mask, mask_affine = organ_mask(np.asarray(image.dataobj), image.affine, 14, cfg)
+    known = phantom.organ_motion(mask, mask_affine, "drift", 5, 8)
+    frames, out_affine = phantom.moving_frames(mask, mask_affine, known,
+                                               grid_affine=lattice("oblique 1.2x1.2x3"))
+    known_motion_files(tmp_path, frames, out_affine, known)
+    worst = {}
+    assert cfg["track"]["kernel_width"] == 0  # automatic
+    for kernel_mm in (0.0, 9.0):
+        cfg["track"]["kernel_width"] = kernel_mm
+        out = tmp_path / f"k{kernel_mm}.h5"
+        pipeline.track_stage(tmp_path / "seq.nii.gz", out, cfg, None, None, None, False, False)
+        worst[kernel_mm] = max(pipeline.score_stage(out, tmp_path / "truth.h5",
+                                                    None)["per_frame_mean_mm"])
+    assert worst[0.0] < worst[9.0] - 0.05
+
+
 def test_transported_elements_equal_the_elements_of_the_mapped_surface():
     # each triangle its own (flat) element: the Jacobian transport is exact for an affine map
     from bladder4d.mesh import mask_surface
@@ -768,6 +804,7 @@ def test_length_scales_never_fall_below_the_voxel_scale():
     from bladder4d.tracking.sequence import (
         ATTACHMENT_VOXELS,
         KERNEL_EDGES,
+        KERNEL_GROWTH,
         KERNEL_VOXELS,
         tracking_scales,
     )
@@ -782,8 +819,14 @@ def test_length_scales_never_fall_below_the_voxel_scale():
     assert fine["attachment_cell_mm"] == pytest.approx(3.0 * 1.7 / 4.0)
     thick = tracking_scales(mesh, voxel_mm=3.0, **options)  # the same organ on 3 mm slices
     assert thick["attachment_width_mm"] == pytest.approx(ATTACHMENT_VOXELS * 3.0)
-    assert thick["kernel_width_mm"] == pytest.approx(KERNEL_VOXELS * 3.0)
     assert thick["attachment_cell_mm"] == pytest.approx(3.0 * 3.0 / 4.0)
+    # the kernel: raised to KERNEL_VOXELS voxels (2 mm voxels: 8 mm, above 3.5 edges' 7) ...
+    assert KERNEL_VOXELS * 2.0 < KERNEL_GROWTH * KERNEL_EDGES * 2.0
+    assert tracking_scales(mesh, voxel_mm=2.0, **options)["kernel_width_mm"] == pytest.approx(
+        KERNEL_VOXELS * 2.0)
+    # ... but by at most KERNEL_GROWTH times its own (3 mm voxels: 10.5 mm, not 12)
+    assert KERNEL_VOXELS * 3.0 > KERNEL_GROWTH * KERNEL_EDGES * 2.0
+    assert thick["kernel_width_mm"] == pytest.approx(KERNEL_GROWTH * KERNEL_EDGES * 2.0)
     # the finest attachment at the voxel floor (a warm start then takes the coarse level too)
     assert thick["at_voxel_scale"] and not fine["at_voxel_scale"]
     # a kernel width the user chose is kept

@@ -99,9 +99,13 @@ def _shifted(affine: np.ndarray, centre: np.ndarray) -> np.ndarray:
 # the organ's area at 342 vertices (docs/choices.md: chosen on ten organs under six known motions)
 KERNEL_EDGES = 3.5
 # below the voxel scale a contour is its mask's staircase: the attachment looks at least this
-# many of the largest voxel sides, the automatic deformation kernel at least this many
+# many of the largest voxel sides, the automatic deformation kernel at least KERNEL_VOXELS of
+# them (a narrower flow follows the staircase, which differs from frame to frame, as a slide
+# along the surface), but at most KERNEL_GROWTH times its own KERNEL_EDGES edges (a tiny organ
+# on 5 mm slices: a kernel as wide as the organ cannot follow its change of shape)
 ATTACHMENT_VOXELS = 1.0
-KERNEL_VOXELS = 3.0
+KERNEL_VOXELS = 4.0
+KERNEL_GROWTH = 1.5
 
 
 def tracking_scales(mesh: QuadMesh, *, kernel_width: float, attachment_width: float,
@@ -109,9 +113,10 @@ def tracking_scales(mesh: QuadMesh, *, kernel_width: float, attachment_width: fl
     """The tracking's length scales in mm.
 
     The deformation kernel is ``kernel_width`` mm, or where 0, :data:`KERNEL_EDGES` mean mesh
-    edges and at least :data:`KERNEL_VOXELS` voxels of ``voxel_mm`` (the largest voxel side):
-    the prior's smoothness follows the organ's size (19 mm for a 37 mL heart meshed with 342
-    vertices).
+    edges, raised towards :data:`KERNEL_VOXELS` voxels of ``voxel_mm`` (the largest voxel side)
+    but by at most :data:`KERNEL_GROWTH` times: the prior's smoothness follows the organ's size
+    (19 mm for a 37 mL heart meshed with 342 vertices), and on thick slices the slices' (12 mm
+    instead of 8 for a 6 mL spleen on 3 mm slices, 12.5 instead of 20 on 5 mm).
     The attachment looks at ``attachment_width`` mm on cells of ``cell`` mm, both scaled
     together: down to 0.85 mesh edges on a small organ (no coarser than the mesh), but never
     below :data:`ATTACHMENT_VOXELS` voxels (a small organ on thick slices); up where the surface
@@ -126,8 +131,9 @@ def tracking_scales(mesh: QuadMesh, *, kernel_width: float, attachment_width: fl
     voxels = ATTACHMENT_VOXELS * voxel_mm / attachment_width
     grow = max(min(1.0, 0.85 * edge / attachment_width), voxels,
                float(np.sqrt(area / max_cells)) / cell)
+    own = KERNEL_EDGES * edge
     kernel = (kernel_width if kernel_width > 0
-              else max(KERNEL_EDGES * edge, KERNEL_VOXELS * voxel_mm))
+              else max(own, min(KERNEL_VOXELS * voxel_mm, KERNEL_GROWTH * own)))
     return {"edge_mm": edge, "area_mm2": area, "kernel_width_mm": kernel,
             "attachment_width_mm": attachment_width * grow, "attachment_cell_mm": cell * grow,
             "at_voxel_scale": bool(voxels >= grow * (1 - 1e-6))}  # round-off of the voxel size
