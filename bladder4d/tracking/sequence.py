@@ -540,7 +540,7 @@ def warn_frames(state: TrackState, seq: Sequence) -> None:
         if across < SMALL_ORGAN_VOXELS:
             log.warning("%s: the organ is small for its voxels (a ball of its volume: %.1f "
                         "voxels of %.1f mm in radius; under %g, tracking was measured up to "
-                        "1.1 mm off on known motions, docs/accuracy.md): check it on this "
+                        "1.2 mm off on known motions, docs/accuracy.md): check it on this "
                         "anatomy with `bladder4d phantom --from`, `run --truth` and `score`",
                         seq.name, across, float(np.max(seq.spacing)), SMALL_ORGAN_VOXELS)
         jumps = volume_jumps(state.frames, volumes)
