@@ -68,6 +68,33 @@ def known_motion_files(folder: Path, frames: np.ndarray, affine: np.ndarray, mot
     return seq, truth
 
 
+def frog_organ(label: int, cfg: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The frog label map's organ ``label`` cleaned as `scripts/bench_track_real.py` cleans it:
+    (mask (X, Y, Z) bool, affine); skips where ../shared/data is absent."""
+    import nibabel as nib
+
+    from scripts.bench_track_real import organ_mask
+
+    image = nib.load(str(shared_file("frog/frog_labels.nii.gz")))
+
+    return organ_mask(np.asarray(image.dataobj), image.affine, label, cfg)
+
+
+def worst_frame_errors(seq: Path, truth: Path, cfg: dict, key: str, values, folder: Path
+                       ) -> dict:
+    """{value: worst-frame mean vertex error (mm)} of `track` then `score` on ``seq`` against
+    ``truth`` with ``cfg["track"][key]`` set to each of ``values`` in turn."""
+    from bladder4d import pipeline
+
+    worst = {}
+    for value in values:
+        cfg["track"][key] = value
+        out = folder / f"{key}_{value}.h5"
+        pipeline.track_stage(seq, out, cfg, None, None, None, False, False)
+        worst[value] = max(pipeline.score_stage(out, truth, None)["per_frame_mean_mm"])
+    return worst
+
+
 def ball(n: int, radius: float, centre=None) -> np.ndarray:
     c = (n - 1) / 2 if centre is None else centre
     g = np.indices((n, n, n)).astype(float)

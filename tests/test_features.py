@@ -151,30 +151,18 @@ def test_ball_feature_on_thick_slices_is_unbiased():
     # last inside centre along the direction to it (half a slice along z); measured -0.03 %
     # bias and 0.78 % spread with the depth smoothed (1.11 % without; with half the smallest
     # step everywhere: +0.65 % bias)
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-    from bench_feature_slices import ball_on_grid
-
     a, spacing = 20.0, np.array([1.0, 1.0, 1.5])
-    mask, affine = ball_on_grid(a, spacing)
+    mask, affine = _ball_on_grid(a, spacing)
     _assert_ball_feature_unbiased(mask, affine, a, spacing)
 
 
 def test_thick_slices_are_resampled_with_a_surface_between_the_slices():
-    import sys
-    from pathlib import Path
-
     from bladder4d.features.geodesic import finer_grid
     from bladder4d.io.nifti import voxel_sizes
     from bladder4d.mesh.surface import bounding_box
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-    from bench_feature_slices import ball_on_grid
-
     a, spacing = 20.0, np.array([1.0, 1.0, 3.0])
-    mask, affine = ball_on_grid(a, spacing)
+    mask, affine = _ball_on_grid(a, spacing)
     fine, fine_affine = finer_grid(mask, affine)
     assert np.allclose(voxel_sizes(fine_affine), [1.0, 1.0, 1.0])
     # the finer grid's centres subdivide the thick voxels: a third of a slice apart, the
@@ -544,11 +532,8 @@ def test_features_of_a_mesh_are_computed_against_the_frame_it_was_made_from(phan
 
 
 def _ball_on_grid(a: float, spacing):
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-    from bench_feature_slices import ball_on_grid
+    """A ball of radius ``a`` mm on a grid of ``spacing`` (3,) mm: (mask, affine)."""
+    from scripts.bench_feature_slices import ball_on_grid
 
     return ball_on_grid(a, np.asarray(spacing, dtype=np.float64))
 

@@ -1,5 +1,4 @@
 import json
-from pathlib import Path
 
 import nibabel as nib
 import numpy as np
@@ -430,10 +429,7 @@ def test_a_vessel_tree_too_thin_for_the_count_asked_says_to_ask_for_more(frog_la
 @pytest.mark.parametrize("organ", FROG_SOFT_ORGANS)
 def test_every_soft_frog_organ_meshes_on_its_grid_and_on_oblique_thick_slices(
         organ, frog_labels, tmp_path):
-    import sys
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-    from bench_mesh import organ_images
+    from scripts.bench_mesh import organ_images
 
     labels, affine = frog_labels
     for mask, grid in organ_images(labels, affine, FROG_SOFT_ORGANS[organ]):

@@ -6,7 +6,7 @@ from bladder4d import pipeline
 from bladder4d.errors import BadInput
 from bladder4d.io import read_stage
 from bladder4d.tracking import hamiltonian, hamiltonian_rhs, shoot
-from tests.conftest import known_motion_files
+from tests.conftest import frog_organ, known_motion_files, worst_frame_errors
 
 
 def test_gaussian_kernel_equals_the_direct_exponential():
@@ -196,34 +196,19 @@ def test_contours_weighted_by_how_the_slices_place_them_track_better(tmp_path):
     counted by how precisely the slices place it (``track.grid_weighting``), the worst-frame
     mean vertex error is lower than with every element alike (0.58 against 0.67 mm when
     measured; docs/choices.md)."""
-    import sys
-    from pathlib import Path
-
-    import nibabel as nib
-
     from bladder4d import config, phantom
-    from tests.conftest import shared_file
-
-    labels_path = shared_file("frog/frog_labels.nii.gz")
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-    from bench_track_real import lattice, organ_mask
+    from scripts.bench_track_real import lattice
 
     cfg = config.load()
-    image = nib.load(str(labels_path))
-    mask, mask_affine = organ_mask(np.asarray(image.dataobj), image.affine, 8, cfg)
+    mask, mask_affine = frog_organ(8, cfg)
     mask, mask_affine = phantom.rasterised(mask, mask_affine, lattice("oblique 0.8x0.8x5"))
     known = phantom.organ_motion(mask, mask_affine, "breathing", 5, 8)
     frames, out_affine = phantom.moving_frames(mask, mask_affine, known)
-    known_motion_files(tmp_path, frames, out_affine, known)
-    worst = {}
-    assert cfg["track"]["grid_weighting"] > 1  # the default weighs them
-    for weighting in (cfg["track"]["grid_weighting"], 0.0):
-        cfg["track"]["grid_weighting"] = weighting
-        out = tmp_path / f"t{weighting}.h5"
-        pipeline.track_stage(tmp_path / "seq.nii.gz", out, cfg, None, None, None, False, False)
-        worst[weighting > 0] = max(pipeline.score_stage(out, tmp_path / "truth.h5",
-                                                        None)["per_frame_mean_mm"])
-    assert worst[True] < worst[False]
+    seq, truth = known_motion_files(tmp_path, frames, out_affine, known)
+    default = cfg["track"]["grid_weighting"]
+    assert default > 1  # the default weighs them
+    worst = worst_frame_errors(seq, truth, cfg, "grid_weighting", (default, 0.0), tmp_path)
+    assert worst[default] < worst[0.0]
 
 
 def test_a_small_organ_on_thick_slices_is_tracked_better_by_a_kernel_of_four_slices(tmp_path):
@@ -232,33 +217,17 @@ def test_a_small_organ_on_thick_slices_is_tracked_better_by_a_kernel_of_four_sli
     mean vertex error is lower than with three slices (9 mm), whose flow follows the
     staircase that each frame's slices cut from the organ (0.57 against 0.67 mm when
     measured; docs/choices.md)."""
-    import sys
-    from pathlib import Path
-
-    import nibabel as nib
-
     from bladder4d import config, phantom
-    from tests.conftest import shared_file
-
-    labels_path = shared_file("frog/frog_labels.nii.gz")
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-    from bench_track_real import lattice, organ_mask
+    from scripts.bench_track_real import lattice
 
     cfg = config.load()
-    image = nib.load(str(labels_path))
-    mask, mask_affine = organ_mask(np.asarray(image.dataobj), image.affine, 14, cfg)
+    mask, mask_affine = frog_organ(14, cfg)
     known = phantom.organ_motion(mask, mask_affine, "drift", 5, 8)
     frames, out_affine = phantom.moving_frames(mask, mask_affine, known,
                                                grid_affine=lattice("oblique 1.2x1.2x3"))
-    known_motion_files(tmp_path, frames, out_affine, known)
-    worst = {}
+    seq, truth = known_motion_files(tmp_path, frames, out_affine, known)
     assert cfg["track"]["kernel_width"] == 0  # automatic
-    for kernel_mm in (0.0, 9.0):
-        cfg["track"]["kernel_width"] = kernel_mm
-        out = tmp_path / f"k{kernel_mm}.h5"
-        pipeline.track_stage(tmp_path / "seq.nii.gz", out, cfg, None, None, None, False, False)
-        worst[kernel_mm] = max(pipeline.score_stage(out, tmp_path / "truth.h5",
-                                                    None)["per_frame_mean_mm"])
+    worst = worst_frame_errors(seq, truth, cfg, "kernel_width", (0.0, 9.0), tmp_path)
     assert worst[0.0] < worst[9.0] - 0.05
 
 
@@ -455,32 +424,16 @@ def test_a_round_organ_drifting_across_thick_slices_is_not_turned(tmp_path):
     """The frog's eye (one unseen axis) drifting 7 mm across oblique 1.2 x 1.2 x 3 mm
     slices: the contours' voxel-scale differences turn it about its own axis unless that
     turn is held at none (worst-frame mean vertex error measured 0.75 against 1.22 mm)."""
-    import sys
-    from pathlib import Path
-
-    import nibabel as nib
-
     from bladder4d import config, phantom
-    from tests.conftest import shared_file
-
-    labels_path = shared_file("frog/frog_labels.nii.gz")
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-    from bench_track_real import GRIDS, ORGANS, lattice, organ_mask
+    from scripts.bench_track_real import GRIDS, ORGANS, lattice
 
     cfg = config.load()
-    image = nib.load(str(labels_path))
-    mask, mask_affine = organ_mask(np.asarray(image.dataobj), image.affine, ORGANS["eye"], cfg)
+    mask, mask_affine = frog_organ(ORGANS["eye"], cfg)
     known = phantom.organ_motion(mask, mask_affine, "drift", 5, 8)
     frames, affine = phantom.moving_frames(mask, mask_affine, known,
                                            grid_affine=lattice(GRIDS["eye"]))
-    known_motion_files(tmp_path, frames, affine, known)
-    worst = {}
-    for threshold in (0.075, 0.0):
-        cfg["track"]["unseen_rotation"] = threshold
-        out = tmp_path / f"t{threshold}.h5"
-        pipeline.track_stage(tmp_path / "seq.nii.gz", out, cfg, None, None, None, False, False)
-        worst[threshold] = max(pipeline.score_stage(out, tmp_path / "truth.h5",
-                                                    None)["per_frame_mean_mm"])
+    seq, truth = known_motion_files(tmp_path, frames, affine, known)
+    worst = worst_frame_errors(seq, truth, cfg, "unseen_rotation", (0.075, 0.0), tmp_path)
     assert worst[0.075] <= 0.85
     assert worst[0.075] < 0.8 * worst[0.0]
 
@@ -747,22 +700,14 @@ def test_an_organ_small_for_its_slices_is_named(tmp_path, caplog):
 def test_a_resumed_run_repairs_its_frames_as_an_uninterrupted_one(tmp_path):
     """A resumed run of a thick-slice kidney cleans its frames as a run that was not
     interrupted: the reference frame is cleaned first, and the later frames get its repair."""
-    import sys
-    from pathlib import Path
-
     import nibabel as nib
 
     from bladder4d import config, phantom
-    from tests.conftest import shared_file
-
-    labels_path = shared_file("frog/frog_labels.nii.gz")
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-    from bench_track_real import lattice, organ_mask
+    from scripts.bench_track_real import lattice
 
     cfg = config.load()
     cfg["track"]["checkpoint_every"] = 1
-    image = nib.load(str(labels_path))
-    mask, mask_affine = organ_mask(np.asarray(image.dataobj), image.affine, 8, cfg)
+    mask, mask_affine = frog_organ(8, cfg)
     known = phantom.organ_motion(mask, mask_affine, "large", 5, 8)
     frames, affine = phantom.moving_frames(mask, mask_affine, known,
                                            grid_affine=lattice("flipped 1x1x2.5"))
@@ -870,28 +815,12 @@ def test_a_real_organ_on_4mm_slices_is_tracked_better_on_interpolated_contours(t
     lower than with the staircase contours of the image grid. (The 0.5 mm breathing goal
     is not asserted: this case lands at 0.491-0.507 mm by the CPU's round-off and the
     thread count, at the goal's edge; docs/accuracy.md.)"""
-    import sys
-    from pathlib import Path
-
-    import nibabel as nib
-
     from bladder4d import config
-    from tests.conftest import shared_file
-
-    labels_path = shared_file("frog/frog_labels.nii.gz")
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-    from bench_track_real import organ_mask
 
     cfg = config.load()
-    image = nib.load(str(labels_path))
-    mask, mask_affine = organ_mask(np.asarray(image.dataobj), image.affine, 2, cfg)
+    mask, mask_affine = frog_organ(2, cfg)
     seq, truth = _thick_slice_sequence(tmp_path, mask, mask_affine, "breathing", 4.0)
-    worst = {}
-    for ratio in (2.0, 0.0):
-        cfg["track"]["resample_ratio"] = ratio
-        out = tmp_path / f"t{ratio}.h5"
-        pipeline.track_stage(seq, out, cfg, None, None, None, False, False)
-        worst[ratio] = max(pipeline.score_stage(out, truth, None)["per_frame_mean_mm"])
+    worst = worst_frame_errors(seq, truth, cfg, "resample_ratio", (2.0, 0.0), tmp_path)
     assert worst[2.0] < worst[0.0]
 
 
