@@ -311,8 +311,8 @@ def track_frames(
 
     Parameters (defaults: the packaged ``[track]`` values, docs/choices.md for why)
     ----------
-    kernel_width_mm : Gaussian deformation kernel sigma; 0 = 3.5 mean mesh edges, at least 3
-        voxels (:func:`tracking_scales`).
+    kernel_width_mm : Gaussian deformation kernel sigma; 0 = 3.5 mean mesh edges, raised on
+        thick slices towards 4 voxels by at most 1.5x (:func:`tracking_scales`).
     time_points, method : the shooting's fixed time grid and torchdiffeq solver.
     attachment, attachment_width_mm, coarse_to_fine, attachment_cell_mm,
     attachment_max_cells : the data term (varifold | pointcloud | chamfer), its finest
