@@ -76,7 +76,6 @@ def frog_organ(label: int, cfg: dict) -> tuple[np.ndarray, np.ndarray]:
     from scripts.bench_track_real import organ_mask
 
     image = nib.load(str(shared_file("frog/frog_labels.nii.gz")))
-
     return organ_mask(np.asarray(image.dataobj), image.affine, label, cfg)
 
 

@@ -93,15 +93,16 @@ def against_truth(stage, truth_path: Path) -> tuple[np.ndarray, dict, dict]:
     frames = stage["frames"].astype(int)
     true = true_positions(stage, truth_path, positions, frames)
     err = np.linalg.norm(positions - true, axis=-1)
-    data = {"frames": frames, "vertex_error_mean": err.mean(1), "vertex_error_max": err.max(1)}
+    per_frame = err.mean(1)
+    worst = int(per_frame.argmax())
+    data = {"frames": frames, "vertex_error_mean": per_frame, "vertex_error_max": err.max(1)}
     summary = {"vertex_error_mean_mm": float(err.mean()),
-               "vertex_error_worst_frame_mean_mm": float(err.mean(1).max()),
+               "vertex_error_worst_frame_mean_mm": float(per_frame[worst]),
                "vertex_error_max_mm": float(err.max()),
-               "per_frame_mean_mm": [round(float(x), 4) for x in err.mean(1)]}
+               "per_frame_mean_mm": [round(float(x), 4) for x in per_frame]}
     if "faces" in stage.data:  # a mesh's vertices (points of a --points file have no edges)
         data.update(across_and_along(stage["faces"], positions, true))
         data.update(strain_errors(stage["faces"], positions, true))
-        worst = int(err.mean(1).argmax())
         summary.update({
             "vertex_error_across_mm": float(data["vertex_error_across"][worst]),
             "vertex_error_along_mm": float(data["vertex_error_along"][worst]),
