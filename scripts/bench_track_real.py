@@ -27,7 +27,9 @@ mm as `bladder4d mesh` reads a surface file).
 Printed per organ and motion: the worst-frame mean and the max vertex error against the
 truth (mm), the mean contour error of the worst frame, seconds per frame (track stage: the
 median over frames 2.., as in a long run; frame 1, which also pays a one-off import, is
-printed in the row's comment, with the vertex error's parts across and along the true
+printed in the row's comment, with the worst-frame error of the affine start alone (each
+frame's affine start applied to frame 0's vertices: what the LDDMM step adds to it or takes
+from it), and the vertex error's parts across and along the true
 surface, ours at the worst frame and ANTs' at the peak), and the no-motion error (frame 0's
 vertices left in place) at the peak. With
 --ants / --deformetrica (their own virtual environments, ../shared/peers), the same mesh
@@ -275,6 +277,10 @@ def bench_case(args, cfg: dict, organ: str, motion: str, where: str, n: int, kno
         per_frame = tr["diagnostics/seconds"][1:]
         steady = float(np.median(per_frame[1:] if len(per_frame) > 1 else per_frame))
         figures = {"ours": float(err.mean(1).max()), "ours at the peak": float(err[peak].mean())}
+        # the affine start alone (each frame's, on frame 0's vertices): what the LDDMM step adds
+        starts = tr["affine_start"]
+        alone = np.einsum("tij,nj->tni", starts[:, :3, :3], traj[0]) + starts[:, None, :3, 3]
+        affine_alone = float(np.linalg.norm(alone - truth, axis=-1).mean(1).max())
         row = (f"| {organ} ({where}) | {motion} | {still:.2f} | "
                f"{err.mean(1).max():.3f} / {err.max():.2f} | "
                f"{tr['error'][worst]:.3f} | {steady:.2f} |")
@@ -314,7 +320,8 @@ def bench_case(args, cfg: dict, organ: str, motion: str, where: str, n: int, kno
             row += effects_cells(cfg, tr["faces"], frames, out_affine, traj, truth, peak,
                                  peer_peak)
         print(row + f"  <!-- total {total:.1f} s, frame 1 {per_frame[0]:.2f} s, "
-              f"peak-frame ours {err[peak].mean():.3f}; across / along the surface: "
+              f"peak-frame ours {err[peak].mean():.3f}, affine start alone {affine_alone:.3f} "
+              "(worst frame); across / along the surface: "
               f"{split(tr['faces'], traj[worst], truth[worst])} ours (worst frame)"
               + (f", {split(tr['faces'], peer_peak, truth[peak])} ANTs (peak)"
                  if peer_peak is not None else "") + " -->", flush=True)

@@ -259,6 +259,32 @@ def test_score_of_a_rigid_drift_gives_the_strain_error_and_no_share_of_it(tmp_pa
     assert np.all(score["strain_true"] < 1e-9)
 
 
+def test_score_gives_the_error_of_the_affine_start_alone(tmp_path):
+    """What the affine start alone gives is what tracking held to it gives (a prior that
+    leaves the LDDMM step no room), and under breathing with a push the step lowers it."""
+    from bladder4d import phantom
+    from tests.conftest import ball, quick_config
+
+    organ = ball(36, 11.0) | ball(36, 7.0, centre=(17.5, 17.5, 26.0))  # a domed ball
+    affine = np.diag([1.0, 1.0, 1.5, 1.0])
+    motion = phantom.organ_motion(organ, affine, "breathing", 3, 4)
+    frames, out_affine = phantom.moving_frames(organ, affine, motion)
+    seq, truth = known_motion_files(tmp_path, frames, out_affine, motion)
+    scores = {}
+    for name, regularity in (("tracked", None), ("held", 1e6)):
+        cfg = quick_config()
+        if regularity is not None:
+            cfg["track"]["regularity"] = regularity
+        pipeline.track_stage(seq, tmp_path / f"{name}.h5", cfg, None, None, None, False, False)
+        scores[name] = pipeline.score_stage(tmp_path / f"{name}.h5", truth,
+                                            tmp_path / f"{name}_score.h5")
+    alone = scores["tracked"]["affine_start_worst_frame_mean_mm"]
+    assert alone == pytest.approx(scores["held"]["vertex_error_worst_frame_mean_mm"], abs=1e-3)
+    assert scores["tracked"]["vertex_error_worst_frame_mean_mm"] < 0.7 * alone
+    per_frame = read_stage(tmp_path / "tracked_score.h5", "score")["affine_start_error_mean"]
+    assert per_frame[0] == pytest.approx(0.0, abs=1e-6) and per_frame.max() == pytest.approx(alone)
+
+
 def test_score_of_the_features_needs_the_sequence_they_were_made_from(tracked, tmp_path):
     out, _, _, truth, _ = tracked
     moved = tmp_path / "features.h5"

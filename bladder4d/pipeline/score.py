@@ -86,9 +86,10 @@ def scored_file(path: Path, features: bool) -> Path:
 def against_truth(stage, truth_path: Path) -> tuple[np.ndarray, dict, dict]:
     """A track or features file's vertices against the phantom truth file ``truth_path``:
     (the true positions (T, N, 3) mm, per-frame arrays for score.h5, the summary). Per frame
-    the vertex error and, for a mesh's vertices, its parts across and along the surface
-    (:func:`across_and_along`) and what it does to the strain and the area ratio
-    (:func:`strain_errors`)."""
+    the vertex error, for an anchored track also that of each frame's affine start alone
+    (its (4, 4) world affine applied to the first frame's vertices), and for a mesh's
+    vertices the error's parts across and along the surface (:func:`across_and_along`) and
+    what it does to the strain and the area ratio (:func:`strain_errors`)."""
     positions = stage["trajectories" if stage.stage == "track" else "vertices"]
     frames = stage["frames"].astype(int)
     true = true_positions(stage, truth_path, positions, frames)
@@ -100,6 +101,14 @@ def against_truth(stage, truth_path: Path) -> tuple[np.ndarray, dict, dict]:
                "vertex_error_worst_frame_mean_mm": float(per_frame[worst]),
                "vertex_error_max_mm": float(err.max()),
                "per_frame_mean_mm": [round(float(x), 4) for x in per_frame]}
+    if stage.stage == "track" and _anchored(stage):
+        # what the affine start alone gives: where it is the lower, the frames show no change
+        # of shape that the LDDMM step follows rightly (a rigid drift on thick slices)
+        affine = stage["affine_start"]
+        alone = np.einsum("tij,nj->tni", affine[:, :3, :3], positions[0]) + affine[:, None, :3, 3]
+        per_frame_affine = np.linalg.norm(alone - true, axis=-1).mean(1)
+        data["affine_start_error_mean"] = per_frame_affine
+        summary["affine_start_worst_frame_mean_mm"] = float(per_frame_affine.max())
     if "faces" in stage.data:  # a mesh's vertices (points of a --points file have no edges)
         data.update(across_and_along(stage["faces"], positions, true))
         data.update(strain_errors(stage["faces"], positions, true))
@@ -112,6 +121,14 @@ def against_truth(stage, truth_path: Path) -> tuple[np.ndarray, dict, dict]:
             "area_ratio_error_relative": relative(data["area_ratio_error"],
                                                   data["area_change_true"])})
     return true, data, summary
+
+
+def _anchored(stage) -> bool:
+    """Whether a track file's frames were registered from its first frame (each frame's
+    affine start then maps the first frame's vertices; in sequential mode the previous
+    frame's)."""
+    config = json.loads(stage.attrs.get("config", "{}"))
+    return config.get("track", {}).get("mode", "anchored") == "anchored"
 
 
 def score_stage(track_path: Path, truth_path: Path, output: Path | None, *,
