@@ -64,7 +64,13 @@ import numpy as np
 import torch
 
 from bladder4d import config, phantom, pipeline
-from bladder4d.analysis.known_motion import across_and_along, map_errors, relative, strain_errors
+from bladder4d.analysis.known_motion import (
+    across_and_along,
+    affine_start_positions,
+    map_errors,
+    relative,
+    strain_errors,
+)
 from bladder4d.config import feature_options
 from bladder4d.features import geodesic_field, working_voxel
 from bladder4d.geometry import rotation
@@ -278,9 +284,11 @@ def bench_case(args, cfg: dict, organ: str, motion: str, where: str, n: int, kno
         steady = float(np.median(per_frame[1:] if len(per_frame) > 1 else per_frame))
         figures = {"ours": float(err.mean(1).max()), "ours at the peak": float(err[peak].mean())}
         # the affine start alone (each frame's, on frame 0's vertices): what the LDDMM step adds
-        starts = tr["affine_start"]
-        alone = np.einsum("tij,nj->tni", starts[:, :3, :3], traj[0]) + starts[:, None, :3, 3]
-        affine_alone = float(np.linalg.norm(alone - truth, axis=-1).mean(1).max())
+        # (a sequential track's affines chain from frame to frame: not shown)
+        affine_alone = "–"
+        if cfg["track"]["mode"] == "anchored":
+            alone = affine_start_positions(tr["affine_start"], traj[0])
+            affine_alone = f"{np.linalg.norm(alone - truth, axis=-1).mean(1).max():.3f}"
         row = (f"| {organ} ({where}) | {motion} | {still:.2f} | "
                f"{err.mean(1).max():.3f} / {err.max():.2f} | "
                f"{tr['error'][worst]:.3f} | {steady:.2f} |")
@@ -320,7 +328,7 @@ def bench_case(args, cfg: dict, organ: str, motion: str, where: str, n: int, kno
             row += effects_cells(cfg, tr["faces"], frames, out_affine, traj, truth, peak,
                                  peer_peak)
         print(row + f"  <!-- total {total:.1f} s, frame 1 {per_frame[0]:.2f} s, "
-              f"peak-frame ours {err[peak].mean():.3f}, affine start alone {affine_alone:.3f} "
+              f"peak-frame ours {err[peak].mean():.3f}, affine start alone {affine_alone} "
               "(worst frame); across / along the surface: "
               f"{split(tr['faces'], traj[worst], truth[worst])} ours (worst frame)"
               + (f", {split(tr['faces'], peer_peak, truth[peak])} ANTs (peak)"

@@ -16,6 +16,13 @@ from bladder4d.features.strain import strain
 from bladder4d.mesh.quadmesh import QuadMesh, vertex_normals
 
 
+def affine_start_positions(affines: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(T, N, 3) mm: the first frame's ``points`` (N, 3) mm moved by each frame's affine
+    start ``affines`` (T, 4, 4), world mm to world mm, as an anchored track stores them:
+    where the affine start alone would put the vertices."""
+    return np.einsum("tij,nj->tni", affines[:, :3, :3], points) + affines[:, None, :3, 3]
+
+
 def strain_errors(faces: np.ndarray, tracked: np.ndarray,
                   true: np.ndarray) -> dict[str, np.ndarray]:
     """Per frame (T,): the Green-Lagrange strain and the area ratio of the ``tracked`` vertices

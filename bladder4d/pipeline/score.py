@@ -8,7 +8,13 @@ from pathlib import Path
 import numpy as np
 
 from bladder4d import phantom as phantom_mod
-from bladder4d.analysis.known_motion import across_and_along, map_errors, relative, strain_errors
+from bladder4d.analysis.known_motion import (
+    across_and_along,
+    affine_start_positions,
+    map_errors,
+    relative,
+    strain_errors,
+)
 from bladder4d.errors import BadInput
 from bladder4d.io import open_sequence, read_stage, write_stage
 from bladder4d.io.nifti import frame_files, frame_masks, mask_digest
@@ -101,11 +107,10 @@ def against_truth(stage, truth_path: Path) -> tuple[np.ndarray, dict, dict]:
                "vertex_error_worst_frame_mean_mm": float(per_frame[worst]),
                "vertex_error_max_mm": float(err.max()),
                "per_frame_mean_mm": [round(float(x), 4) for x in per_frame]}
-    if stage.stage == "track" and _anchored(stage):
+    if stage.stage == "track" and "affine_start" in stage.data and _anchored(stage):
         # what the affine start alone gives: where it is the lower, the frames show no change
         # of shape that the LDDMM step follows rightly (a rigid drift on thick slices)
-        affine = stage["affine_start"]
-        alone = np.einsum("tij,nj->tni", affine[:, :3, :3], positions[0]) + affine[:, None, :3, 3]
+        alone = affine_start_positions(stage["affine_start"], positions[0])
         per_frame_affine = np.linalg.norm(alone - true, axis=-1).mean(1)
         data["affine_start_error_mean"] = per_frame_affine
         summary["affine_start_worst_frame_mean_mm"] = float(per_frame_affine.max())
