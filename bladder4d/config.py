@@ -101,7 +101,7 @@ SCHEMA: dict[str, dict[str, Domain]] = {
         "grid_weighting": _range(0), "max_iterations": _range(1, 100_000),
         "tolerance": _range(0, 1, open_high=True),
         "dtype": _choice("float32", "float64"), "checkpoint_every": _range(1),
-        "segment_frames": _range(0),
+        "segment_frames": _range(0), "temporal_smoothing": _choice("auto", "off"),
     },
     "feature": {
         "erosion": _choice("euclidean", "cross"), "erosion_depth": _positive(),
@@ -171,7 +171,8 @@ def track_options(config: dict) -> dict[str, Any]:
             "contour_smoothing_voxels": t["contour_smoothing"],
             "resample_ratio": t["resample_ratio"], "grid_weighting": t["grid_weighting"],
             "max_iterations": t["max_iterations"], "segment_frames": t["segment_frames"],
-            "tolerance": t["tolerance"], "dtype": t["dtype"], "smoothing_mm": m["smoothing"],
+            "tolerance": t["tolerance"], "dtype": t["dtype"],
+            "temporal_smoothing": t["temporal_smoothing"], "smoothing_mm": m["smoothing"],
             "topology": m["topology"], "edge_length_mm": m["edge_length"]}
 
 

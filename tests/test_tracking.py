@@ -571,6 +571,40 @@ def test_a_sequence_that_comes_back_to_rest_returns_the_vertices(tmp_path):
     assert moved > 1.0  # it did move in between
 
 
+def test_smoothing_over_time_lowers_the_error_of_jittered_frames_and_keeps_rest(tmp_path):
+    """Each frame's own segmentation noise is smoothed away along time (the strength chosen
+    by cross-validation), and frames equal to frame 0 stay exactly at rest."""
+    from bladder4d import phantom
+    from tests.conftest import ball, quick_config
+
+    organ = ball(36, 11.0) | ball(36, 7.0, centre=(17.5, 17.5, 26.0))  # a domed ball
+    affine = np.diag([1.0, -1.0, 1.5, 1.0])
+    motion = phantom.organ_motion(organ, affine, "breathing", 21, 20)
+    frames, out_affine = phantom.moving_frames(organ, affine, motion, jitter_mm=0.3)
+    seq, truth = known_motion_files(tmp_path, frames, out_affine, motion)
+    worst = worst_frame_errors(seq, truth, quick_config(), "temporal_smoothing",
+                               ("off", "auto"), tmp_path)
+    assert worst["auto"] < 0.85 * worst["off"]  # measured 0.918 against 1.250 mm
+    stored = read_stage(tmp_path / "temporal_smoothing_auto.h5", "track")
+    assert stored.attrs["temporal_strength"] > 0
+    shift = np.linalg.norm(stored["trajectories"] - stored["trajectories_registered"], axis=-1)
+    np.testing.assert_allclose(stored["diagnostics/temporal_shift"], shift.mean(1), atol=1e-9)
+    assert shift[0].max() == 0.0 and shift[1:].mean() > 0.05
+    assert "trajectories_registered" not in read_stage(
+        tmp_path / "temporal_smoothing_off.h5", "track").data
+
+    # no jitter, two cycles: frames 10 and 20 equal frame 0 and are held there
+    motion = phantom.organ_motion(organ, affine, "breathing", 21, 10)
+    frames, out_affine = phantom.moving_frames(organ, affine, motion)
+    seq, truth = known_motion_files(tmp_path, frames, out_affine, motion, name="still")
+    worst = worst_frame_errors(seq, truth, quick_config(), "temporal_smoothing",
+                               ("off", "auto"), tmp_path)
+    assert worst["auto"] <= worst["off"] + 0.02  # measured 0.459 against 0.458
+    traj = read_stage(tmp_path / "temporal_smoothing_auto.h5", "track")["trajectories"]
+    for rest in (10, 20):
+        assert np.linalg.norm(traj[rest] - traj[0], axis=1).mean() <= 1e-3
+
+
 def test_a_handle_that_a_later_frame_alone_has_is_left_as_it_is(tmp_path):
     """Later frames get the reference frame's repair and no other: a tunnel through one
     frame's mask is not closed (a closing between thick slices can move the target by mm),
@@ -1012,6 +1046,7 @@ def test_a_fine_mesh_tracks_with_a_subset_of_its_vertices_as_controls(phantom_fi
     errors, controls = {}, {}
     for most in (400, 10_000):
         options = {**track_options(config.load()), "max_controls": most}
+        del options["temporal_smoothing"]  # track_sequence's, after every frame
         state = track_frames(seq, mesh, frames, **options).ordered()
         truth = np.stack([motion.forward(mesh.vertices, t) for t in frames])
         errors[most] = np.linalg.norm(state.positions - truth, axis=-1).mean(1).max()

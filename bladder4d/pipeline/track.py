@@ -40,7 +40,13 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
     """
     from bladder4d.config import track_options
     from bladder4d.pipeline.parallel import run_segments, single_thread, thread_budget
-    from bladder4d.tracking.sequence import TrackState, segment_jobs, track_frames, warn_frames
+    from bladder4d.tracking.sequence import (
+        TrackState,
+        segment_jobs,
+        smoothed_over_time,
+        track_frames,
+        warn_frames,
+    )
 
     started = time.perf_counter()
     checkpoint = output.with_name(output.name + ".partial")
@@ -81,6 +87,7 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
             _write_track(checkpoint, st, mesh, seq, config, sources, mesh_record)
 
     options = track_options(config)
+    temporal = options.pop("temporal_smoothing")  # after every frame: smoothed_over_time
     parallel = options["mode"] == "anchored" and device == "cpu"
     every = segment_jobs(frames, options["segment_frames"]) if parallel else []
     done = set(state.frames) if state is not None else set()
@@ -115,6 +122,8 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
     if len(state.frames) < 2:
         raise BadInput(f"{source}: every frame after the reference is empty (no voxel inside "
                        "the mask): nothing to track")
+    if temporal == "auto":
+        state = smoothed_over_time(state, mesh)
     _write_track(output, state, mesh, seq, config, sources, mesh_record)
     checkpoint.unlink(missing_ok=True)
     err = np.array(state.diagnostics["error"])
@@ -161,7 +170,10 @@ def _write_track(path, state, mesh, seq, config, sources, mesh_record):
         data["momenta"] = np.stack(state.momenta)
     if state.control_vertices is not None:
         data["control_vertices"] = state.control_vertices
+    if state.registered is not None:  # smoothed over time: each frame's registration too
+        data["trajectories_registered"] = np.stack(state.registered)
     write_stage(path, "track", data, config=config, sources=sources,
                 attrs={"mesh_quality": mesh_record, "n_frames_sequence": seq.n_frames,
-                       "voxel_size_mm": [float(s) for s in seq.spacing]},
+                       "voxel_size_mm": [float(s) for s in seq.spacing],
+                       **{f"temporal_{k}": v for k, v in state.temporal.items()}},
                 units={"time": time_unit(seq)})

@@ -14,10 +14,12 @@ from bladder4d.errors import BadInput, EmptyFrame, RunFailed
 from bladder4d.geometry import SMALL_ORGAN_VOXELS, TriangleSurface, voxels_across
 from bladder4d.io.nifti import Sequence, voxel_sizes
 from bladder4d.mesh import QuadMesh, inverted_faces
+from bladder4d.mesh.quadmesh import vertex_normals
 from bladder4d.mesh.surface import border_voxels, finer_grid, finer_split, solid_surface
 from bladder4d.mesh.topology import organ_surface, repaired_as
 from bladder4d.tracking.attachments import Target
 from bladder4d.tracking.register import grid_control_points, register, spread_vertices
+from bladder4d.tracking.temporal import smooth_over_time
 
 log = logging.getLogger("bladder4d")
 
@@ -32,7 +34,9 @@ class TrackState:
     with the affine they give the frame's flow, and they warm-start the next frame.
     ``control_vertices`` (C,): the mesh vertices that are the control points (None: a grid).
     ``skipped``: the frames left out because their mask is empty; ``latest``: the frame
-    finished or left out last (what a worker reports)."""
+    finished or left out last (what a worker reports). ``registered``: once the trajectories
+    are smoothed over time (:func:`smoothed_over_time`), each frame's registration as it
+    was; ``temporal``: the smoother's strength and effective frames."""
 
     frames: list[int] = field(default_factory=list)
     trajectories: list[np.ndarray] = field(default_factory=list)
@@ -42,6 +46,8 @@ class TrackState:
     control_vertices: np.ndarray | None = None
     skipped: list[int] = field(default_factory=list)
     latest: int | None = None
+    registered: list[np.ndarray] | None = None
+    temporal: dict[str, float] = field(default_factory=dict)
 
     @property
     def positions(self) -> np.ndarray:
@@ -72,7 +78,10 @@ class TrackState:
                           [self.trajectories[i] for i in rows],
                           {k: [v[i] for i in rows] for k, v in self.diagnostics.items()},
                           [self.momenta[i] for i in rows], [self.affines[i] for i in rows],
-                          self.control_vertices, [t for t in frames if t in self.skipped])
+                          self.control_vertices, [t for t in frames if t in self.skipped],
+                          registered=(None if self.registered is None
+                                      else [self.registered[i] for i in rows]),
+                          temporal=dict(self.temporal))
 
     def extend(self, other: TrackState) -> None:
         """Append the frames of ``other`` (results that came from a worker)."""
@@ -166,14 +175,52 @@ def contour_tolerance(spacing: np.ndarray) -> float:
     return 0.5 * float(np.mean(spacing))
 
 
-def track_sequence(seq: Sequence, mesh: QuadMesh, frames: Iterable[int],
-                   **options) -> TrackState:
+def track_sequence(seq: Sequence, mesh: QuadMesh, frames: Iterable[int], *,
+                   temporal_smoothing: str = "auto", **options) -> TrackState:
     """Track ``mesh`` (on frame ``frames[0]``) through ``frames`` of ``seq``: the
-    registrations of :func:`track_frames` (same keyword parameters), then one warning for each
-    kind of frame that needs a look (:func:`warn_frames`)."""
-    state = track_frames(seq, mesh, frames, **options)
+    registrations of :func:`track_frames` (same keyword parameters), one warning for each
+    kind of frame that needs a look (:func:`warn_frames`), then the trajectories smoothed
+    over time (``temporal_smoothing`` "auto"; "off": none; :func:`smoothed_over_time`)."""
+    state = track_frames(seq, mesh, frames, **options).ordered()
     warn_frames(state, seq)
-    return state
+    return smoothed_over_time(state, mesh) if temporal_smoothing == "auto" else state
+
+
+# a registration whose attachment ends below this (mm^2, the optimiser's floor: the round-off
+# of an exact match) matched its frame exactly: the smoothing over time keeps it where it is
+EXACT_ATTACHMENT = 1e-5
+
+
+def smoothed_over_time(state: TrackState, mesh: QuadMesh) -> TrackState:
+    """``state`` (ordered) with its trajectories smoothed over time
+    (:func:`bladder4d.tracking.temporal.smooth_over_time`, on the frame numbers, so that a
+    frame left out is a gap), the strength chosen by cross-validation and held down where
+    it would move the vertices across the surface by more than the frames' mean contour
+    error; the reference frame and every frame whose registration matched its contour
+    exactly (a frame equal to the reference) held. Each frame's registration is kept in
+    ``registered``, the strength and effective frames in ``temporal``, and the mean shift of
+    each frame's vertices (mm) in ``diagnostics["temporal_shift"]``;
+    ``diagnostics["inverted_quads"]`` counts the smoothed vertices' inverted quads of
+    ``mesh`` (the reference's)."""
+    registered = np.stack(state.trajectories)
+    held = np.asarray(state.diagnostics["attachment"]) < EXACT_ATTACHMENT
+    held[0] = True
+    # across the surface the contours place each frame's vertices to about their contour
+    # error: a smoothing that moves them further takes motion away, not jitter
+    contour_error = np.asarray(state.diagnostics["error"])
+    normals = np.stack([vertex_normals(v, mesh.faces) for v in registered])
+    result = smooth_over_time(registered, times=np.asarray(state.frames), held=held,
+                              normals=normals,
+                              across_limit_mm=float(contour_error[~held].mean())
+                              if (~held).any() else 0.0)
+    out = state.only(state.frames + state.skipped)
+    out.registered = list(registered)
+    out.trajectories = list(result.trajectories)
+    out.temporal = {"strength": result.strength, "effective_frames": result.dof}
+    out.diagnostics["temporal_shift"] = [float(v) for v in result.shift_mm]
+    out.diagnostics["inverted_quads"] = [len(inverted_faces(mesh, v))
+                                         for v in result.trajectories]
+    return out
 
 
 class _FrameTargets:

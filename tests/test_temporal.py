@@ -1,0 +1,100 @@
+"""The smoothing of tracked trajectories over time (bladder4d.tracking.temporal)."""
+
+import numpy as np
+import pytest
+
+from bladder4d.tracking.temporal import difference_matrix, smooth_over_time
+
+
+def _trajectories(signal: np.ndarray, n: int = 30, seed: int = 0) -> np.ndarray:
+    """(T, n, 3) mm: each vertex coordinate the signal (T,) times its own random scale."""
+    scale = np.random.default_rng(seed).normal(size=(1, n, 3))
+    return signal[:, None, None] * scale
+
+
+def test_divided_differences_vanish_on_polynomials_below_their_order_with_gaps():
+    times = np.array([0, 1, 2, 4, 5, 6, 9, 10], dtype=float)  # frames left out
+    for order in (1, 2, 3):
+        d = difference_matrix(times, order)
+        assert d.shape == (len(times) - order, len(times))
+        for degree in range(order):
+            np.testing.assert_allclose(d @ times**degree, 0.0, atol=1e-12)
+        # the order's own power has a constant divided difference (order! on unit steps)
+        step = d @ times**order
+        np.testing.assert_allclose(step, step[0], rtol=1e-12)
+    np.testing.assert_allclose(difference_matrix(np.arange(6.0), 2).toarray()[0],
+                               [1, -2, 1, 0, 0, 0])
+
+
+def test_a_quadratic_motion_is_kept_exactly_at_any_strength():
+    t = np.arange(25, dtype=float)
+    y = _trajectories(0.01 * (t - 3) ** 2 + 0.2 * t)
+    for strength in (0.1, 10.0, 1e4):
+        out = smooth_over_time(y, strength=strength)
+        np.testing.assert_allclose(out.trajectories, y, atol=1e-8)
+
+
+def test_jitter_about_a_smooth_motion_is_removed():
+    rng = np.random.default_rng(1)
+    t = np.arange(41, dtype=float)
+    truth = _trajectories(3.0 * np.sin(np.pi * t / 20) ** 2)
+    noisy = truth + rng.normal(scale=0.2, size=truth.shape)
+    noisy[0] = truth[0]
+    out = smooth_over_time(noisy)
+    raw = np.linalg.norm(noisy - truth, axis=-1).mean()
+    smoothed = np.linalg.norm(out.trajectories - truth, axis=-1).mean()
+    assert out.strength > 0 and out.dof < 25
+    assert smoothed < 0.6 * raw
+    np.testing.assert_allclose(out.shift_mm, np.linalg.norm(out.trajectories - noisy,
+                                                           axis=-1).mean(1))
+
+
+def test_a_motion_faster_than_cross_validation_can_tell_is_kept_by_the_across_limit():
+    # a ball breathing radially at 3 frames a cycle: to cross-validation as rough as jitter
+    rng = np.random.default_rng(4)
+    directions = rng.normal(size=(200, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    t = np.arange(40, dtype=float)
+    radius = 20.0 + 2.0 * np.sin(np.pi * t / 3) ** 2
+    truth = radius[:, None, None] * directions
+    jitter = rng.normal(scale=0.1, size=truth.shape)
+    jitter -= (jitter * directions).sum(-1, keepdims=True) * directions  # along the surface
+    jitter[0] = 0
+    tracked = truth + jitter
+    normals = np.broadcast_to(directions, truth.shape)
+    error = lambda out: np.linalg.norm(out.trajectories - truth, axis=-1).mean()  # noqa: E731
+    flattened = smooth_over_time(tracked)
+    assert error(flattened) > 0.5  # what the limit is there for
+    kept = smooth_over_time(tracked, normals=normals, across_limit_mm=0.05)
+    assert error(kept) <= np.linalg.norm(jitter, axis=-1).mean() + 1e-9
+    across = np.abs(((kept.trajectories - tracked) * normals).sum(-1)).mean()
+    assert across <= 0.05
+
+
+def test_held_frames_and_the_first_keep_their_positions():
+    rng = np.random.default_rng(2)
+    t = np.arange(30, dtype=float)
+    y = _trajectories(np.sin(np.pi * t / 10) ** 2) + rng.normal(scale=0.3, size=(30, 30, 3))
+    held = np.zeros(30, dtype=bool)
+    held[[10, 20]] = True
+    out = smooth_over_time(y, held=held, strength=5.0)
+    for frame in (0, 10, 20):
+        np.testing.assert_array_equal(out.trajectories[frame], y[frame])
+        assert out.shift_mm[frame] == 0.0
+    assert out.shift_mm[1:10].min() > 0
+
+
+def test_too_few_frames_are_returned_as_they_are():
+    y = np.random.default_rng(3).normal(size=(4, 5, 3))
+    out = smooth_over_time(y)
+    np.testing.assert_array_equal(out.trajectories, y)
+    assert out.strength == 0.0
+
+
+@pytest.mark.parametrize("gap", [2, 3])
+def test_a_frame_left_out_is_a_gap_in_time(gap):
+    # a motion linear in time with one frame missing stays linear: the gap counts
+    times = np.concatenate([np.arange(10), np.arange(10, 20) + gap - 1]).astype(float)
+    y = _trajectories(0.3 * times)
+    out = smooth_over_time(y, times=times, strength=100.0, order=2)
+    np.testing.assert_allclose(out.trajectories, y, atol=1e-8)
