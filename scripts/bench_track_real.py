@@ -3,7 +3,7 @@
     python scripts/bench_track_real.py [--organs heart,liver,brain,kidney]
         [--motions still,breathing,large,contraction,twist,tilt,drift,push] [--frames 5]
         [--threads 2] [--config FILE] [--grid G [--own-grid]] [--grid-offsets 0,0.25,0.5]
-        [--jitter MM]
+        [--jitter MM] [--period P]
         [--ants ~/ants-env/bin/python] [--ants-runs 3] [--ants-frames peak|all]
         [--deformetrica ~/dfca-env/bin/python] [--effects]
 
@@ -15,7 +15,8 @@ with a rigid 12-degree tilt, the large motion's rigid drift alone and breathing'
 rasterised on a grid of the organ's own: flipped, anisotropic, oblique (or, with --grid, one
 grid for all: thick oblique slices of 4 or 5 mm; with --own-grid the organ is a mask of that
 grid first and moves on it, as a user's mask on its own slices does in `phantom --from`). The
-cycle's peak is the last frame (period 2 (frames - 1)); `still` uses 3 frames. Organs: heart,
+cycle's peak is the last frame (period 2 (frames - 1); with --period P, cycles of P frames, the
+peak the first frame of largest true motion); `still` uses 3 frames. Organs: heart,
 liver, kidney and brain (defaults chosen on them with the eye, ileum, large intestine, lung and
 spleen), stomach (a wall around its lumen: tracked as the organ it bounds, its lumen filled);
 sphere and ellipsoid: the bladder-like synthetic shapes of ../shared/data/dynpelvis (289 and 65
@@ -29,7 +30,8 @@ truth (mm), the mean contour error of the worst frame, seconds per frame (track 
 median over frames 2.., as in a long run; frame 1, which also pays a one-off import, is
 printed in the row's comment, with the worst-frame error of the affine start alone (each
 frame's affine start applied to frame 0's vertices: what the LDDMM step adds to it or takes
-from it), and the vertex error's parts across and along the true
+from it) and of each frame's registration before the smoothing over time
+(`track.temporal_smoothing`), and the vertex error's parts across and along the true
 surface, ours at the worst frame and ANTs' at the peak), and the no-motion error (frame 0's
 vertices left in place) at the peak. With
 --ants / --deformetrica (their own virtual environments, ../shared/peers), the same mesh
@@ -199,6 +201,9 @@ def main() -> None:
     ap.add_argument("--jitter", type=float, default=0.0,
                     help="segmentation noise: each frame's boundary moved by a smooth random "
                          "offset of this rms, mm (`phantom --jitter`; correlation length 5 mm)")
+    ap.add_argument("--period", type=int, default=0,
+                    help="frames a motion cycle (0: 2 (frames - 1), the peak the last frame); "
+                         "e.g. --frames 41 --period 20: two cycles, as a long sequence has")
     ap.add_argument("--config", default=None)
     ap.add_argument("--ants", default=None, help="python of ANTs' venv (antspyx)")
     ap.add_argument("--ants-runs", type=int, default=1,
@@ -237,7 +242,8 @@ def main() -> None:
             mask, mask_affine = phantom.rasterised(mask, mask_affine, lattice(grid))
         for motion in args.motions.split(","):
             n = 3 if motion == "still" else args.frames
-            known = phantom.organ_motion(mask, mask_affine, motion, n, 2 * (n - 1))
+            known = phantom.organ_motion(mask, mask_affine, motion, n,
+                                         args.period if args.period > 0 else 2 * (n - 1))
             # ours by its worst frame and at the peak, ANTs as its column scores it
             worst_by_offset = {"ours": [], "ours at the peak": [], "ANTs": []}
             for offset in offsets:
@@ -277,7 +283,8 @@ def bench_case(args, cfg: dict, organ: str, motion: str, where: str, n: int, kno
         truth = known.trajectories(traj[0])
         err = np.linalg.norm(traj - truth, axis=-1)
         worst = int(err.mean(1).argmax())
-        peak = n - 1
+        # the first frame of largest true motion: the last one unless --period
+        peak = int(np.round(np.linalg.norm(truth - truth[0], axis=-1).mean(1), 9).argmax())
         still = np.linalg.norm(truth[peak] - traj[0], axis=-1).mean()
         # per frame in a long run: frame 1 also pays a process's start-up, shown apart
         per_frame = tr["diagnostics/seconds"][1:]
@@ -289,6 +296,10 @@ def bench_case(args, cfg: dict, organ: str, motion: str, where: str, n: int, kno
         if cfg["track"]["mode"] == "anchored":
             alone = affine_start_positions(tr["affine_start"], traj[0])
             affine_alone = f"{np.linalg.norm(alone - truth, axis=-1).mean(1).max():.3f}"
+        registered = "–"  # each frame's registration, before the smoothing over time
+        if "trajectories_registered" in tr.data:
+            before = np.linalg.norm(tr["trajectories_registered"] - truth, axis=-1)
+            registered = f"{before.mean(1).max():.3f}"
         row = (f"| {organ} ({where}) | {motion} | {still:.2f} | "
                f"{err.mean(1).max():.3f} / {err.max():.2f} | "
                f"{tr['error'][worst]:.3f} | {steady:.2f} |")
@@ -315,7 +326,8 @@ def bench_case(args, cfg: dict, organ: str, motion: str, where: str, n: int, kno
                 # the scored pairs are the last rows (Deformetrica's first is frame 0)
                 moved, seconds = moved[-len(scored):], seconds[-len(scored):]
                 e = np.linalg.norm(moved - truth[scored], axis=-1)  # (K, N)
-                results.append((e.mean(1).max(), e.max(), float(np.mean(seconds)), moved[-1]))
+                results.append((e.mean(1).max(), e.max(), float(np.mean(seconds)),
+                                moved[scored.index(peak)]))
             results.sort(key=lambda r: r[:3])
             mean, most, seconds, at_peak = results[(len(results) - 1) // 2]  # the median run
             if script == "ants_pairs.py":
@@ -328,7 +340,8 @@ def bench_case(args, cfg: dict, organ: str, motion: str, where: str, n: int, kno
             row += effects_cells(cfg, tr["faces"], frames, out_affine, traj, truth, peak,
                                  peer_peak)
         print(row + f"  <!-- total {total:.1f} s, frame 1 {per_frame[0]:.2f} s, "
-              f"peak-frame ours {err[peak].mean():.3f}, affine start alone {affine_alone} "
+              f"peak-frame ours {err[peak].mean():.3f}, affine start alone {affine_alone}, "
+              f"registrations before the smoothing over time {registered} "
               "(worst frame); across / along the surface: "
               f"{split(tr['faces'], traj[worst], truth[worst])} ours (worst frame)"
               + (f", {split(tr['faces'], peer_peak, truth[peak])} ANTs (peak)"

@@ -98,3 +98,13 @@ def test_a_frame_left_out_is_a_gap_in_time(gap):
     y = _trajectories(0.3 * times)
     out = smooth_over_time(y, times=times, strength=100.0, order=2)
     np.testing.assert_allclose(out.trajectories, y, atol=1e-8)
+
+
+def test_frames_taken_every_few_are_smoothed_as_consecutive_ones():
+    rng = np.random.default_rng(5)
+    t = np.arange(41, dtype=float)
+    y = _trajectories(np.sin(np.pi * t / 20) ** 2) + rng.normal(scale=0.2, size=(41, 30, 3))
+    every = smooth_over_time(y)
+    stepped = smooth_over_time(y, times=5 * t)  # --frames 0:205:5
+    np.testing.assert_allclose(stepped.trajectories, every.trajectories, atol=1e-12)
+    assert stepped.strength == every.strength

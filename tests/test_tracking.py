@@ -592,6 +592,9 @@ def test_smoothing_over_time_lowers_the_error_of_jittered_frames_and_keeps_rest(
     assert shift[0].max() == 0.0 and shift[1:].mean() > 0.05
     assert "trajectories_registered" not in read_stage(
         tmp_path / "temporal_smoothing_off.h5", "track").data
+    # the registrations are those of the track left unsmoothed: score gives their error
+    score = pipeline.score_stage(tmp_path / "temporal_smoothing_auto.h5", truth, None)
+    assert score["registered_worst_frame_mean_mm"] == pytest.approx(worst["off"], abs=1e-4)
 
     # no jitter, two cycles: frames 10 and 20 equal frame 0 and are held there
     motion = phantom.organ_motion(organ, affine, "breathing", 21, 10)
@@ -883,10 +886,11 @@ def test_segments_in_worker_processes_give_the_results_of_one_process(phantom_fi
 
     part = {k: a[k] for k in ("faces", "affine", "grid_shape")}
     rows = [0, 3, 4]
-    for key in ("trajectories", "frames", "time", "error", "affine_start", "momenta"):
+    for key in ("frames", "time", "error", "affine_start", "momenta"):
         part[key] = a[key][rows]
+    part["trajectories"] = a["trajectories_registered"][rows]  # a checkpoint's: unsmoothed
     for key, values in a.data.items():
-        if key.startswith("diagnostics/"):
+        if key.startswith("diagnostics/") and key != "diagnostics/temporal_shift":
             part[key] = values[rows]
     partial = tmp_path / "resumed.h5.partial"
     write_stage(partial, "track", part, config=cfg, sources=[seq, mesh_h5],

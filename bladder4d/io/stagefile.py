@@ -38,6 +38,7 @@ UNITS = {
     "radius": "mm", "strain": "1", "area_ratio": "1", "elongation": "1",
     "mask_volume": "mm^3", "track_error": "mm", "truth_error": "mm", "vertex_error_mean": "mm",
     "vertex_error_max": "mm", "vertex_error_across": "mm", "affine_start_error_mean": "mm",
+    "registered_error_mean": "mm",
     "vertex_error_along": "mm", "strain_error": "1", "strain_true": "1",
     "area_ratio_error": "1", "area_change_true": "1", "geodesic_error": "1",
     "geodesic_change_true": "1", "geodesic_correlation_tracked": "1",

@@ -93,7 +93,8 @@ def against_truth(stage, truth_path: Path) -> tuple[np.ndarray, dict, dict]:
     """A track or features file's vertices against the phantom truth file ``truth_path``:
     (the true positions (T, N, 3) mm, per-frame arrays for score.h5, the summary). Per frame
     the vertex error, for an anchored track also that of each frame's affine start alone
-    (its (4, 4) world affine applied to the first frame's vertices), and for a mesh's
+    (its (4, 4) world affine applied to the first frame's vertices), for a track smoothed
+    over time that of each frame's registration before the smoothing, and for a mesh's
     vertices the error's parts across and along the surface (:func:`across_and_along`) and
     what it does to the strain and the area ratio (:func:`strain_errors`)."""
     positions = stage["trajectories" if stage.stage == "track" else "vertices"]
@@ -114,6 +115,12 @@ def against_truth(stage, truth_path: Path) -> tuple[np.ndarray, dict, dict]:
         per_frame_affine = np.linalg.norm(alone - true, axis=-1).mean(1)
         data["affine_start_error_mean"] = per_frame_affine
         summary["affine_start_worst_frame_mean_mm"] = float(per_frame_affine.max())
+    if stage.stage == "track" and "trajectories_registered" in stage.data:
+        # each frame's registration before the smoothing over time: what the smoothing did
+        per_frame_registered = np.linalg.norm(stage["trajectories_registered"] - true,
+                                              axis=-1).mean(1)
+        data["registered_error_mean"] = per_frame_registered
+        summary["registered_worst_frame_mean_mm"] = float(per_frame_registered.max())
     if "faces" in stage.data:  # a mesh's vertices (points of a --points file have no edges)
         data.update(across_and_along(stage["faces"], positions, true))
         data.update(strain_errors(stage["faces"], positions, true))

@@ -67,11 +67,15 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
     if ck is not None:
         n = len(ck["frames"])
         momenta = ck.data.get("momenta", np.zeros((n, 0, 3)))  # absent: varying grids
-        state = TrackState(list(ck["frames"].astype(int)), list(ck["trajectories"]),
+        # a checkpoint holds the registrations; a finished file, those beside their
+        # smoothing over time, which comes again once every frame is tracked
+        registered = ck.data.get("trajectories_registered", ck["trajectories"])
+        state = TrackState(list(ck["frames"].astype(int)), list(registered),
                            {k.split("/", 1)[1]: list(v) for k, v in ck.data.items()
-                            if k.startswith("diagnostics/")}, list(momenta),
+                            if k.startswith("diagnostics/")
+                            and k != "diagnostics/temporal_shift"}, list(momenta),
                            list(ck["affine_start"]))
-        mesh = QuadMesh(ck["trajectories"][0], ck["faces"])
+        mesh = QuadMesh(registered[0], ck["faces"])
         log.info("resuming: %d of %d frames done (%s)", n, len(frames), checkpoint)
 
     made_from = mesh_frame(mesh_path) if mesh_path is not None and state is None else frames[0]

@@ -60,8 +60,9 @@ def smooth_over_time(trajectories: np.ndarray, *, times: np.ndarray | None = Non
 
     Minimises sum_t |x_t - y_t|^2 + lambda |D x|^2 over the frames not ``held`` ((T,) bool;
     those keep their positions, the first frame always), D the ``order``-th divided
-    difference over the frame numbers ``times`` (default 0..T-1). An ``order`` of 3 keeps a
-    quadratic through every window, so that the peak of a motion is not flattened.
+    difference over the frame numbers ``times`` (default 0..T-1; counted in their median
+    step). An ``order`` of 3 keeps a quadratic through every window, so that the peak of a
+    motion is not flattened.
 
     ``strength`` fixes lambda; None chooses it by generalised cross-validation over
     :data:`STRENGTHS`, pooled over all coordinates, GCV(lambda) = RSS / (n (1 - tr H / n)^2)
@@ -83,7 +84,9 @@ def smooth_over_time(trajectories: np.ndarray, *, times: np.ndarray | None = Non
     if free.sum() < order + 2:
         return unchanged
     flat = y.reshape(n_frames, -1)
-    d = difference_matrix(times, order)
+    # in steps of the usual spacing: frames taken every S frames are consecutive here, a frame
+    # left out among them a gap of two
+    d = difference_matrix(times / np.median(np.diff(times)), order)
     smoothed = None
     if strength is None:
         strength = _cross_validated(flat, d, keep)
