@@ -108,3 +108,45 @@ def test_frames_taken_every_few_are_smoothed_as_consecutive_ones():
     stepped = smooth_over_time(y, times=5 * t)  # --frames 0:205:5
     np.testing.assert_allclose(stepped.trajectories, every.trajectories, atol=1e-12)
     assert stepped.strength == every.strength
+
+
+def test_a_frame_whose_volume_jumps_is_left_out_of_the_smoothing():
+    """A failed segmentation (its mask volume tripled for one frame) is kept as it was
+    registered and does not spill into its neighbours."""
+    from bladder4d.mesh.build import mesh_mask
+    from bladder4d.tracking.sequence import TrackState, smoothed_over_time, volume_outliers
+    from tests.conftest import ball
+
+    mesh, _ = mesh_mask(ball(30, 10.0), np.eye(4), vertices=200)
+    rng = np.random.default_rng(6)
+    t = np.arange(21)
+    scale = 1 + 0.1 * np.sin(np.pi * t / 20) ** 2
+    centre = mesh.vertices.mean(0)
+    jitter = rng.normal(scale=0.1, size=(21, *mesh.vertices.shape))
+    jitter[0] = 0
+    traj = [centre + (mesh.vertices - centre) * s + j for s, j in zip(scale, jitter, strict=True)]
+
+    def state(failed: bool) -> TrackState:
+        tracked, volumes = [v.copy() for v in traj], list(1000.0 * scale**3)
+        if failed:  # frame 10 segmented wrongly: tracked 5 mm off, its volume tripled
+            tracked[10] = tracked[10] + 5.0
+            volumes[10] *= 3
+        n = len(t)
+        return TrackState(list(t), tracked, {"attachment": [0.0] + [0.01] * (n - 1),
+                                             "error": [0.0] + [0.2] * (n - 1),
+                                             "mask_volume": volumes},
+                          [np.zeros((1, 3))] * n, [np.eye(4)] * n)
+
+    # the failed frame stands out from its neighbours' volumes; the frame after it does not
+    assert list(np.nonzero(volume_outliers(state(True).diagnostics["mask_volume"]))[0]) == [10]
+    clean, failed = smoothed_over_time(state(False), mesh), smoothed_over_time(state(True), mesh)
+    assert clean.temporal["strength"] > 0
+    np.testing.assert_array_equal(failed.trajectories[10], failed.registered[10])
+    assert failed.diagnostics["temporal_shift"][10] == 0.0
+    for k in (9, 11):
+        moved = np.linalg.norm(failed.trajectories[k] - clean.trajectories[k], axis=1).mean()
+        assert moved < 0.05
+    # smoothed with the others, the failed frame would pull its neighbours off
+    spilled = smooth_over_time(np.stack(state(True).trajectories),
+                               strength=clean.temporal["strength"])
+    assert np.linalg.norm(spilled.trajectories[9] - clean.trajectories[9], axis=1).mean() > 0.3

@@ -197,29 +197,39 @@ def smoothed_over_time(state: TrackState, mesh: QuadMesh) -> TrackState:
     frame left out is a gap), the strength chosen by cross-validation and held down where
     it would move the vertices across the surface by more than the frames' mean contour
     error; the reference frame and every frame whose registration matched its contour
-    exactly (a frame equal to the reference) held. Each frame's registration is kept in
+    exactly (a frame equal to the reference) held; a frame whose mask volume stands out from
+    its neighbours' (:func:`volume_outliers`) is left out, as registered. Each frame's
+    registration is kept in
     ``registered``, the strength and effective frames in ``temporal``, and the mean shift of
     each frame's vertices (mm) in ``diagnostics["temporal_shift"]``;
     ``diagnostics["inverted_quads"]`` counts the smoothed vertices' inverted quads of
     ``mesh`` (the reference's)."""
     registered = np.stack(state.trajectories)
-    held = np.asarray(state.diagnostics["attachment"]) < EXACT_ATTACHMENT
+    frames = np.asarray(state.frames)
+    # a frame whose mask volume stands out from its neighbours' (a failed segmentation, which
+    # warn_frames names) is left out, as it was registered: its error is not jitter to
+    # spread over its neighbours
+    volumes = state.diagnostics.get("mask_volume", [])
+    used = (~volume_outliers(volumes) if len(volumes) == len(frames)
+            else np.ones(len(frames), dtype=bool))
+    held = np.asarray(state.diagnostics["attachment"])[used] < EXACT_ATTACHMENT
     held[0] = True
     # across the surface the contours place each frame's vertices to about their contour
     # error: a smoothing that moves them further takes motion away, not jitter
-    contour_error = np.asarray(state.diagnostics["error"])
-    normals = np.stack([vertex_normals(v, mesh.faces) for v in registered])
-    result = smooth_over_time(registered, times=np.asarray(state.frames), held=held,
+    contour_error = np.asarray(state.diagnostics["error"])[used]
+    normals = np.stack([vertex_normals(v, mesh.faces) for v in registered[used]])
+    result = smooth_over_time(registered[used], times=frames[used], held=held,
                               normals=normals,
                               across_limit_mm=float(contour_error[~held].mean())
                               if (~held).any() else 0.0)
+    smoothed, shift = registered.copy(), np.zeros(len(frames))
+    smoothed[used], shift[used] = result.trajectories, result.shift_mm
     out = state.only(state.frames + state.skipped)
     out.registered = list(registered)
-    out.trajectories = list(result.trajectories)
+    out.trajectories = list(smoothed)
     out.temporal = {"strength": result.strength, "effective_frames": result.dof}
-    out.diagnostics["temporal_shift"] = [float(v) for v in result.shift_mm]
-    out.diagnostics["inverted_quads"] = [len(inverted_faces(mesh, v))
-                                         for v in result.trajectories]
+    out.diagnostics["temporal_shift"] = [float(v) for v in shift]
+    out.diagnostics["inverted_quads"] = [len(inverted_faces(mesh, v)) for v in smoothed]
     return out
 
 
@@ -550,6 +560,22 @@ def volume_jumps(frames: list[int], volumes: list[float], *, factor: float = VOL
     named[1:] |= jump
     named[1:-1] |= peak | dip
     return [int(t) for t, n in zip(frames, named, strict=True) if n]
+
+
+def volume_outliers(volumes: list[float], *, window: int = 5,
+                    spike: float = VOLUME_SPIKE) -> np.ndarray:
+    """(T,) bool: the frames whose mask volume is more than ``spike`` times, or less than
+    1 / ``spike`` times, the median volume of the ``window`` frames around it (a frame
+    segmented wrongly, not the frame after it, which :func:`volume_jumps` names too); never
+    the first."""
+    v = np.asarray(volumes, dtype=np.float64)
+    half = window // 2
+    padded = np.pad(v, half, mode="edge")
+    median = np.median(np.lib.stride_tricks.sliding_window_view(padded, window), axis=1)
+    ratio = v / np.maximum(median, 1e-12)
+    out = (ratio > spike) | (ratio < 1 / spike)
+    out[:1] = False
+    return out
 
 
 def warn_frames(state: TrackState, seq: Sequence) -> None:

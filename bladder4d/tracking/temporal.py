@@ -21,8 +21,9 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse.linalg import splu
 
-# the strengths tried by the cross-validation (lambda, frames^(2 order)): from a filter that
-# keeps motions down to ~2.2 frames a cycle to one that keeps only the slowest
+# the strengths tried by the cross-validation (lambda, in frames^(2 order)); at order 3 a
+# motion of period P frames keeps 1 / (1 + lambda (2 sin(pi / P))^6) of itself: 0.01 halves
+# none (even at two frames a cycle 0.6 is kept), 1e5 halves all faster than 43 frames a cycle
 STRENGTHS = np.logspace(-2, 5, 57)
 # the cross-validation's strength is chosen on at most this many frames (an eigendecomposition
 # of that size); longer sequences are then smoothed at that strength by a banded solve
