@@ -75,6 +75,7 @@ def test_the_report_is_readable(tracked):
     assert not re.search(r"\d\.\d{6,}", text), "unformatted floats"
     assert "{" not in re.sub(r"<style>.*?</style>", "", text, flags=re.S)  # no dictionaries
     assert "Tracking: mean contour error" in text and " mm" in text
+    assert "Tracking: smoothed over time" in text  # the 12 frames' shift, mean and largest
     assert "Mesh quality" in text and "Phases" in text and "mask" in text
     assert "the mask surface within" in text  # both ways: what the mesh cuts off too
     assert "Organ size against the voxels" in text and "small for its voxels" not in text

@@ -127,6 +127,15 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
         rows.append(("Tracking: mean contour error",
                      f"{number(float(np.mean(error[1:])), 'mm')} over the frames; worst "
                      f"{number(float(error[worst]), 'mm')} at {_when(times, unit, worst)}"))
+    shift = data.get("track_temporal_shift")
+    if shift is not None and len(shift) > 1:
+        most = int(np.argmax(shift))
+        rows.append(("Tracking: smoothed over time",
+                     (f"the vertices moved by {number(float(np.mean(shift[1:])), 'mm')} on "
+                      f"average, at most {number(float(shift[most]), 'mm')} at "
+                      f"{_when(times, unit, most)}" if shift[most] > 0 else
+                      "not at all: the cross-validation on the trajectories asked for none")
+                     + " (track.temporal_smoothing; docs/choices.md)"))
     if truth_error is not None:
         worst = int(np.argmax(truth_error))
         rows.append(("Vertex error against the known motion",

@@ -30,7 +30,7 @@ STAGES = ("phantom_truth", "mesh", "track", "features", "correlation", "score")
 # "index": indices into another dataset). Looked up by full name, then by the last part.
 UNITS = {
     "vertices": "mm", "trajectories": "mm", "trajectories_registered": "mm",
-    "temporal_shift": "mm", "faces": "index", "frames": "frame",
+    "temporal_shift": "mm", "track_temporal_shift": "mm", "faces": "index", "frames": "frame",
     "skipped_frames": "frame",
     "affine": "mm", "grid_shape": "voxel", "error": "mm", "affine_start": "mm",
     "momenta": "mm", "control_vertices": "index", "geodesic": "1", "thickness": "mm",

@@ -34,7 +34,7 @@ from bladder4d.mesh import QuadMesh
 from bladder4d.pipeline.score import TRUTH_SCORES, against_truth
 
 PER_VERTEX_SKIP = ("vertices", "faces", "frames", "time", "radius", "l0", "l1",
-                   "mask_volume", "track_error")
+                   "mask_volume", "track_error", "track_temporal_shift")
 
 
 def feature_maps(stage: StageFile) -> dict[str, np.ndarray]:
