@@ -199,11 +199,10 @@ def smoothed_over_time(state: TrackState, mesh: QuadMesh) -> TrackState:
     error; the reference frame and every frame whose registration matched its contour
     exactly (a frame equal to the reference) held; a frame whose mask volume stands out from
     its neighbours' (:func:`volume_outliers`) is left out, as registered. Each frame's
-    registration is kept in
-    ``registered``, the strength and effective frames in ``temporal``, and the mean shift of
-    each frame's vertices (mm) in ``diagnostics["temporal_shift"]``;
-    ``diagnostics["inverted_quads"]`` counts the smoothed vertices' inverted quads of
-    ``mesh`` (the reference's)."""
+    registration is kept in ``registered``, the strength and effective frames in
+    ``temporal``, and the mean shift of each frame's vertices (mm) in
+    ``diagnostics["temporal_shift"]``; ``diagnostics["inverted_quads"]`` counts the smoothed
+    vertices' inverted quads of ``mesh`` (the reference's)."""
     registered = np.stack(state.trajectories)
     frames = np.asarray(state.frames)
     # a frame whose mask volume stands out from its neighbours' (a failed segmentation, which

@@ -88,9 +88,9 @@ def smooth_over_time(trajectories: np.ndarray, *, times: np.ndarray | None = Non
     # in steps of the usual spacing: frames taken every S frames are consecutive here, a frame
     # left out among them a gap of two
     d = difference_matrix(times / np.median(np.diff(times)), order)
-    smoothed = None
+    smoothed, eigenvalues = None, None
     if strength is None:
-        strength = _cross_validated(flat, d, keep)
+        strength, eigenvalues = _cross_validated(flat, d, keep)
         if strength > 0 and normals is not None and across_limit_mm is not None:
             for lam in STRENGTHS[STRENGTHS <= strength][::-1]:
                 smoothed = _solved(flat, d, keep, lam).reshape(y.shape)
@@ -104,8 +104,12 @@ def smooth_over_time(trajectories: np.ndarray, *, times: np.ndarray | None = Non
         return unchanged
     if smoothed is None:
         smoothed = _solved(flat, d, keep, strength).reshape(y.shape)
-    df = d[:, free]
-    dof = _hat_trace(df, strength) if free.sum() <= MAX_SELECTION_FRAMES else float("nan")
+    if free.sum() > MAX_SELECTION_FRAMES:
+        dof = float("nan")
+    else:  # the cross-validation's eigenvalues are those of every frame's penalty here
+        if eigenvalues is None:
+            eigenvalues = _penalty_eigenvalues(d[:, free].toarray())
+        dof = float((1.0 / (1.0 + strength * eigenvalues)).sum())
     shift = np.linalg.norm(smoothed - y, axis=-1).mean(1)
     return Smoothed(smoothed, float(strength), dof, shift)
 
@@ -123,18 +127,18 @@ def _solved(flat: np.ndarray, d: sparse.csr_matrix, keep: np.ndarray,
     return out
 
 
-def _cross_validated(flat: np.ndarray, d: sparse.csr_matrix, keep: np.ndarray) -> float:
+def _cross_validated(flat: np.ndarray, d: sparse.csr_matrix,
+                     keep: np.ndarray) -> tuple[float, np.ndarray]:
     """The lambda of :data:`STRENGTHS` of least GCV on the first
-    :data:`MAX_SELECTION_FRAMES` frames (T, M), with the frames ``keep`` held; 0 (none)
-    where the weakest is best."""
+    :data:`MAX_SELECTION_FRAMES` frames (T, M), with the frames ``keep`` held (0, none, where
+    the weakest is best), and the eigenvalues of those frames' penalty Df^T Df."""
     n = min(len(flat), MAX_SELECTION_FRAMES)
     rows = d.shape[0] - (len(flat) - n)  # the differences within those frames
     d, flat, keep = d[:rows, :n].toarray(), flat[:n], keep[:n]
     free = ~keep
     df, dh = d[:, free], d[:, keep]
-    penalty = df.T @ df
     offset = -(df.T @ (dh @ flat[keep]))  # the held frames' pull on the free ones
-    eigenvalues, vectors = np.linalg.eigh(penalty)
+    eigenvalues, vectors = np.linalg.eigh(df.T @ df)
     eigenvalues = np.clip(eigenvalues, 0.0, None)
     z, c = vectors.T @ flat[free], vectors.T @ offset
     n_free, columns = int(free.sum()), flat.shape[1]
@@ -147,10 +151,10 @@ def _cross_validated(flat: np.ndarray, d: sparse.csr_matrix, keep: np.ndarray) -
         if score < best:
             best, chosen = score, float(lam)
     # the weakest strength best: the trajectories ask for none (as rough as their jitter)
-    return 0.0 if chosen == STRENGTHS[0] else chosen
+    return (0.0 if chosen == STRENGTHS[0] else chosen), eigenvalues
 
 
-def _hat_trace(df: sparse.csr_matrix, strength: float) -> float:
-    """tr (I + lambda Df^T Df)^-1: the smoother's effective number of free frames."""
-    eigenvalues = np.clip(np.linalg.eigvalsh((df.T @ df).toarray()), 0.0, None)
-    return float((1.0 / (1.0 + strength * eigenvalues)).sum())
+def _penalty_eigenvalues(df: np.ndarray) -> np.ndarray:
+    """The eigenvalues of Df^T Df (clipped at 0), from which the smoother's effective number
+    of free frames is tr (I + lambda Df^T Df)^-1 = sum 1 / (1 + lambda e)."""
+    return np.clip(np.linalg.eigvalsh(df.T @ df), 0.0, None)
