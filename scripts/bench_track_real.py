@@ -5,7 +5,7 @@
         [--threads 2] [--config FILE] [--grid G [--own-grid]] [--grid-offsets 0,0.25,0.5]
         [--jitter MM] [--period P]
         [--ants ~/ants-env/bin/python] [--ants-runs 3] [--ants-frames peak|all]
-        [--deformetrica ~/dfca-env/bin/python] [--effects]
+        [--deformetrica ~/dfca-env/bin/python] [--effects] [--true-affine]
 
 Each organ of the frog label map (../shared/data/frog, 1 x 1 x 1.5 mm) is cleaned (largest
 component, topology repair as `bladder4d mesh` does it) and moved by each preset of `bladder4d
@@ -51,10 +51,15 @@ results at the peak (`bladder4d score --features`): the strain error relative to
 strain (mean |E - E*| / mean |E*|, ours and ANTs'), and the geodesic feature read at our
 tracked vertices against at the true ones, as the mean relative error over the true change
 since frame 0, with the correlation drop 1 - r from frame 0 that `correlate` reports, ours /
-the truth's.
+the truth's. With --true-affine, each case is tracked once more with the truth's affine part
+(the motion's linear map and drift, without its push or twist) in place of each frame's
+affine start, its registrations' worst-frame error given in the row's comment: how much of
+the error is the split between the affine and the rest, which the frames of a small organ
+do not settle.
 """
 
 import argparse
+import importlib
 import os
 import subprocess
 import tempfile
@@ -76,10 +81,12 @@ from bladder4d.analysis.known_motion import (
 from bladder4d.config import feature_options
 from bladder4d.features import geodesic_field, working_voxel
 from bladder4d.geometry import rotation
-from bladder4d.io import read_stage, write_stage
+from bladder4d.io import open_sequence, read_stage, write_stage
 from bladder4d.mesh.meshfile import load_mesh_file, surface_voxels
 from bladder4d.mesh.surface import boundary_voxel_centres, bounding_box, holes_filled
 from bladder4d.mesh.topology import organ_solid
+from bladder4d.pipeline.mesh import mesh_from
+from bladder4d.tracking.sequence import track_frames
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "frog"
 # the paper authors' bladder-like synthetic shapes (../shared/data/dynpelvis, 1 mm)
@@ -220,6 +227,9 @@ def main() -> None:
     ap.add_argument("--deformetrica-points", type=int, default=4000,
                     help="boundary voxel centres given to Deformetrica, at most (random "
                          "subset; all of a liver's take it minutes per pair)")
+    ap.add_argument("--true-affine", action="store_true",
+                    help="also track each case with the truth's affine part in place of the "
+                         "affine start (in the row's comment)")
     args = ap.parse_args()
     offsets = [float(v) for v in args.grid_offsets.split(",")]
     labels, affine = frog_labels("the benchmark")
@@ -339,14 +349,52 @@ def bench_case(args, cfg: dict, organ: str, motion: str, where: str, n: int, kno
         if args.effects:
             row += effects_cells(cfg, tr["faces"], frames, out_affine, traj, truth, peak,
                                  peer_peak)
+        given = (f", registrations from the truth's affine part "
+                 f"{true_affine_error(cfg, tmp / 'seq.nii.gz', known, n):.3f}"
+                 if args.true_affine and cfg["track"]["mode"] == "anchored" else "")
         print(row + f"  <!-- total {total:.1f} s, frame 1 {per_frame[0]:.2f} s, "
               f"peak-frame ours {err[peak].mean():.3f}, affine start alone {affine_alone}, "
-              f"registrations before the smoothing over time {registered} "
+              f"registrations before the smoothing over time {registered}{given} "
               "(worst frame); across / along the surface: "
               f"{split(tr['faces'], traj[worst], truth[worst])} ours (worst frame)"
               + (f", {split(tr['faces'], peer_peak, truth[peak])} ANTs (peak)"
                  if peer_peak is not None else "") + " -->", flush=True)
     return figures
+
+
+def true_affine_error(cfg: dict, sequence: Path, known, n: int) -> float:
+    """The worst-frame mean vertex error (mm) of the registrations of ``sequence`` (frames
+    0..n-1, anchored, in this process, no smoothing over time) with each frame's affine start
+    replaced by the truth's affine part: x -> L(t) (x - c) + c + drift(t) of the
+    :class:`bladder4d.phantom.Motion` ``known``, its push and twist left to the LDDMM step.
+    The refit that ends the affine start (``robust_affine``) is what is replaced, so the
+    registrations see that affine and nothing of the fitted one."""
+    register_module = importlib.import_module("bladder4d.tracking.register")
+    seq = open_sequence(sequence, label=None, threshold=cfg["input"]["threshold"])
+    mesh, _, _ = mesh_from(sequence, cfg, 0, None)
+    centre = mesh.vertices.mean(0)  # the registrations' coordinates are centred on it
+    frames = iter(range(1, n))  # anchored: one registration a frame, in order
+
+    def truth_affine(source, target, params, *, radius, **_):
+        t = next(frames)
+        linear = known.linear[t]
+        drift = known.drift[t] if known.drift is not None else np.zeros(3)
+        matrix = np.eye(4)
+        matrix[:3, :3] = linear
+        matrix[:3, 3] = known.centre + drift - linear @ known.centre + linear @ centre - centre
+        return register_module._as_params(torch.as_tensor(matrix, dtype=params.dtype), radius)
+
+    options = config.track_options(cfg)
+    options.pop("temporal_smoothing")
+    options.update(affine_start=True, affine_robust=True)  # the refit is where it goes in
+    fitted = register_module.robust_affine
+    register_module.robust_affine = truth_affine
+    try:
+        state = track_frames(seq, mesh, range(n), **options).ordered()
+    finally:
+        register_module.robust_affine = fitted
+    truth = known.trajectories(state.positions[0])
+    return float(np.linalg.norm(state.positions - truth, axis=-1).mean(1).max())
 
 
 def split(faces: np.ndarray, moved: np.ndarray, true: np.ndarray) -> str:

@@ -231,6 +231,36 @@ def test_a_small_organ_on_thick_slices_is_tracked_better_by_a_kernel_of_four_sli
     assert worst[0.0] < worst[9.0] - 0.05
 
 
+def test_the_bench_tracks_from_the_truths_affine_part_in_world_millimetres(tmp_path):
+    """`bench_track_real.py --true-affine`: with the truth's affine part in place of the
+    affine start, a 2 mL ellipsoid that is only stretched and shifted (no push: the affine
+    part is the whole motion) about a point 10 mm from its own centre is tracked to the
+    voxel scale of its contours (0.26 mm when measured, the fitted affine start 0.27); the
+    same affine taken about a point 10 mm further off leaves it farther (0.57)."""
+    import dataclasses
+
+    from bladder4d import config, phantom
+    from scripts.bench_track_real import true_affine_error
+
+    g = np.indices((40, 40, 40)).astype(float)
+    mask = (((g - np.array([24.0, 20, 20]).reshape(3, 1, 1, 1))
+             / np.array([9.0, 7, 6]).reshape(3, 1, 1, 1)) ** 2).sum(0) <= 1
+    n = 3
+    s = np.sin(np.pi * np.arange(n) / (2 * (n - 1))) ** 2
+    known = phantom.Motion(
+        centre=np.array([14.0, 20.0, 20.0]),  # 10 mm from the organ's own centre
+        linear=np.stack([np.diag([1 + 0.12 * v, 1 - 0.06 * v, 1.0]) for v in s]),
+        amplitude=np.zeros(n), push_centre=np.zeros(3), push_direction=np.array([1.0, 0, 0]),
+        push_width=8.0, drift=s[:, None] * np.array([0.0, 2.5, -1.5]))
+    frames, affine = phantom.moving_frames(mask, np.eye(4), known)
+    seq, _ = known_motion_files(tmp_path, frames, affine, known)
+    cfg = config.load()
+    given = true_affine_error(cfg, seq, known, n)
+    assert given < 0.35
+    off = dataclasses.replace(known, centre=known.centre + np.array([10.0, 0.0, 0.0]))
+    assert true_affine_error(cfg, seq, off, n) > given + 0.2
+
+
 def test_transported_elements_equal_the_elements_of_the_mapped_surface():
     # each triangle its own (flat) element: the Jacobian transport is exact for an affine map
     from bladder4d.mesh import mask_surface
