@@ -45,6 +45,26 @@ def test_every_dataset_of_every_stage_file_has_units(tracked, tmp_path):
     assert read_stage(out / "features.h5", "features").units["mask_volume"] == "mm^3"
 
 
+def test_the_track_file_says_which_length_scales_it_used(tracked):
+    """The automatic deformation kernel (0: from the mesh and the slices) is stored resolved,
+    in mm, with the finest attachment width and its cells: what was used, not "0"."""
+    from bladder4d.mesh import QuadMesh
+    from bladder4d.tracking.sequence import tracking_scales
+
+    out, _, seq, _, cfg = tracked
+    stored = read_stage(out / "track.h5", "track")
+    t = cfg["track"]
+    assert t["kernel_width"] == 0  # automatic
+    spacing = nib.load(str(seq)).header.get_zooms()[:3]
+    expected = tracking_scales(QuadMesh(stored["trajectories"][0], stored["faces"]),
+                               kernel_width=0.0, attachment_width=t["attachment_width"],
+                               cell=t["attachment_cell"],
+                               max_cells=t["attachment_max_cells"], voxel_mm=max(spacing))
+    for key in ("kernel_width_mm", "attachment_width_mm", "attachment_cell_mm"):
+        assert stored.attrs[key] == pytest.approx(expected[key], rel=1e-6)
+    assert stored.attrs["kernel_width_mm"] > 0  # resolved, not the "automatic" 0
+
+
 def test_phases_come_from_the_mask_volume_and_never_the_rest(tracked):
     out = tracked[0]
     feats = read_stage(out / "features.h5", "features")
