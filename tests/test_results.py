@@ -96,6 +96,8 @@ def test_the_report_is_readable(tracked):
     assert "{" not in re.sub(r"<style>.*?</style>", "", text, flags=re.S)  # no dictionaries
     assert "Tracking: mean contour error" in text and " mm" in text
     assert "Tracking: smoothed over time" in text  # the 12 frames' shift, mean and largest
+    kernel = read_stage(tracked[0] / "track.h5", "track").attrs["kernel_width_mm"]
+    assert re.search(rf"deformation kernel {kernel:.3g} mm \(automatic", text)
     assert "Mesh quality" in text and "Phases" in text and "mask" in text
     assert "the mask surface within" in text  # both ways: what the mesh cuts off too
     assert "Organ size against the voxels" in text and "small for its voxels" not in text

@@ -136,6 +136,16 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
                       f"{_when(times, unit, most)}" if shift[most] > 0 else
                       "not at all: the cross-validation on the trajectories asked for none")
                      + " (track.temporal_smoothing; docs/choices.md)"))
+    kernel = stage.attrs.get("track_kernel_width_mm")
+    if kernel is not None:
+        automatic = stage.config.get("track", {}).get("kernel_width") == 0
+        rows.append(("Tracking: length scales",
+                     f"deformation kernel {number(float(kernel), 'mm')}"
+                     + (" (automatic: from the mesh's edges and the slices)" if automatic
+                        else "")
+                     + ", finest attachment width "
+                     f"{number(float(stage.attrs['track_attachment_width_mm']), 'mm')} "
+                     "(track.kernel_width, track.attachment_width; docs/choices.md)"))
     if truth_error is not None:
         worst = int(np.argmax(truth_error))
         rows.append(("Vertex error against the known motion",

@@ -150,6 +150,9 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
         if "diagnostics/temporal_shift" in tr.data:  # smoothed over time
             data["track_temporal_shift"] = tr["diagnostics/temporal_shift"][selected]
         attrs["mesh_quality"] = json.loads(tr.attrs.get("mesh_quality", "{}"))
+        for key in ("kernel_width_mm", "attachment_width_mm"):  # absent in older tracks
+            if key in tr.attrs:
+                attrs[f"track_{key}"] = float(tr.attrs[key])
     write_stage(output, "features", data, config=config, sources=sources, attrs=attrs,
                 units={"time": time_unit(seq)})
     checkpoint.unlink(missing_ok=True)
