@@ -29,6 +29,7 @@ def test_the_four_stages_on_arrays():
     # a translation: every vertex moves by the shift (within a fraction of a voxel)
     assert np.abs(moved.mean(1) - shifts).max() < 0.3
     assert np.linalg.norm(moved - shifts[:, None], axis=-1).mean(1).max() < 0.5
+    assert tracked.scales["kernel_width_mm"] > tracked.scales["attachment_width_mm"] > 0
     features = [bladder4d.geodesic_feature(masks[..., t], affine, v)
                 for t, v in enumerate(tracked.positions)]
     f = np.stack([x["geodesic"] for x in features])

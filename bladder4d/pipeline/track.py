@@ -135,7 +135,7 @@ def track_stage(source: Path, output: Path, config: dict, mesh_path: Path | None
             "error_mean_mm": float(err[1:].mean()), "error_last_mm": float(err[-1]),
             "error_max_mm": float(np.max(state.diagnostics["error_max"])),
             "inverted_quads": int(np.sum(state.diagnostics["inverted_quads"])),
-            **resolved_scales(mesh, seq, config),
+            **state.scales,
             "seconds_per_frame": float(np.mean(state.diagnostics["seconds"][1:])),
             "seconds": time.perf_counter() - started}
 
@@ -180,21 +180,7 @@ def _write_track(path, state, mesh, seq, config, sources, mesh_record):
     write_stage(path, "track", data, config=config, sources=sources,
                 attrs={"mesh_quality": mesh_record, "n_frames_sequence": seq.n_frames,
                        "voxel_size_mm": [float(s) for s in seq.spacing],
-                       **resolved_scales(mesh, seq, config),
+                       **state.scales,  # the length scales used (mm)
                        **{f"temporal_{k}": v for k, v in state.temporal.items()}},
                 units={"time": time_unit(seq)})
 
-
-def resolved_scales(mesh: QuadMesh, seq, config: dict) -> dict[str, float]:
-    """The length scales (mm) that the tracking of ``mesh`` through ``seq`` used, the
-    automatic ones resolved (:func:`bladder4d.tracking.sequence.tracking_scales`): the
-    deformation kernel, the finest attachment width and its cells."""
-    from bladder4d.tracking.sequence import tracking_scales
-
-    t = config["track"]
-    scales = tracking_scales(mesh, kernel_width=t["kernel_width"],
-                             attachment_width=t["attachment_width"], cell=t["attachment_cell"],
-                             max_cells=t["attachment_max_cells"],
-                             voxel_mm=float(np.max(seq.spacing)))
-    return {key: float(scales[key]) for key in
-            ("kernel_width_mm", "attachment_width_mm", "attachment_cell_mm")}

@@ -36,7 +36,9 @@ class TrackState:
     ``skipped``: the frames left out because their mask is empty; ``latest``: the frame
     finished or left out last (what a worker reports). ``registered``: once the trajectories
     are smoothed over time (:func:`smoothed_over_time`), each frame's registration as it
-    was; ``temporal``: the smoother's strength and effective frames."""
+    was; ``temporal``: the smoother's strength and effective frames. ``scales``: the length
+    scales (mm) the registrations used, the automatic ones resolved: ``kernel_width_mm``,
+    ``attachment_width_mm`` (the finest) and ``attachment_cell_mm``."""
 
     frames: list[int] = field(default_factory=list)
     trajectories: list[np.ndarray] = field(default_factory=list)
@@ -48,6 +50,7 @@ class TrackState:
     latest: int | None = None
     registered: list[np.ndarray] | None = None
     temporal: dict[str, float] = field(default_factory=dict)
+    scales: dict[str, float] = field(default_factory=dict)
 
     @property
     def positions(self) -> np.ndarray:
@@ -81,7 +84,7 @@ class TrackState:
                           self.control_vertices, [t for t in frames if t in self.skipped],
                           registered=(None if self.registered is None
                                       else [self.registered[i] for i in rows]),
-                          temporal=dict(self.temporal))
+                          temporal=dict(self.temporal), scales=dict(self.scales))
 
     def extend(self, other: TrackState) -> None:
         """Append the frames of ``other`` (results that came from a worker)."""
@@ -419,6 +422,8 @@ def track_frames(
                              attachment_width=attachment_width_mm, cell=attachment_cell_mm,
                              max_cells=attachment_max_cells,
                              voxel_mm=float(np.max(seq.spacing)))
+    state.scales = {key: float(scales[key]) for key in
+                    ("kernel_width_mm", "attachment_width_mm", "attachment_cell_mm")}
     levels = [2.0**k for k in reversed(range(coarse_to_fine))]
     widths = [scales["attachment_width_mm"] * f for f in levels]
     options = {"kernel_width_mm": scales["kernel_width_mm"], "regularity": regularity,
