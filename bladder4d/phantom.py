@@ -205,6 +205,8 @@ MOTIONS: dict[str, dict] = {
               "tilt": 0.0},
     "push": {"scaling": (0.0, 0.0, 0.0), "push": 5.0, "drift": (0.0, 0.0, 0.0), "twist": 0.0,
              "tilt": 0.0},
+    "stretch": {"scaling": (0.10, 0.06, -0.10), "push": 0.0, "drift": (0.0, 0.0, 0.0),
+                "twist": 0.0, "tilt": 0.0},
     "voiding": {"scaling": (-0.55, -0.50, -0.45), "push": 4.0, "drift": (0.0, 0.0, 0.0),
                 "twist": 0.0, "tilt": 0.0},
 }
@@ -213,7 +215,10 @@ period (s(t) = sin^2(pi t / period)). ``contraction`` halves the volume at its p
 (0.75 x 0.80 x 0.82 = 0.49), like end-diastole to end-systole; ``tilt`` is breathing with
 the organ turned rigidly by 12 degrees at the peak; ``drift`` is the large motion's rigid
 translation alone (7.1 mm at the peak, through every sub-voxel offset on the way) and
-``push`` breathing's local push alone: motions whose truth is rigid, or local, only.
+``push`` breathing's local push alone and ``stretch`` its stretch alone: motions whose truth
+is rigid, local or affine only (with no push, how a method splits the motion into an affine
+part and the rest does not matter, so that ``stretch`` scores the rest of what the frames
+show).
 ``voiding`` leaves an eighth of the volume at its peak (0.45 x 0.50 x 0.55 = 0.12), a
 bladder emptying."""
 

@@ -1,9 +1,9 @@
 """Tracking on real organ shapes under known motions, with the peers side by side.
 
     python scripts/bench_track_real.py [--organs heart,liver,brain,kidney]
-        [--motions still,breathing,large,contraction,twist,tilt,drift,push] [--frames 5]
-        [--threads 2] [--config FILE] [--grid G [--own-grid]] [--grid-offsets 0,0.25,0.5]
-        [--jitter MM] [--period P]
+        [--motions still,breathing,large,contraction,twist,tilt,drift,push,stretch]
+        [--frames 5] [--threads 2] [--config FILE] [--grid G [--own-grid]]
+        [--grid-offsets 0,0.25,0.5] [--jitter MM] [--period P]
         [--ants ~/ants-env/bin/python] [--ants-runs 3] [--ants-frames peak|all]
         [--deformetrica ~/dfca-env/bin/python] [--effects] [--true-affine]
 
@@ -11,12 +11,13 @@ Each organ of the frog label map (../shared/data/frog, 1 x 1 x 1.5 mm) is cleane
 component, topology repair as `bladder4d mesh` does it) and moved by each preset of `bladder4d
 phantom --from` (bladder4d.phantom.MOTIONS; still frames, breathing-like anisotropic scaling
 with a local push, large motion with rigid drift, a -50 % volume change, a twist, breathing
-with a rigid 12-degree tilt, the large motion's rigid drift alone and breathing's push alone),
-rasterised on a grid of the organ's own: flipped, anisotropic, oblique (or, with --grid, one
-grid for all: thick oblique slices of 4 or 5 mm; with --own-grid the organ is a mask of that
-grid first and moves on it, as a user's mask on its own slices does in `phantom --from`). The
-cycle's peak is the last frame (period 2 (frames - 1); with --period P, cycles of P frames, the
-peak the first frame of largest true motion); `still` uses 3 frames. Organs: heart,
+with a rigid 12-degree tilt, the large motion's rigid drift alone, breathing's push alone and
+its stretch alone), rasterised on a grid of the organ's own: flipped, anisotropic, oblique
+(or, with --grid, one grid for all: thick oblique slices of 4 or 5 mm; with --own-grid the
+organ is a mask of that grid first and moves on it, as a user's mask on its own slices does
+in `phantom --from`). The cycle's peak is the last frame (period 2 (frames - 1); with --period
+P, cycles of P frames, the peak the first frame of largest true motion); `still` uses 3
+frames. Organs: heart,
 liver, kidney and brain (defaults chosen on them with the eye, ileum, large intestine, lung and
 spleen), stomach (a wall around its lumen: tracked as the organ it bounds, its lumen filled);
 sphere and ellipsoid: the bladder-like synthetic shapes of ../shared/data/dynpelvis (289 and 65

@@ -110,9 +110,10 @@ def test_frames_read_the_exact_inverse_wherever_they_depend_on_it(monkeypatch):
                                                     grid_affine=oblique, **noise)[0], exact[0])
 
 
-def test_drift_is_rigid_and_push_is_local():
+def test_drift_is_rigid_push_is_local_and_stretch_is_affine():
     """The `drift` preset moves every point by the same translation (the large motion's, 7.1
-    mm at the peak), the `push` preset moves only the organ's far end (breathing's push)."""
+    mm at the peak), the `push` preset moves only the organ's far end (breathing's push),
+    the `stretch` preset is breathing's stretch alone (affine)."""
     organ = _ellipsoid_organ()
     affine = np.diag([1.0, 1.0, 1.5, 1.0])
     points = apply_affine(affine, np.argwhere(organ)[::7].astype(float))
@@ -126,6 +127,14 @@ def test_drift_is_rigid_and_push_is_local():
     assert shift.max() == pytest.approx(5.0, abs=0.5)  # at the far end
     across = np.linalg.norm(points - push.push_centre, axis=1) > 20.0
     assert shift[across].max() < 0.5  # far from the push, nothing moves
+    # `stretch`: breathing's stretch alone, an affine map about the organ's centre
+    stretch = phantom.organ_motion(organ, affine, "stretch", 5, 8)
+    breathing = phantom.organ_motion(organ, affine, "breathing", 5, 8)
+    np.testing.assert_allclose(stretch.linear, breathing.linear)
+    assert not stretch.amplitude.any() and breathing.amplitude.max() == pytest.approx(5.0)
+    moved = stretch.forward(points, 4)
+    linear = (points - stretch.centre) @ stretch.linear[4].T + stretch.centre
+    np.testing.assert_allclose(moved, linear, atol=1e-9)
 
 
 def _ball_on_slices() -> tuple[np.ndarray, np.ndarray]:
