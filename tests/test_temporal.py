@@ -150,3 +150,25 @@ def test_a_frame_whose_volume_jumps_is_left_out_of_the_smoothing():
     spilled = smooth_over_time(np.stack(state(True).trajectories),
                                strength=clean.temporal["strength"])
     assert np.linalg.norm(spilled.trajectories[9] - clean.trajectories[9], axis=1).mean() > 0.3
+
+
+def test_the_effective_frames_are_those_of_every_frame_or_none(monkeypatch):
+    """The effective free frames come from the cross-validation's penalty only where it saw
+    every frame: a longer sequence (here, with the bound at 40 frames, 60 frames of which 30
+    are held, so that the free ones alone fit the bound) gets NaN, not the first frames'
+    count; within the bound they equal the trace of the smoother's hat matrix."""
+    import bladder4d.tracking.temporal as temporal
+
+    rng = np.random.default_rng(3)
+    t = np.arange(60, dtype=float)
+    noisy = _trajectories(np.sin(np.pi * t / 20) ** 2) + rng.normal(scale=0.1, size=(60, 30, 3))
+    held = np.zeros(60, dtype=bool)
+    held[30:] = True
+    inside = smooth_over_time(noisy[:40], held=held[:40])
+    free = ~held[:40]
+    free[0] = False  # the first frame is always held
+    d = difference_matrix(t[:40], 3)[:, free].toarray()  # the free frames' penalty
+    hat = np.linalg.inv(np.eye(int(free.sum())) + inside.strength * d.T @ d)
+    assert inside.strength > 0 and inside.dof == pytest.approx(np.trace(hat), rel=1e-9)
+    monkeypatch.setattr(temporal, "MAX_SELECTION_FRAMES", 40)
+    assert np.isnan(smooth_over_time(noisy, held=held).dof)

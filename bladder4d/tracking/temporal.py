@@ -104,7 +104,7 @@ def smooth_over_time(trajectories: np.ndarray, *, times: np.ndarray | None = Non
         return unchanged
     if smoothed is None:
         smoothed = _solved(flat, d, keep, strength).reshape(y.shape)
-    if free.sum() > MAX_SELECTION_FRAMES:
+    if n_frames > MAX_SELECTION_FRAMES:  # the cross-validation saw the first frames only
         dof = float("nan")
     else:  # the cross-validation's eigenvalues are those of every frame's penalty here
         if eigenvalues is None:
