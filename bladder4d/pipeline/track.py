@@ -183,4 +183,3 @@ def _write_track(path, state, mesh, seq, config, sources, mesh_record):
                        **state.scales,  # the length scales used (mm)
                        **{f"temporal_{k}": v for k, v in state.temporal.items()}},
                 units={"time": time_unit(seq)})
-
