@@ -12,16 +12,15 @@ component, topology repair as `bladder4d mesh` does it) and moved by each preset
 phantom --from` (bladder4d.phantom.MOTIONS; still frames, breathing-like anisotropic scaling
 with a local push, large motion with rigid drift, a -50 % volume change, a twist, breathing
 with a rigid 12-degree tilt, the large motion's rigid drift alone, breathing's push alone and
-its stretch alone), rasterised on a grid of the organ's own: flipped, anisotropic, oblique
-(or, with --grid, one grid for all: thick oblique slices of 4 or 5 mm; with --own-grid the
-organ is a mask of that grid first and moves on it, as a user's mask on its own slices does
-in `phantom --from`). The cycle's peak is the last frame (period 2 (frames - 1); with --period
-P, cycles of P frames, the peak the first frame of largest true motion); `still` uses 3
-frames. Organs: heart,
-liver, kidney and brain (defaults chosen on them with the eye, ileum, large intestine, lung and
-spleen), stomach (a wall around its lumen: tracked as the organ it bounds, its lumen filled);
-sphere and ellipsoid: the bladder-like synthetic shapes of ../shared/data/dynpelvis (289 and 65
-mL, 1 mm), held out of every choice. Also held out: two genus-1 shapes kept genus 1
+its stretch alone), rasterised on a grid of the organ's own: flipped, anisotropic, oblique (or,
+with --grid, one grid for all: thick oblique slices of 4 or 5 mm; with --own-grid the organ is
+a mask of that grid first and moves on it, as a user's mask on its own slices does in `phantom
+--from`). The cycle's peak is the last frame (period 2 (frames - 1); with --period P, cycles of
+P frames, the peak the first frame of largest true motion); `still` uses 3 frames. Organs:
+heart, liver, kidney and brain (defaults chosen on them with the eye, ileum, large intestine,
+lung and spleen), stomach (a wall around its lumen: tracked as the organ it bounds, its lumen
+filled); sphere and ellipsoid: the bladder-like synthetic shapes of ../shared/data/dynpelvis
+(289 and 65 mL, 1 mm), held out of every choice. Also held out: two genus-1 shapes kept genus 1
 (`mesh.topology = "auto"`), the frog's duodenum (a loop, label 3) and the dynPelvis torus (44
 mL), and the Stanford bunny (../shared/data/meshes, scaled to 75 mm, capped and voxelised at 1
 mm as `bladder4d mesh` reads a surface file).
@@ -83,10 +82,10 @@ from bladder4d.config import feature_options
 from bladder4d.features import geodesic_field, working_voxel
 from bladder4d.geometry import rotation
 from bladder4d.io import open_sequence, read_stage, write_stage
+from bladder4d.mesh import QuadMesh
 from bladder4d.mesh.meshfile import load_mesh_file, surface_voxels
 from bladder4d.mesh.surface import boundary_voxel_centres, bounding_box, holes_filled
 from bladder4d.mesh.topology import organ_solid
-from bladder4d.pipeline.mesh import mesh_from
 from bladder4d.tracking.sequence import track_frames
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "frog"
@@ -350,9 +349,11 @@ def bench_case(args, cfg: dict, organ: str, motion: str, where: str, n: int, kno
         if args.effects:
             row += effects_cells(cfg, tr["faces"], frames, out_affine, traj, truth, peak,
                                  peer_peak)
-        given = (f", registrations from the truth's affine part "
-                 f"{true_affine_error(cfg, tmp / 'seq.nii.gz', known, n):.3f}"
-                 if args.true_affine and cfg["track"]["mode"] == "anchored" else "")
+        given = ""  # the same mesh (the track holds it at frame 0) from the true affine part
+        if args.true_affine and cfg["track"]["mode"] == "anchored":
+            error = true_affine_error(cfg, tmp / "seq.nii.gz", QuadMesh(traj[0], tr["faces"]),
+                                      known, n)
+            given = f", registrations from the truth's affine part {error:.3f}"
         print(row + f"  <!-- total {total:.1f} s, frame 1 {per_frame[0]:.2f} s, "
               f"peak-frame ours {err[peak].mean():.3f}, affine start alone {affine_alone}, "
               f"registrations before the smoothing over time {registered}{given} "
@@ -363,16 +364,15 @@ def bench_case(args, cfg: dict, organ: str, motion: str, where: str, n: int, kno
     return figures
 
 
-def true_affine_error(cfg: dict, sequence: Path, known, n: int) -> float:
-    """The worst-frame mean vertex error (mm) of the registrations of ``sequence`` (frames
-    0..n-1, anchored, in this process, no smoothing over time) with each frame's affine start
-    replaced by the truth's affine part: x -> L(t) (x - c) + c + drift(t) of the
-    :class:`bladder4d.phantom.Motion` ``known``, its push and twist left to the LDDMM step.
-    The refit that ends the affine start (``robust_affine``) is what is replaced, so the
-    registrations see that affine and nothing of the fitted one."""
+def true_affine_error(cfg: dict, sequence: Path, mesh: QuadMesh, known, n: int) -> float:
+    """The worst-frame mean vertex error (mm) of the registrations of ``mesh`` (on frame 0)
+    through ``sequence`` (frames 0..n-1, anchored, in this process, no smoothing over time)
+    with each frame's affine start replaced by the truth's affine part: x -> L(t) (x - c) +
+    c + drift(t) of the :class:`bladder4d.phantom.Motion` ``known``, its push and twist left
+    to the LDDMM step. The refit that ends the affine start (``robust_affine``) is what is
+    replaced, so the registrations see that affine and nothing of the fitted one."""
     register_module = importlib.import_module("bladder4d.tracking.register")
     seq = open_sequence(sequence, label=None, threshold=cfg["input"]["threshold"])
-    mesh, _, _ = mesh_from(sequence, cfg, 0, None)
     centre = mesh.vertices.mean(0)  # the registrations' coordinates are centred on it
     frames = iter(range(1, n))  # anchored: one registration a frame, in order
 

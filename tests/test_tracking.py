@@ -240,6 +240,7 @@ def test_the_bench_tracks_from_the_truths_affine_part_in_world_millimetres(tmp_p
     import dataclasses
 
     from bladder4d import config, phantom
+    from bladder4d.pipeline.mesh import mesh_from
     from scripts.bench_track_real import true_affine_error
 
     g = np.indices((40, 40, 40)).astype(float)
@@ -255,10 +256,11 @@ def test_the_bench_tracks_from_the_truths_affine_part_in_world_millimetres(tmp_p
     frames, affine = phantom.moving_frames(mask, np.eye(4), known)
     seq, _ = known_motion_files(tmp_path, frames, affine, known)
     cfg = config.load()
-    given = true_affine_error(cfg, seq, known, n)
+    mesh, _, _ = mesh_from(seq, cfg, 0, None)
+    given = true_affine_error(cfg, seq, mesh, known, n)
     assert given < 0.35
     off = dataclasses.replace(known, centre=known.centre + np.array([10.0, 0.0, 0.0]))
-    assert true_affine_error(cfg, seq, off, n) > given + 0.2
+    assert true_affine_error(cfg, seq, mesh, off, n) > given + 0.2
 
 
 def test_transported_elements_equal_the_elements_of_the_mapped_surface():
