@@ -3,6 +3,7 @@ import pytest
 from PIL import Image
 
 from bladder4d.analysis import pearson_over_time
+from bladder4d.analysis.correlation import breathing_phases, least_correlated, volume_noise
 from bladder4d.errors import BadInput
 from bladder4d.io import read_stage
 from bladder4d.pipeline import correlate_stage
@@ -16,6 +17,35 @@ def test_pearson_identity_rescaling_and_constant_maps():
     assert r[0] == pytest.approx(1) and r[1] == pytest.approx(1) and r[2] == pytest.approx(1)
     assert np.isnan(r[3])
     assert abs(r[4]) < 0.5
+
+
+def test_volume_phases_are_named_only_beyond_the_volumes_noise():
+    rng = np.random.default_rng(1)
+    t = np.arange(80)
+    breathing = 100.0 + 10.0 * np.sin(2 * np.pi * t / 20)
+    noise = rng.normal(scale=0.5, size=t.size)
+    # the noise is read from the second differences, which a smooth motion barely has
+    assert volume_noise(noise + 100.0) == pytest.approx(0.5, rel=0.3)
+    assert volume_noise(breathing + noise) == pytest.approx(0.5, rel=0.3)
+    phases, left_out = breathing_phases(breathing + noise)
+    assert phases == {"max inspiration": int(np.argmin(breathing + noise)),
+                      "max expiration": int(np.argmax(breathing + noise))} and not left_out
+    # a rigid drift or a bladder pressed into another shape: the volume only wobbles
+    phases, left_out = breathing_phases(noise + 100.0)
+    assert phases == {}
+    assert left_out == {"max inspiration": "within the volume's noise",
+                        "max expiration": "within the volume's noise"}
+    # filling from the rest frame: its smallest volume is the rest itself
+    filling = np.linspace(100.0, 150.0, 30)
+    phases, left_out = breathing_phases(filling)
+    assert phases == {"max expiration": 29} and left_out == {"max inspiration": "at the rest frame"}
+    assert breathing_phases(np.full(10, 5.0))[0] == {}
+
+
+def test_the_least_correlated_frame_is_never_the_reference():
+    assert least_correlated(np.array([1.0, 0.99, 0.9, 0.95])) == 2
+    assert least_correlated(np.array([0.8, 1.0, 0.9]), reference=1) == 0
+    assert least_correlated(np.array([1.0, 1.0, np.nan])) is None
 
 
 def test_phantom_end_to_end_curves_pictures_and_series(tracked):

@@ -37,19 +37,50 @@ def stable_and_deforming(maps: np.ndarray) -> tuple[int, int]:
     return int(np.nanargmin(var)), int(np.nanargmax(var))
 
 
-def breathing_phases(volume: np.ndarray, reference: int = 0
-                     ) -> tuple[dict[str, int], list[str]]:
-    """Frames of maximum inspiration and maximum expiration from the organ's volume (T,):
-    the smallest volume (the organ most compressed) and the largest. Returns (phases, the
-    names of those that fall on the ``reference`` frame): those are left out of the phases,
-    the reference being the rest (its difference to itself shows nothing). No phases when
-    the volume does not change."""
+def volume_noise(volume: np.ndarray) -> float:
+    """The frame-to-frame noise of a volume curve (T,), in its units: a robust standard
+    deviation from its second differences (1.4826 median |d2 V| / sqrt 6, which is sigma for
+    white noise), which a motion sampled smoothly in time barely has, while where the slices
+    fall on a moving organ changes its voxel count from frame to frame. 0 below 5 frames (too
+    few differences to tell); an overestimate where a few frames sample a fast motion."""
     volume = np.asarray(volume, dtype=np.float64)
-    if len(volume) < 2 or np.ptp(volume) <= 1e-9 * max(abs(volume).max(), 1.0):
-        return {}, []
+    if len(volume) < 5:
+        return 0.0
+    return float(1.4826 * np.median(np.abs(np.diff(volume, 2))) / np.sqrt(6.0))
+
+
+def breathing_phases(volume: np.ndarray, reference: int = 0
+                     ) -> tuple[dict[str, int], dict[str, str]]:
+    """Frames of maximum inspiration and maximum expiration from the organ's volume (T,):
+    the smallest volume (the organ most compressed) and the largest, where it differs from
+    the ``reference`` frame's by more than noise alone would make it: sigma (2 + sqrt(2 ln
+    T)) for the volume's frame-to-frame noise sigma (:func:`volume_noise`), the reference's
+    own noise plus the most that T frames of noise reach. Returns (phases, {name: why} for
+    those left out: "at the rest frame" when the extreme is the reference itself, whose
+    difference to itself shows nothing, or "within the volume's noise": an organ of nearly
+    constant volume, such as a bladder pressed into another shape, or one that only
+    moves)."""
+    volume = np.asarray(volume, dtype=np.float64)
+    if len(volume) < 2:
+        return {}, {}
     found = {"max inspiration": int(np.argmin(volume)), "max expiration": int(np.argmax(volume))}
-    at_reference = [name for name, t in found.items() if t == reference]
-    return {name: t for name, t in found.items() if t != reference}, at_reference
+    reach = 2.0 + np.sqrt(2.0 * np.log(len(volume)))
+    floor = max(reach * volume_noise(volume), 1e-9 * max(abs(volume).max(), 1.0))
+    left_out = {name: "at the rest frame" if t == reference else "within the volume's noise"
+                for name, t in found.items()
+                if t == reference or abs(volume[t] - volume[reference]) <= floor}
+    return {name: t for name, t in found.items() if name not in left_out}, left_out
+
+
+def least_correlated(correlation: np.ndarray, reference: int = 0) -> int | None:
+    """The frame whose map correlates least with the reference's (the curve (T,) of
+    :func:`pearson_over_time`): where the feature's pattern has changed most. None when no
+    other frame has a defined r below 1."""
+    r = np.asarray(correlation, dtype=np.float64).copy()
+    r[reference] = np.nan
+    if not (np.isfinite(r) & (r < 1.0)).any():
+        return None
+    return int(np.nanargmin(r))
 
 
 def spread_over_vertices(maps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -94,9 +94,15 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
              f"r = {number(summary['min_correlation'], digits=4)} at "
              f"{_when(times, unit, summary['min_correlation_frame'])}")]
     phase_text = "; ".join(f"{name}: {_when(times, unit, t)}" for name, t in phases.items())
-    if summary.get("phases_at_rest"):
-        phase_text += f"; the rest frame is also the {' and '.join(summary['phases_at_rest'])}"
-    rows.append(("Phases", phase_text + (f" (from the {summary['phases_from']})"
+    left_out = summary.get("phases_left_out") or {}
+    at_rest = [name for name, why in left_out.items() if why == "at the rest frame"]
+    in_noise = [name for name, why in left_out.items() if why != "at the rest frame"]
+    if at_rest:
+        phase_text += f"; the rest frame is also the {' and '.join(at_rest)}"
+    if in_noise:
+        phase_text += (f"; no {' or '.join(in_noise)}: the volume differs from the rest's "
+                       "no more than its frame-to-frame noise would make it")
+    rows.append(("Phases", phase_text + (f" (volume phases from the {summary['phases_from']})"
                                          if summary.get("phases_from") else
                                          " (no volume to find them from)")))
     if volume is not None:

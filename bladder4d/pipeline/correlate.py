@@ -14,6 +14,7 @@ from bladder4d.analysis import plots
 from bladder4d.analysis.correlation import (
     breathing_phases,
     distinct_curves,
+    least_correlated,
     pearson_over_time,
     regional_curve,
     spread_over_vertices,
@@ -132,9 +133,13 @@ def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: i
         volumes["tracked mesh volume"] = np.array([signed_volume(v, triangles)
                                                    for v in vertices])
     phase_source = next(iter(volumes), None)
-    found, at_rest = (breathing_phases(volumes[phase_source], reference) if phase_source
-                      else ({}, []))
+    found, left_out = (breathing_phases(volumes[phase_source], reference) if phase_source
+                       else ({}, {}))
     phase_frames = {"rest": reference, **found}
+    # where the feature's pattern changed most, whether or not the volume shows a phase
+    changed = least_correlated(curves[feature], reference) if feature in curves else None
+    if changed is not None and changed not in phase_frames.values():
+        phase_frames["lowest correlation"] = changed
     mesh = QuadMesh(vertices[0], faces) if faces is not None else None
     chosen = resolve_vertices(vertices[0], vertex_ids, points, path)
     stable, deforming = stable_and_deforming(maps[feature])
@@ -190,7 +195,10 @@ def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: i
                                             if k != "rest"}, error, tolerance, truth_error),
                         "Top: the organ's volume; the phases are its smallest (max "
                         "inspiration) and largest (max expiration) mask volume other than the "
-                        "reference frame. Bottom: the tracking's mean distance to each frame's "
+                        "reference frame, where it differs from the reference's by more than "
+                        "the volume's frame-to-frame noise would make it, and the frame where the "
+                        f"{feature} feature correlates least with the reference. Bottom: the "
+                        "tracking's mean distance to each frame's "
                         "contour, with half a voxel marked"
                         + (", and the mean vertex error against the known motion."
                            if truth_error is not None else ".")))
@@ -207,7 +215,7 @@ def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: i
         "feature": feature, "time_unit": unit,
         "min_correlation": float(np.nanmin(corr)) if np.isfinite(corr).any() else None,
         "min_correlation_frame": int(np.nanargmin(corr)) if np.isfinite(corr).any() else None,
-        "phases": phase_frames, "phases_from": phase_source, "phases_at_rest": at_rest,
+        "phases": phase_frames, "phases_from": phase_source, "phases_left_out": left_out,
         "stable_vertex": stable,
         "deforming_vertex": deforming, "seconds": time.perf_counter() - started,
     }
