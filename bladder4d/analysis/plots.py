@@ -188,7 +188,8 @@ def quality_plot(path: Path, time: np.ndarray, time_label: str, volumes: dict[st
     for (name, t), (colour, _) in zip(phases.items(), cycle(STYLES[3:])):
         ax.axvline(time[t], color=colour, ls="--", lw=1, label=f"{name} (frame {t})")
     ax.set_ylabel("volume (mL)")
-    ax.set_title("organ volume; phases from the mask volume", fontsize=10)
+    ax.set_title("organ volume; phases from the mask volume, and the feature's lowest "
+                 "correlation", fontsize=10)
     ax.grid(alpha=0.3)
     _legend_outside(ax)
     if rows == 2:
