@@ -211,9 +211,14 @@ def correlate(features, feature, reference, vertex_ids, points, truth, output, c
               help="0-based row of --manifest (default: $SLURM_ARRAY_TASK_ID).")
 @click.option("--truth", type=click.Path(path_type=Path), default=None,
               help="Phantom truth file of SOURCE: the report adds the vertex error.")
+@click.option("--self-check", "check_motion", type=click.Choice(list(phantom_mod.MOTIONS)),
+              default=None,
+              help="Also track frame 0 moved by this known motion (5 frames, as `phantom "
+                   "--from`) into OUTDIR/self_check; the report gives its vertex error: "
+                   "how well tracking works on this anatomy and grid.")
 @common
-def run(source, label, frames_text, force, manifest, index, truth, output, config_path,
-        progress, **_):
+def run(source, label, frames_text, force, manifest, index, truth, check_motion, output,
+        config_path, progress, **_):
     """The whole pipeline (mesh, track, feature, correlate) with the defaults -> OUTDIR.
 
     With --manifest and --index, runs that subject of a batch manifest (its own label and
@@ -236,13 +241,13 @@ def run(source, label, frames_text, force, manifest, index, truth, output, confi
         cfg = config_mod.load(subject.config)
         return pipeline.run_all(subject.sequence, Path(output) / subject.name, cfg,
                                 subject.label if label is None else label, force, progress,
-                                frames_text=frames_text)
+                                frames_text=frames_text, check_motion=check_motion)
     if source is None:
         raise click.UsageError("missing SOURCE (or --manifest with --index)")
     cfg = config_mod.load(config_path)
     outdir = Path(output) if output else default_output(source, "_bladder4d")
     return pipeline.run_all(Path(source), outdir, cfg, label, force, progress, truth,
-                            frames_text=frames_text)
+                            frames_text=frames_text, check_motion=check_motion)
 
 
 @main.command()

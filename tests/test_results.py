@@ -318,3 +318,47 @@ def test_score_of_the_features_needs_the_sequence_they_were_made_from(tracked, t
     result = invoke("score", moved, truth, "--features", "-o", tmp_path / "s.h5")
     assert result.exit_code == 1 and "gone.nii.gz" in result.output
     assert "is not found" in result.output and not (tmp_path / "s.h5").exists()
+
+
+def test_the_self_check_scores_tracking_on_the_subjects_own_first_frame(tracked, tmp_path,
+                                                                        monkeypatch):
+    from bladder4d.pipeline import run as run_module
+    from bladder4d.pipeline.score import true_positions
+
+    source, out, seq, cfg = tracked[0], tmp_path / "out", tracked[2], tracked[4]
+    shutil.copytree(source, out)
+    summary = pipeline.run_all(seq, out, cfg, None, False, progress=False,
+                               check_motion="contraction")
+    assert summary["stages"]["track"] == "skipped (up to date)"  # the subject's own work kept
+    check = summary["self_check"]
+    assert (check["motion"], check["frame"], check["frames"]) == ("contraction", 0, 5)
+    # the score is that of the self-check's own track against its own truth
+    track_file = out / "self_check" / "track.h5"
+    truth_file = out / "self_check" / "seq_truth.h5"
+    scored = pipeline.score_stage(track_file, truth_file, None)
+    assert check["vertex_error_worst_frame_mean_mm"] == scored["vertex_error_worst_frame_mean_mm"]
+    # and tracking did its work: at most 35 % of the error of leaving the vertices at rest
+    tr = read_stage(track_file, "track")
+    frames = tr["frames"].astype(int)
+    true = true_positions(tr, truth_file, tr["trajectories"], frames)
+    at_rest = np.linalg.norm(true - tr["trajectories"][0], axis=-1).mean(1).max()
+    assert at_rest > 0.5  # the motion moves the organ
+    assert check["vertex_error_worst_frame_mean_mm"] < 0.35 * at_rest
+    page = (out / "correlate" / "report.html").read_text()
+    assert "Self-check on this anatomy" in page and "contraction motion" in page
+    # asked again: the same phantom, so its stages are up to date
+    made = track_file.stat().st_mtime_ns
+    again = pipeline.run_all(seq, out, cfg, None, False, progress=False,
+                             check_motion="contraction")
+    assert track_file.stat().st_mtime_ns == made and again["self_check"] == check
+
+    # an organ too small for the motion: named, and the subject's own results still come
+    def too_small(*args, **kwargs):
+        raise run_module.BadInput("the organ is too small for this motion")
+
+    monkeypatch.setattr(run_module, "make_phantom", too_small)
+    failed = pipeline.run_all(seq, out, cfg, None, False, progress=False,
+                              check_motion="large")
+    assert failed["self_check"] == {"motion": "large",
+                                    "error": "the organ is too small for this motion"}
+    assert "not made: the organ is too small" in (out / "correlate" / "report.html").read_text()

@@ -62,6 +62,20 @@ def _split_text(truth_scores: dict | None) -> str:
             f"{number(truth_scores['vertex_error_along_mm'], 'mm')} along it)")
 
 
+def _self_check_text(check: dict) -> str:
+    """The report's line for `run --self-check`: the worst-frame vertex error of tracking the
+    first frame's organ moved by a known motion, or why it could not be made."""
+    if "error" in check:
+        return f"not made: {check['error']}"
+    return (f"frame {check['frame']} moved by the known {check['motion']} motion "
+            f"({check['frames']} frames, its peak the last): worst-frame vertex error "
+            f"{number(check['vertex_error_worst_frame_mean_mm'], 'mm')}"
+            + _split_text(check)
+            + f"; the affine start alone "
+            f"{number(check['affine_start_worst_frame_mean_mm'], 'mm')}"
+            " (see self_check/correlate/report.html)")
+
+
 def _strain_text(truth_scores: dict | None) -> str:
     """What the vertex error does to the strain, for the report's row (`score` has more)."""
     if not truth_scores:
@@ -158,6 +172,9 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
                      f"{number(float(np.mean(truth_error)), 'mm')} mean; worst frame "
                      f"{number(float(truth_error[worst]), 'mm')} at {_when(times, unit, worst)}"
                      + _split_text(truth_scores) + _strain_text(truth_scores)))
+    check = summary.get("self_check")
+    if check:
+        rows.append(("Self-check on this anatomy", _self_check_text(check)))
     quality = json.loads(stage.attrs.get("mesh_quality", "{}") or "{}")
     if quality:
         repair = quality.get("topology_repair") or {}

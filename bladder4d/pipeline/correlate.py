@@ -105,7 +105,7 @@ def subject_names(paths: list[Path]) -> list[str]:
 
 def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: int, ring: int,
                       vertex_ids=(), points=(), truth_error: np.ndarray | None = None,
-                      truth_scores: dict | None = None) -> dict:
+                      truth_scores: dict | None = None, self_check: dict | None = None) -> dict:
     """Curves, regional evolution, phases, pictures, VTU series and report of one features
     file, written into ``outdir`` (an existing folder). ``truth_error`` (T,) mm: the mean
     vertex error against a phantom's known motion; ``truth_scores``: its worst frame's parts
@@ -219,6 +219,8 @@ def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: i
         "stable_vertex": stable,
         "deforming_vertex": deforming, "seconds": time.perf_counter() - started,
     }
+    if self_check is not None:  # `run --self-check`: tracking scored on this anatomy
+        summary["self_check"] = self_check
     if truth_error is not None:  # against a phantom's known motion (`run --truth`)
         summary["vertex_error_worst_frame_mean_mm"] = float(np.max(truth_error))
         summary.update(truth_scores or {})
@@ -281,10 +283,12 @@ def _check_outdir(outdir: Path, paths: list[Path]) -> None:
 
 
 def correlate_stage(paths: list[Path], outdir: Path, feature: str, reference: int, ring: int,
-                    vertex_ids=(), points=(), truth: Path | None = None) -> dict:
+                    vertex_ids=(), points=(), truth: Path | None = None,
+                    self_check: dict | None = None) -> dict:
     """Correlate one features file, or several (one subfolder each and a comparison), into
     ``outdir``. Every input is checked before anything is written, and the folder is
-    written whole: a temporary folder beside it, renamed onto it when complete."""
+    written whole: a temporary folder beside it, renamed onto it when complete.
+    ``self_check``: the scores of `run --self-check` (one file), shown in the report."""
     stages = [read_features(p, feature, reference, vertex_ids, points) for p in paths]
     if truth is not None and len(paths) > 1:
         raise BadInput("--truth: one features file at a time (the truth is one sequence's)")
@@ -298,7 +302,8 @@ def correlate_stage(paths: list[Path], outdir: Path, feature: str, reference: in
     with atomic_folder(outdir) as folder:
         if len(paths) == 1:
             summary = correlate_subject(stages[0], folder, feature, reference, ring,
-                                        vertex_ids, points, truth_error, truth_scores)
+                                        vertex_ids, points, truth_error, truth_scores,
+                                        self_check)
             return {**summary, "output": str(outdir)}
         names = subject_names(paths)
         summaries = []

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
 
-from bladder4d.errors import BadInput
+from bladder4d.errors import BadInput, RunFailed
 from bladder4d.io import open_sequence, read_stage
 from bladder4d.io.atomic import (
     writable_target,
@@ -17,18 +18,56 @@ from bladder4d.pipeline.common import check_outputs
 from bladder4d.pipeline.correlate import correlate_stage
 from bladder4d.pipeline.feature import feature_stage
 from bladder4d.pipeline.mesh import mesh_frame, mesh_stage
-from bladder4d.pipeline.score import TRUTH_SCORES, read_truth
+from bladder4d.pipeline.phantom import make_phantom
+from bladder4d.pipeline.score import TRUTH_SCORES, read_truth, score_stage
 from bladder4d.pipeline.track import track_stage
+
+log = logging.getLogger("bladder4d")
+
+# `run --self-check`: the benchmark's protocol (scripts/bench_track_real.py), the motion's
+# peak the last of five frames
+SELF_CHECK_FRAMES, SELF_CHECK_PERIOD = 5, 8
+SELF_CHECK_SCORES = ("vertex_error_worst_frame_mean_mm", "vertex_error_max_mm",
+                     "vertex_error_across_mm", "vertex_error_along_mm",
+                     "affine_start_worst_frame_mean_mm", "registered_worst_frame_mean_mm",
+                     "strain_error_relative")
+
+
+def self_check(source: Path, outdir: Path, config: dict, label: int | None, motion: str,
+               force: bool, progress: bool = True) -> dict:
+    """How well tracking works on this anatomy and grid, into ``outdir``/self_check: frame 0
+    of ``source`` moved by the known ``motion`` preset over :data:`SELF_CHECK_FRAMES` frames
+    on the source's own grid (`phantom --from`), then the whole pipeline on it with the same
+    ``config`` and that truth (`run --truth`). Returns the scores of `score`
+    (:data:`SELF_CHECK_SCORES`, mm) with ``motion``, ``frame`` and ``frames``; or ``motion``
+    and ``error`` where it could not be made (an organ too small for the motion), which a
+    warning names: the run's own results do not depend on it."""
+    folder = outdir / "self_check"
+    sequence, truth = folder / "seq.nii.gz", folder / "seq_truth.h5"
+    short = {**config, "phantom": {**config["phantom"], "frames": SELF_CHECK_FRAMES,
+                                   "period": SELF_CHECK_PERIOD}}
+    folder.mkdir(exist_ok=True)
+    try:
+        # the same seed, the same bytes: the stages below are skipped when up to date
+        make_phantom(sequence, truth, short, source=source, motion=motion, label=label)
+        run_all(sequence, folder, config, None, force, progress, truth)
+        scores = score_stage(folder / "track.h5", truth, None)
+    except (BadInput, RunFailed) as exc:
+        log.warning("--self-check %s: %s", motion, exc)
+        return {"motion": motion, "error": str(exc)}
+    return {"motion": motion, "frame": 0, "frames": SELF_CHECK_FRAMES,
+            **{k: scores[k] for k in SELF_CHECK_SCORES if k in scores}}
 
 
 def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: bool,
             progress: bool = True, truth: Path | None = None, *,
-            frames_text: str | None = None) -> dict:
+            frames_text: str | None = None, check_motion: str | None = None) -> dict:
     """mesh -> track -> feature -> correlate into ``outdir``; a stage whose output exists and
     was made from the same inputs, parameters and frames is skipped (``force`` redoes it).
     ``frames_text``: the frames tracked (:func:`bladder4d.io.nifti.frame_range`; None: all),
     the first of them meshed. With a phantom's ``truth`` file, the report adds the vertex
-    error against the known motion."""
+    error against the known motion; with ``check_motion`` (a preset of
+    :data:`bladder4d.phantom.MOTIONS`), the :func:`self_check` of that motion."""
     from bladder4d.io.stagefile import same_inputs
 
     mesh_h5, track_h5, feat_h5 = outdir / "mesh.h5", outdir / "track.h5", outdir / "features.h5"
@@ -66,9 +105,11 @@ def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: 
     if not fresh(feat_h5, "features", [source, track_h5]):
         feature_stage(source, feat_h5, config, track_h5, None, None, None, label, "cpu", progress,
                       resume=True, strict_resume=False)  # and its checkpoint, as the track's
+    checked = (self_check(source, outdir, config, label, check_motion, force, progress)
+               if check_motion is not None else None)
     summary = correlate_stage([feat_h5], outdir / "correlate", "geodesic",
                               config["correlate"]["reference"], config["correlate"]["ring"],
-                              truth=truth)
+                              truth=truth, self_check=checked)
     done["correlation"] = "computed"
     tr = read_stage(track_h5, "track")
     scored = {k: summary[k] for k in ("vertex_error_worst_frame_mean_mm", *TRUTH_SCORES)
@@ -76,4 +117,5 @@ def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: 
     return {"output": str(outdir), "stages": done, "frames": int(len(tr["frames"])),
             "tracking_error_mean_mm": float(np.mean(tr["error"][1:])),
             "min_correlation": summary["min_correlation"], **scored,
+            **({"self_check": checked} if checked is not None else {}),
             "report": str(outdir / "correlate" / "report.html")}
