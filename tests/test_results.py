@@ -362,3 +362,23 @@ def test_the_self_check_scores_tracking_on_the_subjects_own_first_frame(tracked,
     assert failed["self_check"] == {"motion": "large",
                                     "error": "the organ is too small for this motion"}
     assert "not made: the organ is too small" in (out / "correlate" / "report.html").read_text()
+
+
+def test_on_thick_slices_the_self_check_draws_its_frames_half_a_voxel_off(tmp_path):
+    from bladder4d.pipeline.run import SELF_CHECK_OFFSET, self_check
+    from tests.conftest import quick_config
+
+    cfg = quick_config()
+    grid = np.indices((44, 36, 16)).astype(float)
+    centre, axes = np.array([21.7, 17.4, 7.6]), np.array([14.0, 10.0, 4.0])  # voxels
+    organ = (((grid - centre[:, None, None, None]) / axes[:, None, None, None]) ** 2).sum(0) < 1
+    affine = np.diag([1.0, 1.0, 3.0, 1.0])  # 3 mm slices of 1 mm pixels
+    nib.save(nib.Nifti1Image(organ.astype(np.uint8), affine), str(tmp_path / "mask.nii.gz"))
+    check = self_check(tmp_path / "mask.nii.gz", tmp_path, cfg, None, "drift", False,
+                       progress=False)
+    assert check["grid_offset"] == SELF_CHECK_OFFSET == 0.5
+    drawn = read_stage(tmp_path / "self_check" / "seq_truth.h5", "phantom_truth")["affine"]
+    origin = np.linalg.solve(affine, drawn[:, 3])[:3]  # in the input's voxels
+    assert np.allclose(origin - np.round(origin - 0.5), 0.5)  # whole voxels cropped, then half
+    # the 7 mm drift is tracked: its error is a small share of leaving the vertices at rest
+    assert 0 < check["vertex_error_worst_frame_mean_mm"] < 0.35 * 7.0

@@ -67,13 +67,17 @@ def _self_check_text(check: dict) -> str:
     first frame's organ moved by a known motion, or why it could not be made."""
     if "error" in check:
         return f"not made: {check['error']}"
-    return (f"frame {check['frame']} moved by the known {check['motion']} motion "
-            f"({check['frames']} frames, its peak the last): worst-frame vertex error "
+    offset = check.get("grid_offset") or 0.0
+    where = (f", drawn {offset:g} of a voxel off this grid, as a scan's later frames fall on "
+             "thick slices (on frame 0's own voxels tracking scores better)" if offset else "")
+    return (f"frame {check['frame']} moved by the known {check['motion']} motion, "
+            f"{check['frames']} frames with its peak the last{where}: worst-frame vertex error "
             f"{number(check['vertex_error_worst_frame_mean_mm'], 'mm')}"
             + _split_text(check)
-            + f"; the affine start alone "
-            f"{number(check['affine_start_worst_frame_mean_mm'], 'mm')}"
-            " (see self_check/correlate/report.html)")
+            + (f"; the affine start alone "
+               f"{number(check['affine_start_worst_frame_mean_mm'], 'mm')}"
+               if "affine_start_worst_frame_mean_mm" in check else "")
+            + " (see self_check/correlate/report.html)")
 
 
 def _strain_text(truth_scores: dict | None) -> str:

@@ -14,6 +14,8 @@ from bladder4d.io.atomic import (
 )
 from bladder4d.io.nifti import frame_range
 from bladder4d.io.stagefile import sha256
+from bladder4d.mesh.surface import finer_split
+from bladder4d.phantom import THICK_SLICES
 from bladder4d.pipeline.common import check_outputs
 from bladder4d.pipeline.correlate import correlate_stage
 from bladder4d.pipeline.feature import feature_stage
@@ -25,8 +27,10 @@ from bladder4d.pipeline.track import track_stage
 log = logging.getLogger("bladder4d")
 
 # `run --self-check`: the benchmark's protocol (scripts/bench_track_real.py), the motion's
-# peak the last of five frames
-SELF_CHECK_FRAMES, SELF_CHECK_PERIOD = 5, 8
+# peak the last of five frames; on thick slices the frames half a voxel off the input's, as
+# a scan's frames fall anywhere on the organ (at the input's own voxels frame 0 gives the
+# mask back, where tracking scores a median 10-22 % better: docs/accuracy.md)
+SELF_CHECK_FRAMES, SELF_CHECK_PERIOD, SELF_CHECK_OFFSET = 5, 8, 0.5
 SELF_CHECK_SCORES = ("vertex_error_worst_frame_mean_mm", "vertex_error_max_mm",
                      "vertex_error_across_mm", "vertex_error_along_mm",
                      "affine_start_worst_frame_mean_mm", "registered_worst_frame_mean_mm",
@@ -37,15 +41,21 @@ def self_check(source: Path, outdir: Path, config: dict, label: int | None, moti
                force: bool, progress: bool = True) -> dict:
     """How well tracking works on this anatomy and grid, into ``outdir``/self_check: frame 0
     of ``source`` moved by the known ``motion`` preset over :data:`SELF_CHECK_FRAMES` frames
-    on the source's own grid (`phantom --from`), then the whole pipeline on it with the same
+    on the source's own grid (`phantom --from`; on thick slices, unless ``[phantom]
+    grid_offset`` says otherwise, moved by :data:`SELF_CHECK_OFFSET` of a voxel, where a
+    scan's frames fall), then the whole pipeline on it with the same
     ``config`` and that truth (`run --truth`). Returns the scores of `score`
-    (:data:`SELF_CHECK_SCORES`, mm) with ``motion``, ``frame`` and ``frames``; or ``motion``
+    (:data:`SELF_CHECK_SCORES`, mm) with ``motion``, ``frame``, ``frames`` and
+    ``grid_offset``; or ``motion``
     and ``error`` where it could not be made (an organ too small for the motion), which a
     warning names: the run's own results do not depend on it."""
     folder = outdir / "self_check"
     sequence, truth = folder / "seq.nii.gz", folder / "seq_truth.h5"
+    spacing = open_sequence(source, label=label, threshold=config["input"]["threshold"]).spacing
+    thick = bool((finer_split(spacing, THICK_SLICES) > 1).any())
+    offset = config["phantom"]["grid_offset"] or (SELF_CHECK_OFFSET if thick else 0.0)
     short = {**config, "phantom": {**config["phantom"], "frames": SELF_CHECK_FRAMES,
-                                   "period": SELF_CHECK_PERIOD}}
+                                   "period": SELF_CHECK_PERIOD, "grid_offset": offset}}
     folder.mkdir(exist_ok=True)
     try:
         # the same seed, the same bytes: the stages below are skipped when up to date
@@ -55,7 +65,7 @@ def self_check(source: Path, outdir: Path, config: dict, label: int | None, moti
     except (BadInput, RunFailed) as exc:
         log.warning("--self-check %s: %s", motion, exc)
         return {"motion": motion, "error": str(exc)}
-    return {"motion": motion, "frame": 0, "frames": SELF_CHECK_FRAMES,
+    return {"motion": motion, "frame": 0, "frames": SELF_CHECK_FRAMES, "grid_offset": offset,
             **{k: scores[k] for k in SELF_CHECK_SCORES if k in scores}}
 
 
