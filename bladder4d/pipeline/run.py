@@ -15,7 +15,7 @@ from bladder4d.io.atomic import (
 from bladder4d.io.nifti import frame_range
 from bladder4d.io.stagefile import sha256
 from bladder4d.mesh.surface import finer_split
-from bladder4d.phantom import THICK_SLICES
+from bladder4d.phantom import MOTIONS, THICK_SLICES
 from bladder4d.pipeline.common import check_outputs
 from bladder4d.pipeline.correlate import correlate_stage
 from bladder4d.pipeline.feature import feature_stage
@@ -43,12 +43,11 @@ def self_check(source: Path, outdir: Path, config: dict, label: int | None, moti
     of ``source`` moved by the known ``motion`` preset over :data:`SELF_CHECK_FRAMES` frames
     on the source's own grid (`phantom --from`; on thick slices, unless ``[phantom]
     grid_offset`` says otherwise, moved by :data:`SELF_CHECK_OFFSET` of a voxel, where a
-    scan's frames fall), then the whole pipeline on it with the same
-    ``config`` and that truth (`run --truth`). Returns the scores of `score`
-    (:data:`SELF_CHECK_SCORES`, mm) with ``motion``, ``frame``, ``frames`` and
-    ``grid_offset``; or ``motion``
-    and ``error`` where it could not be made (an organ too small for the motion), which a
-    warning names: the run's own results do not depend on it."""
+    scan's frames fall), then the whole pipeline on it with the same ``config`` and that
+    truth (`run --truth`). Returns the scores of `score` (:data:`SELF_CHECK_SCORES`, mm) with
+    ``motion``, ``frame``, ``frames`` and ``grid_offset``; or ``motion`` and ``error`` where
+    it could not be made (an organ too small for the motion), which a warning names: the
+    run's own results do not depend on it."""
     folder = outdir / "self_check"
     sequence, truth = folder / "seq.nii.gz", folder / "seq_truth.h5"
     spacing = open_sequence(source, label=label, threshold=config["input"]["threshold"]).spacing
@@ -57,6 +56,8 @@ def self_check(source: Path, outdir: Path, config: dict, label: int | None, moti
     short = {**config, "phantom": {**config["phantom"], "frames": SELF_CHECK_FRAMES,
                                    "period": SELF_CHECK_PERIOD, "grid_offset": offset}}
     folder.mkdir(exist_ok=True)
+    log.info("--self-check %s: frame 0 moved by the known motion, tracked into %s", motion,
+             folder)
     try:
         # the same seed, the same bytes: the stages below are skipped when up to date
         make_phantom(sequence, truth, short, source=source, motion=motion, label=label)
@@ -84,6 +85,8 @@ def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: 
     check_outputs([mesh_h5, track_h5, feat_h5], [source])
     seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
     frames = frame_range(frames_text, seq.n_frames)  # checked before mkdir
+    if check_motion is not None and check_motion not in MOTIONS:
+        raise BadInput(f"--self-check {check_motion}: choose from {', '.join(MOTIONS)}")
     if truth is not None:  # before minutes of work
         read_truth(truth, source, sha256(source), f"the input is {source}",
                    threshold=config["input"]["threshold"])
