@@ -152,8 +152,9 @@ def _human(summary: dict) -> str:
     for key, value in summary.items():
         if isinstance(value, float):
             value = f"{value:.4g}"
-        elif isinstance(value, dict):
-            value = json.dumps(value, default=_json_default)
+        elif isinstance(value, dict):  # e.g. the stages, the self-check: floats to 4 digits
+            value = json.dumps({k: float(f"{v:.4g}") if isinstance(v, float) else v
+                                for k, v in value.items()}, default=_json_default)
         elif isinstance(value, list) and len(value) > SHOWN_VALUES:
             half = SHOWN_VALUES // 2
             value = (f"[{', '.join(map(str, value[:half]))}, ..., "
