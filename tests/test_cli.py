@@ -130,3 +130,6 @@ def test_a_long_per_frame_list_is_shown_by_its_ends_on_stderr():
     assert "0.2," not in text and len(text.splitlines()[0]) < 200
     assert "  frames: [0, 1, 2]" in text  # a short list as it is
     assert SHOWN_VALUES < 400
+    nested = _human({"self_check": {"motion": "drift", "vertex_error_max_mm": 0.123456789}})
+    assert nested == '  self_check: {"motion": "drift", "vertex_error_max_mm": 0.1235}'
+
