@@ -130,6 +130,16 @@ def test_a_label_map_is_recognised_by_every_voxel(tmp_path):
     soft[20, 20:100, 20:100] = 0.3  # a probability map: thresholded, not a label map
     nib.save(nib.Nifti1Image(soft, np.eye(4)), str(tmp_path / "soft.nii.gz"))
     assert open_sequence(tmp_path / "soft.nii.gz").frame(0).sum() == 79 * 80**2
+    # a distance map (or an image) is none of these, and is said to be so
+    distance = (np.sqrt(((np.indices((30, 30, 30)) - 15.0) ** 2).sum(0)) - 8.0)
+    nib.save(nib.Nifti1Image(distance.astype(np.float32), np.eye(4)), str(tmp_path / "d.nii.gz"))
+    with pytest.raises(BadInput, match=r"continuous values from -8 to 17\.98.*distance map"):
+        open_sequence(tmp_path / "d.nii.gz").frame(0)
+    labels = np.where(big > 0, 2.0, 0.0).astype(np.float32)
+    labels[51, 51, 51] = 5.0  # a label map stored as floats is still a label map
+    nib.save(nib.Nifti1Image(labels, np.eye(4)), str(tmp_path / "float_labels.nii.gz"))
+    with pytest.raises(BadInput, match=r"looks like a label map \(values 0\.0, 2\.0, 5\.0\)"):
+        open_sequence(tmp_path / "float_labels.nii.gz").frame(0)
 
 
 def test_a_series_with_axes_of_length_one_and_a_two_valued_mask_read_as_masks(tmp_path):

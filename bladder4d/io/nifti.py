@@ -157,6 +157,13 @@ class Sequence:
         # in a few voxels counts, and a 400-frame sequence pays milliseconds a frame)
         low, high = data.min(), data.max()
         several = bool(((data != low) & (data != high)).any())
+        if (several and np.issubdtype(data.dtype, np.floating) and (low < 0 or high > 1)
+                and not np.array_equal(data, np.round(data))):
+            # neither a mask, a probability map nor a label map stored as floats
+            raise BadInput(
+                f"{self.name}: frame {t} holds continuous values from {low:g} to {high:g} "
+                "(an image or a distance map?): give a mask (0 / 1), a probability map in "
+                "[0, 1] (inside above input.threshold) or a label map (integers, --label N)")
         if several and (np.issubdtype(data.dtype, np.integer) or high > 1):
             values = np.unique(data)  # for the message only
             shown = ", ".join(str(v) for v in values[:8]) + (" ..." if len(values) > 8 else "")
