@@ -135,6 +135,11 @@ def test_a_label_map_is_recognised_by_every_voxel(tmp_path):
     nib.save(nib.Nifti1Image(distance.astype(np.float32), np.eye(4)), str(tmp_path / "d.nii.gz"))
     with pytest.raises(BadInput, match=r"continuous values from -8 to 17\.98.*distance map"):
         open_sequence(tmp_path / "d.nii.gz").frame(0)
+    # a mask resampled with a spline rings a little beyond [0, 1]: still a mask
+    ringing = np.where(big > 0, 1.0, 0.0).astype(np.float32)
+    ringing[19, 20:100, 20:100], ringing[20, 20:100, 20:100] = -0.08, 1.07
+    nib.save(nib.Nifti1Image(ringing, np.eye(4)), str(tmp_path / "ringing.nii.gz"))
+    assert open_sequence(tmp_path / "ringing.nii.gz").frame(0).sum() == 80**3
     labels = np.where(big > 0, 2.0, 0.0).astype(np.float32)
     labels[51, 51, 51] = 5.0  # a label map stored as floats is still a label map
     nib.save(nib.Nifti1Image(labels, np.eye(4)), str(tmp_path / "float_labels.nii.gz"))

@@ -30,6 +30,9 @@ _SPACE_UNITS_MM = {"meter": 1e3, "mm": 1.0, "micron": 1e-3}
 # voxel sides (mm) outside this range are named in a warning: a header's unit is wrong there
 # more often than an image is made of such voxels
 PLAUSIBLE_VOXEL_MM = (0.01, 50.0)
+# a mask resampled with a spline overshoots [0, 1] by a few tenths (ringing at its edge): read
+# as a probability map; continuous values beyond this are an image or a distance map
+MASK_OVERSHOOT = 0.5
 
 
 def subgrid_affine(affine: np.ndarray, start) -> np.ndarray:
@@ -157,14 +160,15 @@ class Sequence:
         # in a few voxels counts, and a 400-frame sequence pays milliseconds a frame)
         low, high = data.min(), data.max()
         several = bool(((data != low) & (data != high)).any())
-        if (several and np.issubdtype(data.dtype, np.floating) and (low < 0 or high > 1)
-                and not np.array_equal(data, np.round(data))):
+        continuous = (several and np.issubdtype(data.dtype, np.floating)
+                      and (low < 0 or high > 1) and not np.array_equal(data, np.round(data)))
+        if continuous and (low < -MASK_OVERSHOOT or high > 1 + MASK_OVERSHOOT):
             # neither a mask, a probability map nor a label map stored as floats
             raise BadInput(
                 f"{self.name}: frame {t} holds continuous values from {low:g} to {high:g} "
                 "(an image or a distance map?): give a mask (0 / 1), a probability map in "
                 "[0, 1] (inside above input.threshold) or a label map (integers, --label N)")
-        if several and (np.issubdtype(data.dtype, np.integer) or high > 1):
+        if several and not continuous and (np.issubdtype(data.dtype, np.integer) or high > 1):
             values = np.unique(data)  # for the message only
             shown = ", ".join(str(v) for v in values[:8]) + (" ..." if len(values) > 8 else "")
             raise BadInput(
