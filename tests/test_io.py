@@ -135,6 +135,11 @@ def test_a_label_map_is_recognised_by_every_voxel(tmp_path):
     nib.save(nib.Nifti1Image(distance.astype(np.float32), np.eye(4)), str(tmp_path / "d.nii.gz"))
     with pytest.raises(BadInput, match=r"continuous values from -8 to 17\.98.*distance map"):
         open_sequence(tmp_path / "d.nii.gz").frame(0)
+    # an MRI image given by mistake: its intensities are no label map
+    image = np.random.default_rng(0).integers(0, 4000, size=(30, 30, 30)).astype(np.uint16)
+    nib.save(nib.Nifti1Image(image, np.eye(4)), str(tmp_path / "image.nii.gz"))
+    with pytest.raises(BadInput, match=r"distinct values from 0 to 399\d \(an image"):
+        open_sequence(tmp_path / "image.nii.gz").frame(0)
     # a mask resampled with a spline rings a little beyond [0, 1]: still a mask
     ringing = np.where(big > 0, 1.0, 0.0).astype(np.float32)
     ringing[19, 20:100, 20:100], ringing[20, 20:100, 20:100] = -0.08, 1.07

@@ -33,6 +33,8 @@ PLAUSIBLE_VOXEL_MM = (0.01, 50.0)
 # a mask resampled with a spline overshoots [0, 1] by a few tenths (ringing at its edge): read
 # as a probability map; continuous values beyond this are an image or a distance map
 MASK_OVERSHOOT = 0.5
+# more distinct values than a label map of a body's organs has: an image's intensities
+MAX_LABELS = 1000
 
 
 def subgrid_affine(affine: np.ndarray, start) -> np.ndarray:
@@ -170,6 +172,11 @@ class Sequence:
                 "[0, 1] (inside above input.threshold) or a label map (integers, --label N)")
         if several and not continuous and (np.issubdtype(data.dtype, np.integer) or high > 1):
             values = np.unique(data)  # for the message only
+            if len(values) > MAX_LABELS:  # an image's intensities, not organs
+                raise BadInput(
+                    f"{self.name}: frame {t} holds {len(values)} distinct values from {low:g} "
+                    f"to {high:g} (an image, not a segmentation?): give the organ's mask, or "
+                    "a label map with --label N")
             shown = ", ".join(str(v) for v in values[:8]) + (" ..." if len(values) > 8 else "")
             raise BadInput(
                 f"{self.name}: frame {t} looks like a label map (values {shown}); "
