@@ -41,7 +41,10 @@ def main() -> None:
                    "boundary (correlation length: phantom.jitter_length).")
 @click.option("--seed", type=int, default=None, help="Random seed of the noise.")
 @click.option("--from", "source", type=click.Path(path_type=Path), default=None,
-              help="Move this organ mask (frame 0; --label of a label map) instead.")
+              help="Move this organ mask (its --source-frame; --label of a label map) "
+                   "instead.")
+@click.option("--source-frame", type=click.IntRange(0), default=0, show_default=True,
+              help="The frame of --from's sequence to move.")
 @click.option("--motion", type=click.Choice(list(phantom_mod.MOTIONS)), default="breathing",
               show_default=True, help="Known motion of --from (README: the presets).")
 @click.option("--label", type=int, default=None, help="Organ label of --from's label map.")
@@ -51,7 +54,7 @@ def main() -> None:
                    "fall on the organ changes how well its motion can be tracked.")
 @common
 def phantom(destination, truth, frames, period, shape, voxel_size, noise, jitter, seed, source,
-            motion, label, grid_offset, config_path, output, **_):
+            source_frame, motion, label, grid_offset, config_path, output, **_):
     """Write a 4D mask sequence with known motion (OUTPUT.nii.gz) and its truth file.
 
     By default a synthetic bladder-like organ; with --from, your own organ mask moved by a
@@ -65,7 +68,9 @@ def phantom(destination, truth, frames, period, shape, voxel_size, noise, jitter
     if not str(target).endswith((".nii", ".nii.gz")):
         raise click.BadParameter("must end in .nii or .nii.gz", param_hint="OUTPUT")
     truth = truth or default_output(target, "_truth.h5")
-    return pipeline.make_phantom(target, truth, cfg, source, motion, label)
+    if source_frame and source is None:
+        raise click.UsageError("--source-frame is a frame of --from MASK")
+    return pipeline.make_phantom(target, truth, cfg, source, motion, label, source_frame)
 
 
 @main.command()

@@ -201,6 +201,22 @@ def test_phantom_from_a_users_mask_on_the_command_line(tmp_path):
                                     str(tmp_path / "missing.nii.gz")])
     assert bad.exit_code == 1 and "file not found" in bad.output
     assert not (tmp_path / "x.nii.gz").exists()
+    # another frame of a sequence: the organ moved is that frame's (at rest in frame 0)
+    chosen = CliRunner().invoke(main, ["phantom", str(tmp_path / "from2.nii.gz"), "--from",
+                                       str(tmp_path / "seq.nii.gz"), "--source-frame", "2",
+                                       "--motion", "still", "--frames", "2", "-q"])
+    assert chosen.exit_code == 0, chosen.output
+    moved = open_sequence(tmp_path / "from2.nii.gz")  # cropped to the organ's reach
+
+    def voxels_mm(sequence, t):
+        return sequence.world(np.argwhere(sequence.frame(t)).astype(float))
+
+    assert moved.frame(0).sum() == seq.frame(2).sum()
+    assert np.allclose(voxels_mm(moved, 0).mean(0), voxels_mm(seq, 2).mean(0))
+    assert not np.allclose(voxels_mm(seq, 0).mean(0), voxels_mm(seq, 2).mean(0), atol=1.0)
+    beyond = CliRunner().invoke(main, ["phantom", str(tmp_path / "y.nii.gz"), "--from",
+                                       str(tmp_path / "seq.nii.gz"), "--source-frame", "3"])
+    assert beyond.exit_code == 1 and "frame 3: the sequence has 3" in beyond.output
 
 
 def test_an_organ_too_small_for_its_motion_is_refused_not_lost_from_its_frames(tmp_path):

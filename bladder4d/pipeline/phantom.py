@@ -43,11 +43,11 @@ def check_organ_kept(frames: np.ndarray, motion: phantom_mod.Motion, mask_voxels
 
 
 def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = None,
-                 motion: str = "breathing", label: int | None = None) -> dict:
+                 motion: str = "breathing", label: int | None = None, frame: int = 0) -> dict:
     """Write a phantom 4D NIfTI and its ground-truth motion file.
 
     Without ``source``: the analytic bladder-like phantom of ``[phantom]``. With ``source`` (a
-    mask, frame 0 of it, or ``label`` of a label map): that organ moved by the ``motion``
+    mask, its ``frame``, or ``label`` of a label map): that organ moved by the ``motion``
     preset of :data:`bladder4d.phantom.MOTIONS`, on the source's own grid (cropped to the
     organ's reach), for ``[phantom]`` frames and period. Both get the segmentation noise of
     ``[phantom]`` (``jitter`` mm of smooth boundary offset, ``noise`` voxel flips); the
@@ -69,7 +69,9 @@ def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = 
         if motion not in phantom_mod.MOTIONS:
             raise BadInput(f"--motion {motion}: choose from {', '.join(phantom_mod.MOTIONS)}")
         seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
-        solid, _, _ = organ_of_frame(seq, config, 0, source)
+        if not 0 <= frame < seq.n_frames:
+            raise BadInput(f"{source}: frame {frame}: the sequence has {seq.n_frames}")
+        solid, _, _ = organ_of_frame(seq, config, frame, source)
         if not p["grid_offset"] and (finer_split(seq.spacing, phantom_mod.THICK_SLICES) > 1).any():
             # said before the frames are drawn (minutes for a large organ): frame 0 then
             # gives the mask back, whose contour is the source's own, without the resampling

@@ -38,8 +38,8 @@ SELF_CHECK_SCORES = ("vertex_error_worst_frame_mean_mm", "vertex_error_max_mm",
 
 
 def self_check(source: Path, outdir: Path, config: dict, label: int | None, motion: str,
-               force: bool, progress: bool = True) -> dict:
-    """How well tracking works on this anatomy and grid, into ``outdir``/self_check: frame 0
+               force: bool, progress: bool = True, frame: int = 0) -> dict:
+    """How well tracking works on this anatomy and grid, into ``outdir``/self_check: ``frame``
     of ``source`` moved by the known ``motion`` preset over :data:`SELF_CHECK_FRAMES` frames
     on the source's own grid (`phantom --from`; on thick slices, unless ``[phantom]
     grid_offset`` says otherwise, moved by :data:`SELF_CHECK_OFFSET` of a voxel, where a
@@ -56,17 +56,18 @@ def self_check(source: Path, outdir: Path, config: dict, label: int | None, moti
     short = {**config, "phantom": {**config["phantom"], "frames": SELF_CHECK_FRAMES,
                                    "period": SELF_CHECK_PERIOD, "grid_offset": offset}}
     folder.mkdir(exist_ok=True)
-    log.info("--self-check %s: frame 0 moved by the known motion, tracked into %s", motion,
-             folder)
+    log.info("--self-check %s: frame %d moved by the known motion, tracked into %s", motion,
+             frame, folder)
     try:
         # the same seed, the same bytes: the stages below are skipped when up to date
-        make_phantom(sequence, truth, short, source=source, motion=motion, label=label)
+        make_phantom(sequence, truth, short, source=source, motion=motion, label=label,
+                     frame=frame)
         run_all(sequence, folder, config, None, force, progress, truth)
         scores = score_stage(folder / "track.h5", truth, None)
     except (BadInput, RunFailed) as exc:
         log.warning("--self-check %s: %s", motion, exc)
         return {"motion": motion, "error": str(exc)}
-    return {"motion": motion, "frame": 0, "frames": SELF_CHECK_FRAMES, "grid_offset": offset,
+    return {"motion": motion, "frame": frame, "frames": SELF_CHECK_FRAMES, "grid_offset": offset,
             **{k: scores[k] for k in SELF_CHECK_SCORES if k in scores}}
 
 
@@ -118,8 +119,9 @@ def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: 
     if not fresh(feat_h5, "features", [source, track_h5]):
         feature_stage(source, feat_h5, config, track_h5, None, None, None, label, "cpu", progress,
                       resume=True, strict_resume=False)  # and its checkpoint, as the track's
-    checked = (self_check(source, outdir, config, label, check_motion, force, progress)
-               if check_motion is not None else None)
+    # of the frame meshed, the first tracked
+    checked = (self_check(source, outdir, config, label, check_motion, force, progress,
+                          frame=frames[0]) if check_motion is not None else None)
     summary = correlate_stage([feat_h5], outdir / "correlate", "geodesic",
                               config["correlate"]["reference"], config["correlate"]["ring"],
                               truth=truth, self_check=checked)
