@@ -1,3 +1,5 @@
+import shutil
+
 import numpy as np
 import pytest
 from PIL import Image
@@ -140,3 +142,23 @@ def test_the_reference_frame_correlates_to_exactly_one():
         r = pearson_over_time(maps, reference=2)
         assert r[2] == 1.0
         assert np.allclose(r, [np.corrcoef(m, maps[2])[0, 1] for m in maps], atol=1e-12)
+
+
+def test_an_organ_of_constant_volume_gets_no_volume_phase_but_its_least_correlated_frame(
+        tracked, tmp_path):
+    import h5py
+
+    out = tracked[0]
+    features = tmp_path / "features.h5"
+    shutil.copy(out / "features.h5", features)
+    with h5py.File(features, "r+") as fh:  # a bladder pressed into another shape: volume kept
+        volume = fh["mask_volume"][()]
+        wobble = np.random.default_rng(3).normal(scale=1e-3 * volume[0], size=len(volume))
+        fh["mask_volume"][...] = volume[0] + wobble
+    summary = correlate_stage([features], tmp_path / "corr", "geodesic", 0, 1)
+    r = read_stage(tmp_path / "corr" / "correlation.h5", "correlation")["correlation/geodesic"]
+    assert summary["phases"] == {"rest": 0, "lowest correlation": int(np.argmin(r))}
+    assert summary["phases_left_out"] == {"max inspiration": "within the volume's noise",
+                                          "max expiration": "within the volume's noise"}
+    page = (tmp_path / "corr" / "report.html").read_text()
+    assert "no max inspiration or max expiration" in page and "lowest correlation: frame" in page
