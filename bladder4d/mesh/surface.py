@@ -227,6 +227,12 @@ def finer_split(spacing: np.ndarray, max_ratio: float) -> np.ndarray:
                     np.ceil(spacing / spacing.min() - 1e-9), 1).astype(int)
 
 
+def has_thick_slices(spacing: np.ndarray, max_ratio: float) -> bool:
+    """Whether :func:`finer_split` splits any axis of voxels of ``spacing`` mm: one longer
+    than ``max_ratio`` times the smallest (thick slices)."""
+    return bool((finer_split(spacing, max_ratio) > 1).any())
+
+
 def _linear_along(values: np.ndarray, axis: int, k: int) -> np.ndarray:
     """``values`` linearly interpolated at ``k`` finer centres per voxel along ``axis``
     (index i + (j + 0.5) / k - 0.5, j = 0 .. k - 1; the edge values held beyond the first and

@@ -12,7 +12,7 @@ from bladder4d import phantom as phantom_mod
 from bladder4d.errors import BadInput
 from bladder4d.io import atomic_path, open_sequence, write_stage
 from bladder4d.io.nifti import mask_digest
-from bladder4d.mesh.surface import finer_split
+from bladder4d.mesh.surface import has_thick_slices
 from bladder4d.pipeline.common import check_outputs
 from bladder4d.pipeline.mesh import organ_of_frame
 
@@ -72,7 +72,7 @@ def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = 
         if not 0 <= frame < seq.n_frames:
             raise BadInput(f"{source}: frame {frame}: the sequence has {seq.n_frames}")
         solid, _, _ = organ_of_frame(seq, config, frame, source)
-        if not p["grid_offset"] and (finer_split(seq.spacing, phantom_mod.THICK_SLICES) > 1).any():
+        if not p["grid_offset"] and has_thick_slices(seq.spacing, phantom_mod.THICK_SLICES):
             # said before the frames are drawn (minutes for a large organ): frame 0 then
             # gives the mask back, whose contour is the source's own, without the resampling
             # that every later frame, and every frame of a real scan, goes through

@@ -14,7 +14,7 @@ from bladder4d.io.atomic import (
 )
 from bladder4d.io.nifti import frame_range
 from bladder4d.io.stagefile import sha256
-from bladder4d.mesh.surface import finer_split
+from bladder4d.mesh.surface import has_thick_slices
 from bladder4d.phantom import MOTIONS, THICK_SLICES
 from bladder4d.pipeline.common import check_outputs
 from bladder4d.pipeline.correlate import correlate_stage
@@ -51,7 +51,7 @@ def self_check(source: Path, outdir: Path, config: dict, label: int | None, moti
     folder = outdir / "self_check"
     sequence, truth = folder / "seq.nii.gz", folder / "seq_truth.h5"
     spacing = open_sequence(source, label=label, threshold=config["input"]["threshold"]).spacing
-    thick = bool((finer_split(spacing, THICK_SLICES) > 1).any())
+    thick = has_thick_slices(spacing, THICK_SLICES)
     offset = config["phantom"]["grid_offset"] or (SELF_CHECK_OFFSET if thick else 0.0)
     short = {**config, "phantom": {**config["phantom"], "frames": SELF_CHECK_FRAMES,
                                    "period": SELF_CHECK_PERIOD, "grid_offset": offset}}

@@ -15,7 +15,12 @@ from bladder4d.geometry import SMALL_ORGAN_VOXELS, TriangleSurface, voxels_acros
 from bladder4d.io.nifti import Sequence, voxel_sizes
 from bladder4d.mesh import QuadMesh, inverted_faces
 from bladder4d.mesh.quadmesh import vertex_normals
-from bladder4d.mesh.surface import border_voxels, finer_grid, finer_split, solid_surface
+from bladder4d.mesh.surface import (
+    border_voxels,
+    finer_grid,
+    has_thick_slices,
+    solid_surface,
+)
 from bladder4d.mesh.topology import organ_surface, repaired_as
 from bladder4d.tracking.attachments import Target
 from bladder4d.tracking.register import grid_control_points, register, spread_vertices
@@ -256,7 +261,7 @@ class _FrameTargets:
         self.cells = [scales["attachment_cell_mm"] * f for f in levels]
         self.sigma = contour_smoothing(seq.spacing, voxels=contour_smoothing_voxels,
                                        attachment_width_mm=scales["attachment_width_mm"])
-        self.thick = bool((finer_split(seq.spacing, resample_ratio) > 1).any())
+        self.thick = has_thick_slices(seq.spacing, resample_ratio)
         # the cleaned frame's surface serves as its contour unless the contour differs from it
         self.own_contour = (contour_step_voxels != 1
                             or bool(np.any(self.sigma > smoothing_mm / seq.spacing)))
