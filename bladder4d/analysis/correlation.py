@@ -37,6 +37,10 @@ def stable_and_deforming(maps: np.ndarray) -> tuple[int, int]:
     return int(np.nanargmin(var)), int(np.nanargmax(var))
 
 
+# why :func:`breathing_phases` leaves a phase out
+AT_REST, IN_NOISE = "at the rest frame", "within the volume's noise"
+
+
 def volume_noise(volume: np.ndarray) -> float:
     """The frame-to-frame noise of a volume curve (T,), in its units: a robust standard
     deviation from its second differences (1.4826 median |d2 V| / sqrt 6, which is sigma for
@@ -56,8 +60,8 @@ def breathing_phases(volume: np.ndarray, reference: int = 0
     the ``reference`` frame's by more than noise alone would make it: sigma (2 + sqrt(2 ln
     T)) for the volume's frame-to-frame noise sigma (:func:`volume_noise`), the reference's
     own noise plus the most that T frames of noise reach. Returns (phases, {name: why} for
-    those left out: "at the rest frame" when the extreme is the reference itself, whose
-    difference to itself shows nothing, or "within the volume's noise": an organ of nearly
+    those left out: :data:`AT_REST` when the extreme is the reference itself, whose
+    difference to itself shows nothing, or :data:`IN_NOISE`: an organ of nearly
     constant volume, such as a bladder pressed into another shape, or one that only
     moves)."""
     volume = np.asarray(volume, dtype=np.float64)
@@ -66,7 +70,7 @@ def breathing_phases(volume: np.ndarray, reference: int = 0
     found = {"max inspiration": int(np.argmin(volume)), "max expiration": int(np.argmax(volume))}
     reach = 2.0 + np.sqrt(2.0 * np.log(len(volume)))
     floor = max(reach * volume_noise(volume), 1e-9 * max(abs(volume).max(), 1.0))
-    left_out = {name: "at the rest frame" if t == reference else "within the volume's noise"
+    left_out = {name: AT_REST if t == reference else IN_NOISE
                 for name, t in found.items()
                 if t == reference or abs(volume[t] - volume[reference]) <= floor}
     return {name: t for name, t in found.items() if name not in left_out}, left_out

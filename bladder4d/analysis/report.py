@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from bladder4d import __version__
+from bladder4d.analysis.correlation import AT_REST, IN_NOISE
 from bladder4d.geometry import SMALL_ORGAN_VOXELS, voxels_across
 from bladder4d.io import atomic_path
 
@@ -113,8 +114,8 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
              f"{_when(times, unit, summary['min_correlation_frame'])}")]
     phase_text = "; ".join(f"{name}: {_when(times, unit, t)}" for name, t in phases.items())
     left_out = summary.get("phases_left_out") or {}
-    at_rest = [name for name, why in left_out.items() if why == "at the rest frame"]
-    in_noise = [name for name, why in left_out.items() if why != "at the rest frame"]
+    at_rest = [name for name, why in left_out.items() if why == AT_REST]
+    in_noise = [name for name, why in left_out.items() if why == IN_NOISE]
     if at_rest:
         phase_text += f"; the rest frame is also the {' and '.join(at_rest)}"
     if in_noise:
