@@ -55,8 +55,11 @@ class TriangleSurface:
     def __init__(self, vertices: np.ndarray, triangles: np.ndarray, k: int = 12):
         self.vertices = np.asarray(vertices, dtype=np.float64)
         self.triangles = np.asarray(triangles, dtype=np.int64)
-        self.corners = self.vertices[self.triangles]  # (F, 3, 3)
-        self.tree = cKDTree(self.corners.mean(axis=1))
+        v, t = self.vertices, self.triangles
+        # an unbalanced tree builds in half the time of a balanced one on a contour's 10^5
+        # centroids, and the queries (a mesh's vertices) are few
+        self.tree = cKDTree((v[t[:, 0]] + v[t[:, 1]] + v[t[:, 2]]) / 3, balanced_tree=False,
+                            compact_nodes=False)
         self.k = min(k, len(self.triangles))
 
     def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -70,7 +73,7 @@ class TriangleSurface:
         idx = idx.reshape(len(points), -1)
         rep = np.repeat(points, idx.shape[1], axis=0)
         # trimesh's vectorised closest point of paired triangles
-        cp = trimesh.triangles.closest_point(self.corners[idx.ravel()], rep)
+        cp = trimesh.triangles.closest_point(self.vertices[self.triangles[idx.ravel()]], rep)
         dist = np.linalg.norm(rep - cp, axis=1).reshape(idx.shape)
         best = dist.argmin(axis=1)
         rows = np.arange(len(points))

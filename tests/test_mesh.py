@@ -582,3 +582,34 @@ def test_the_finer_grids_read_the_exact_depth_only_where_the_interpolation_needs
         expected = min(dist.min() * (1 - 0.5 / np.sqrt((t**2).sum())) for t in tied)
         assert abs(signed[tuple(voxel)]) == pytest.approx(expected, abs=1e-9)
         assert (signed[tuple(voxel)] > 0) == part[tuple(voxel)]
+
+
+def test_marching_cubes_keeps_its_degenerate_triangles_out_on_every_field():
+    """The surface equals skimage's with degenerate triangles removed: on a smooth field (no
+    voxel at the level itself, where none can arise, so the removal is skipped) and on a
+    field with voxels exactly at the level (where it is run)."""
+    from scipy import ndimage
+    from skimage.measure import marching_cubes
+
+    from bladder4d.geometry import signed_volume
+    from bladder4d.mesh.surface import solid_surface
+
+    rng = np.random.default_rng(2)
+    smooth = ndimage.gaussian_filter((rng.random((24, 22, 20)) > 0.5).astype(np.float32), 2.0)
+    smooth = (smooth - smooth.min()) / (smooth.max() - smooth.min())
+    stepped = np.round(smooth * 4) / 4  # a quarter of its voxels or so exactly at 0.5
+    assert not (smooth == 0.5).any() and (stepped == 0.5).sum() > 100
+    kept_v, kept_f, *_ = marching_cubes(np.pad(stepped, 2), 0.5, allow_degenerate=True)
+    assert len(kept_f) > len(marching_cubes(np.pad(stepped, 2), 0.5,
+                                            allow_degenerate=False)[1])  # some to remove
+    for field in (smooth, stepped):
+        verts, faces = solid_surface(field, np.eye(4))
+        pad = 2
+        expected_v, expected_f, *_ = marching_cubes(np.pad(field.astype(np.float32), pad), 0.5,
+                                                   allow_degenerate=False)
+        assert len(verts) == len(expected_v) and len(faces) == len(expected_f)
+        corners = verts[faces]
+        areas = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0],
+                                        corners[:, 2] - corners[:, 0]), axis=1)
+        assert areas.min() > 0
+        assert abs(signed_volume(verts, faces)) > 0

@@ -125,7 +125,12 @@ def solid_surface(
     solid = np.pad(solid[box].astype(np.float32), pad)
     if sigma.max() > 0:
         solid = ndimage.gaussian_filter(solid, sigma)
-    verts, faces, _, _ = marching_cubes(solid, 0.5, step_size=step, allow_degenerate=False)
+    # degenerate triangles arise only where a voxel's value is the level itself (vertices of
+    # several edges then meet at its centre); without one, skimage's removal of them (half
+    # the time of marching cubes on an organ's box) has nothing to remove: same output
+    degenerate = bool(np.any(solid == 0.5))
+    verts, faces, _, _ = marching_cubes(solid, 0.5, step_size=step,
+                                        allow_degenerate=not degenerate)
     world = apply_affine(affine, verts - pad + [b.start for b in box])
     faces = faces.astype(np.int64)
     if signed_volume(world, faces) < 0:
