@@ -78,22 +78,24 @@ def _geodesic_backward(q, mu, x, k, w, a, b, r, g_t_c, s):
     R = ``r`` the factor of the derivative of G = K(x, q) (G * (c mu^T) for the cotangent c of
     dx; the Jacobians of :class:`JacobianRHS` add their own term to it), ``g_t_c`` = G^T c,
     s = 1 / sigma^2. Each (M, N) and (N, N) matrix is read by as few products as can be (one
-    with [t, 1] gives M t and the row sums together): the passes over those matrices, not
-    the arithmetic, are the time."""
+    with [t, 1] gives M t and the row sums together), and a sum X + X^T is never formed: its
+    product is X t + X^T t, the second a transposed product, which a CPU's GEMM runs as fast
+    as a plain one. The passes over those matrices, not the arithmetic, are the time."""
     s2 = 2 * s
-    d = (b * q).sum(1, keepdim=True) - b @ q.T          # D_ij = b_i.q_i - b_i.q_j
+    # D_ij = b_i.q_i - b_i.q_j in one pass
+    d = torch.addmm((b * q).sum(1, keepdim=True), b, q.T, alpha=-1.0)
     kd = k * d
-    grad_mu = symmetric_matmul(k, a) + s2 * symmetric_matmul(kd + kd.T, mu) + g_t_c
-    p = k * (a @ mu.T)
-    wd = w * d
-    sym = p + p.T + s2 * (wd + wd.T)
+    grad_mu = (symmetric_matmul(k, a) + s2 * (thin_matmul(kd, mu) + thin_matmul(kd.T, mu))
+               + g_t_c)
+    # S = X + X^T with X = P + 2s W*D, P = K * (a mu^T)
+    half = torch.addcmul(k * (a @ mu.T), w, d, value=s2)
     w_b = symmetric_matmul(w, _with_ones(b))            # W b and W 1
-    sym_q = symmetric_matmul(sym, _with_ones(q))
+    with_ones_q = _with_ones(q)
+    sym_q = thin_matmul(half, with_ones_q) + thin_matmul(half.T, with_ones_q)
     r_t_x = thin_matmul(r.T, _with_ones(x))             # R^T x and R^T 1
-    r_q = thin_matmul(r, _with_ones(q))                 # R q and R 1
-    grad_q = (s2 * (w_b[:, 3:] * b - w_b[:, :3])
-              - s2 * (sym_q[:, 3:] * q - sym_q[:, :3])
-              + s2 * (r_t_x[:, :3] - r_t_x[:, 3:] * q))
+    r_q = thin_matmul(r, with_ones_q)                   # R q and R 1
+    grad_q = s2 * (w_b[:, 3:] * b - w_b[:, :3] - sym_q[:, 3:] * q + sym_q[:, :3]
+                   + r_t_x[:, :3] - r_t_x[:, 3:] * q)
     grad_x = -s2 * (r_q[:, 3:] * x - r_q[:, :3])
     return grad_q, grad_mu, grad_x
 
