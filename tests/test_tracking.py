@@ -908,9 +908,10 @@ def test_segments_in_worker_processes_give_the_results_of_one_process(phantom_fi
     assert list(b["frames"]) == [0, 1, 2, 3, 4]
     assert np.array_equal(a["trajectories"], b["trajectories"])
     assert np.array_equal(a["momenta"], b["momenta"]) and a["momenta"].shape[0] == 5
-    # the momenta live at the vertices named in the file (all of a mesh this coarse)
+    # the momenta live at the vertices named in the file (the cap's count of them)
     assert np.array_equal(a["control_vertices"], b["control_vertices"])
-    assert a["momenta"].shape[1] == len(a["control_vertices"]) == a["trajectories"].shape[1]
+    assert a["momenta"].shape[1] == len(a["control_vertices"]) == min(
+        cfg["track"]["max_controls"], a["trajectories"].shape[1])
     assert np.abs(a["trajectories"][3] - a["trajectories"][0]).max() > 0.1  # it moved
 
     # a checkpoint with frames 0, 3 and 4 (the second segment finished first)
@@ -1064,8 +1065,8 @@ def test_spread_vertices_cover_the_mesh_evenly():
 
 
 def test_a_fine_mesh_tracks_with_a_subset_of_its_vertices_as_controls(phantom_files):
-    """A fine mesh (about 1,000 vertices) of the phantom tracked with momenta on 400 of its
-    vertices (the default cap) and on every vertex: the same vertex error against the known
+    """A fine mesh (about 1,000 vertices) of the phantom tracked with momenta on the default
+    cap of its vertices (150) and on every vertex: the same vertex error against the known
     motion within 0.05 mm, within the phantom's goal."""
     from bladder4d import config
     from bladder4d.config import track_options
@@ -1080,13 +1081,14 @@ def test_a_fine_mesh_tracks_with_a_subset_of_its_vertices_as_controls(phantom_fi
     motion = Motion.from_arrays(read_stage(truth_path, "phantom_truth").data)
     frames = [0, 1, 2, 3]  # to the breathing cycle's peak
     errors, controls = {}, {}
-    for most in (400, 10_000):
+    cap = config.load()["track"]["max_controls"]
+    for most in (cap, 10_000):
         options = {**track_options(config.load()), "max_controls": most}
         del options["temporal_smoothing"]  # track_sequence's, after every frame
         state = track_frames(seq, mesh, frames, **options).ordered()
         truth = np.stack([motion.forward(mesh.vertices, t) for t in frames])
         errors[most] = np.linalg.norm(state.positions - truth, axis=-1).mean(1).max()
         controls[most] = len(state.control_vertices)
-    assert controls[400] == 400 and controls[10_000] == len(mesh.vertices) > 800
-    assert abs(errors[400] - errors[10_000]) < 0.05
-    assert errors[400] < 0.5
+    assert controls[cap] == cap and controls[10_000] == len(mesh.vertices) > 800
+    assert abs(errors[cap] - errors[10_000]) < 0.05
+    assert errors[cap] < 0.5

@@ -346,7 +346,7 @@ def track_frames(
     unseen_rotation: float = 0.075,
     regularity: float = 3e-2,
     controls: str = "vertices",
-    max_controls: int = 400,
+    max_controls: int = 150,
     control_spacing_mm: float = 8.0,
     mode: str = "anchored",
     contour_step_voxels: int = 1,
@@ -454,8 +454,9 @@ def track_frames(
 
     # the vertices that carry the momenta: all of a mesh of up to max_controls (the paper's
     # flow), else that many spread over it. A registration's cost grows with the square of
-    # the control points, and on a fine mesh neighbours far closer than a kernel width add
-    # unknowns, not detail (docs/choices.md)
+    # the control points, and neighbours far closer than a kernel width (3.5 edges) add
+    # unknowns, not detail: the default 150 of a 342-vertex mesh lie about 1.5 edges apart
+    # (docs/choices.md)
     state.control_vertices = (spread_vertices(mesh.vertices, max_controls)
                               if controls == "vertices" else None)
     chosen = state.control_vertices if len(mesh.vertices) > max_controls else None
