@@ -599,14 +599,12 @@ def test_marching_cubes_keeps_its_degenerate_triangles_out_on_every_field():
     smooth = (smooth - smooth.min()) / (smooth.max() - smooth.min())
     stepped = np.round(smooth * 4) / 4  # a quarter of its voxels or so exactly at 0.5
     assert not (smooth == 0.5).any() and (stepped == 0.5).sum() > 100
-    kept_v, kept_f, *_ = marching_cubes(np.pad(stepped, 2), 0.5, allow_degenerate=True)
-    assert len(kept_f) > len(marching_cubes(np.pad(stepped, 2), 0.5,
-                                            allow_degenerate=False)[1])  # some to remove
     for field in (smooth, stepped):
+        padded = np.pad(field.astype(np.float32), 2)  # solid_surface's pad without smoothing
+        expected_v, expected_f, *_ = marching_cubes(padded, 0.5, allow_degenerate=False)
+        if field is stepped:  # there are some to remove
+            assert len(marching_cubes(padded, 0.5, allow_degenerate=True)[1]) > len(expected_f)
         verts, faces = solid_surface(field, np.eye(4))
-        pad = 2
-        expected_v, expected_f, *_ = marching_cubes(np.pad(field.astype(np.float32), pad), 0.5,
-                                                   allow_degenerate=False)
         assert len(verts) == len(expected_v) and len(faces) == len(expected_f)
         corners = verts[faces]
         areas = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0],
