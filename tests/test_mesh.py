@@ -147,6 +147,34 @@ def test_a_coarse_guide_gives_a_mesh_on_the_full_surface():
     assert record["surface_distance_max_mm"] < 0.05  # on the full surface, not the guide's
 
 
+def test_the_remesh_keeps_the_extraction_that_follows_the_organ_best():
+    """Of the valid extractions at neighbouring goals, the mesh kept is the one whose 95th
+    percentile of surface-to-mesh distance, over its mean edge, is the smallest."""
+    from bladder4d.geometry import TriangleSurface
+    from bladder4d.mesh import remesh
+
+    n = 64
+    g = np.indices((n, n, n)).astype(float) - (n - 1) / 2
+    # an elongated body with a lobe: extractions differ in how they follow the fold between
+    solid = (((g[0] / 26) ** 2 + (g[1] / 12) ** 2 + (g[2] / 12) ** 2 <= 1)
+             | ((g[0] - 10) ** 2 + (g[1] - 8) ** 2 + g[2] ** 2 <= 11**2))
+    verts, tris = mask_surface(solid, np.eye(4), 0.5)
+    surface = TriangleSurface(verts, tris)
+    found = remesh._extract(verts, tris, 342, 2, set(), other_goals=False, name="lobe",
+                            candidates=3)
+    assert len(found) == 3
+    scores = [remesh._relative_coverage(remesh.relax_on_surface(m, surface, 10), surface)
+              for m in found]
+    assert len(set(np.round(scores, 6))) == 3  # three different meshes to choose from
+    mesh, record = quad_remesh(verts, tris, vertices=342, candidates=3)
+    first, first_record = quad_remesh(verts, tris, vertices=342, candidates=1)
+    kept = record["surface_to_mesh_p95_mm"] / record["mean_edge_mm"]
+    assert kept == pytest.approx(min(scores), rel=1e-9) and kept < scores[0]
+    assert first_record["surface_to_mesh_p95_mm"] / first_record["mean_edge_mm"] == (
+        pytest.approx(scores[0], rel=1e-9))
+    assert mesh.is_closed_manifold and mesh.euler_characteristic == 2
+
+
 def test_bad_inputs(tmp_path):
     cfg = config.defaults()
     specks = np.zeros((20, 20, 20), np.uint8)

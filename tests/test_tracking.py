@@ -1015,20 +1015,27 @@ def test_segments_of_the_anchored_tracking():
 def test_a_wall_around_a_lumen_is_tracked_as_the_organ_it_bounds(tmp_path):
     """An open, porous shell (a hollow organ labelled by its wall): the mesh and every
     frame's target are the wall with its lumen filled, the breathing motion is tracked about
-    as well as that of the solid the wall bounds, and back to rest at the end of the cycle."""
+    as well as the same motion of the solid the wall bounds, and back to rest at the end of
+    the cycle."""
 
     from bladder4d import phantom
     from tests.conftest import quick_config
     from tests.test_mesh import _porous_shell
 
+    wall, solid = _porous_shell()
+    affine = np.diag([1.0, -1.0, 1.5, 1.0])
+    motion = phantom.organ_motion(solid, affine, "breathing", 5, 4)
+    # one mesh, the wall's, for both: which of Instant Meshes' extractions a surface gets
+    # changes the tracking error of an organ this small by up to ~0.1 mm (docs/choices.md)
+    mesh = tmp_path / "mesh.h5"
     worst = {}
-    for name, organ in zip(("wall", "solid"), _porous_shell(), strict=True):
-        affine = np.diag([1.0, -1.0, 1.5, 1.0])
-        motion = phantom.organ_motion(organ, affine, "breathing", 5, 4)
+    for name, organ in (("wall", wall), ("solid", solid)):
         frames, out_affine = phantom.moving_frames(organ, affine, motion)
         seq, _ = known_motion_files(tmp_path, frames, out_affine, motion, name,
                                     f"{name}_truth")
-        pipeline.track_stage(seq, tmp_path / f"{name}.h5", quick_config(), None, None, None,
+        if name == "wall":
+            pipeline.mesh_stage(seq, mesh, quick_config(), 0, None, None)
+        pipeline.track_stage(seq, tmp_path / f"{name}.h5", quick_config(), mesh, None, None,
                              False, False)
         stored = read_stage(tmp_path / f"{name}.h5", "track")
         if name == "wall":  # every frame's lumen filled

@@ -97,6 +97,29 @@ def relax_on_surface(mesh: QuadMesh, surface: TriangleSurface, iterations: int) 
 
 
 COVERAGE_POINTS = 5_000  # surface vertices (a fixed random subset) measured from the mesh
+# valid extractions compared by how closely they follow the organ (Instant Meshes' result
+# changes with a goal one vertex away, or a 1e-6 mm change of the surface)
+CANDIDATES = 3
+
+
+def surface_to_mesh(mesh: QuadMesh, surface: TriangleSurface) -> np.ndarray:
+    """Distances (mm) of the surface's vertices (at most :data:`COVERAGE_POINTS`, a fixed
+    random subset) from the quad mesh: how much of the organ the mesh follows."""
+    points = surface.vertices
+    if len(points) > COVERAGE_POINTS:
+        points = points[np.random.default_rng(0).choice(len(points), COVERAGE_POINTS,
+                                                        replace=False)]
+    # the mesh's triangles are large: more candidates than for the fine surface's queries
+    return TriangleSurface(mesh.vertices, quads_to_triangles(mesh.faces), k=16
+                           ).distance(points)
+
+
+def _relative_coverage(mesh: QuadMesh, surface: TriangleSurface) -> float:
+    """The 95th percentile of :func:`surface_to_mesh` over the mesh's mean edge: how closely
+    the mesh follows the surface for its size (more vertices follow any surface closer)."""
+    ends = mesh.vertices[mesh.edges]
+    edge = np.linalg.norm(ends[:, 0] - ends[:, 1], axis=-1).mean()
+    return float(np.percentile(surface_to_mesh(mesh, surface), 95) / edge)
 
 
 def quality(mesh: QuadMesh, surface: TriangleSurface) -> dict:
@@ -115,13 +138,7 @@ def quality(mesh: QuadMesh, surface: TriangleSurface) -> dict:
         angles.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
     lengths = np.linalg.norm(v - np.roll(v, -1, axis=1), axis=-1)
     dist = surface.distance(mesh.vertices)
-    points = surface.vertices
-    if len(points) > COVERAGE_POINTS:
-        points = points[np.random.default_rng(0).choice(len(points), COVERAGE_POINTS,
-                                                        replace=False)]
-    # the mesh's triangles are large: more candidates than for the fine surface's queries
-    coverage = TriangleSurface(mesh.vertices, quads_to_triangles(mesh.faces), k=16
-                               ).distance(points)
+    coverage = surface_to_mesh(mesh, surface)
     hist = np.bincount(mesh.valence)
     return {
         "vertices": int(len(mesh.vertices)),
@@ -169,6 +186,7 @@ def quad_remesh(
     other_goals: bool = True,
     guide: tuple[np.ndarray, np.ndarray] | None = None,
     measured_on: tuple[np.ndarray, np.ndarray] | None = None,
+    candidates: int = CANDIDATES,
 ) -> tuple[QuadMesh, dict]:
     """Pure-quad, closed, outward mesh of a closed triangle surface (world mm).
 
@@ -182,7 +200,9 @@ def quad_remesh(
     third as much (the frog's stomach on oblique 3 mm slices: 3.8 s instead of 9.5 s, 348
     vertices instead of 490). ``measured_on``: the surface (vertices, triangles) the quality
     record's distances are measured against (default: the surface meshed), e.g. the
-    unsmoothed marching-cubes surface of a mask. Returns the mesh and its quality record.
+    unsmoothed marching-cubes surface of a mask. ``candidates``: how many valid extractions
+    at neighbouring vertex goals are made; the one whose 95th-percentile distance from that
+    surface is smallest is kept. Returns the mesh and its quality record.
     Raises BadInput when no valid mesh comes out, after trying larger vertex goals too when
     ``other_goals``.
     """
@@ -194,14 +214,14 @@ def quad_remesh(
         log.warning("%s: remeshing to about %s vertices (Instant Meshes; a large mesh takes "
                     "a minute or more)", name, f"{vertices:,}")
     reached: set[int] = set()
-    best = None
+    found: list[QuadMesh] = []
     if guide is not None:
-        best = _extract(*guide, vertices, expected_chi, reached, other_goals=other_goals,
-                        name=name)
-    if best is None:
-        best = _extract(verts, tris, vertices, expected_chi, reached,
-                        other_goals=other_goals, name=name)
-    if best is None:
+        found = _extract(*guide, vertices, expected_chi, reached, other_goals=other_goals,
+                         name=name, candidates=candidates)
+    if not found:
+        found = _extract(verts, tris, vertices, expected_chi, reached,
+                         other_goals=other_goals, name=name, candidates=candidates)
+    if not found:
         seen = ", ".join(map(str, sorted(reached))) or "none closed and manifold"
         raise BadInput(f"{name}: Instant Meshes gave no closed manifold quad mesh with Euler "
                        f"characteristic {expected_chi} (reached: {seen}) at up to 3x the "
@@ -209,22 +229,30 @@ def quad_remesh(
                        "an edge (a vessel, a tail) need more vertices (`mesh --vertices`, "
                        "or mesh.vertices in a --config file for `run`), mesh.topology = "
                        "\"sphere\" removes handles, more mesh.smoothing removes thin parts")
-    mesh = relax_on_surface(best, surface, relax_iterations)
-    if mesh.signed_volume < 0:
-        mesh = QuadMesh(mesh.vertices, mesh.faces[:, ::-1].copy())
-    record = quality(mesh, surface if measured_on is None else TriangleSurface(*measured_on))
+    measured = surface if measured_on is None else TriangleSurface(*measured_on)
+    relaxed = []
+    for mesh in found:
+        mesh = relax_on_surface(mesh, surface, relax_iterations)
+        if mesh.signed_volume < 0:
+            mesh = QuadMesh(mesh.vertices, mesh.faces[:, ::-1].copy())
+        relaxed.append(mesh)
+    # extractions at neighbouring goals differ in where their singularities fall, and so in
+    # how closely they follow the organ's narrow parts: keep the one that follows it best
+    mesh = min(relaxed, key=lambda m: _relative_coverage(m, measured))
+    record = quality(mesh, measured)
     record["expected_euler_characteristic"] = int(expected_chi)
     record["seconds"] = time.perf_counter() - started
     return mesh, record
 
 
 def _extract(verts: np.ndarray, tris: np.ndarray, vertices: int, expected_chi: int,
-             reached: set[int], *, other_goals: bool, name: str) -> QuadMesh | None:
-    """A valid Instant Meshes extraction (closed, manifold, no valence-2 vertex, Euler
-    characteristic ``expected_chi``) of a triangle surface: the first within 10 % of
-    ``vertices``, else the last valid one of up to eight goals (then larger goals when
-    ``other_goals``), or None. The Euler characteristics of closed invalid extractions are
-    added to ``reached``."""
+             reached: set[int], *, other_goals: bool, name: str,
+             candidates: int) -> list[QuadMesh]:
+    """Valid Instant Meshes extractions (closed, manifold, no valence-2 vertex, Euler
+    characteristic ``expected_chi``) of a triangle surface: the first ``candidates`` within
+    10 % of ``vertices``, at neighbouring goals; else the last valid one of up to eight goals
+    (then of larger goals when ``other_goals``); else none. The Euler characteristics of
+    closed invalid extractions are added to ``reached``."""
     request = max(4, vertices // 4)
     sizes: list[int] = []  # vertex count of each extraction, valid or not
 
@@ -237,28 +265,37 @@ def _extract(verts: np.ndarray, tris: np.ndarray, vertices: int, expected_chi: i
             reached.add(int(mesh.euler_characteristic))
         return None
 
-    best = None
-    for _attempt in range(8):
+    found: list[QuadMesh] = []
+    last = None
+    attempts, budget = 0, 8  # eight goals to find one; then the neighbouring goals
+    while attempts < budget and len(found) < candidates:
         mesh = attempt(request)
+        attempts += 1
         ratio = sizes[-1] / vertices
         if mesh is not None:
-            best = mesh
+            last = mesh
             if 0.9 <= ratio <= 1.1:
-                break
+                found.append(mesh)
+                if len(found) == 1:
+                    budget = max(budget, attempts + candidates - 1)
         if sizes[-1] and not 0.9 <= ratio <= 1.1:
             # far from the count asked, valid or not: rescale the goal (Instant Meshes
             # often gives about half the vertices asked on thin, lobed organs)
             request = max(4, int(round(request / ratio)))
         else:
             request += 1  # a neighbouring goal gives Instant Meshes another extraction
-    if best is None and other_goals:
+    if found:
+        return found
+    if last is not None:
+        return [last]
+    if other_goals:
         # parts of the surface about as thin as an edge (a lobe, a neck): other, larger goals
         base = max(4, vertices // 4)
         for goal in (int(round(base * f)) + k for f in (1.3, 1.7, 2.2, 3.0) for k in range(3)):
-            best = attempt(goal)
-            if best is not None:
+            mesh = attempt(goal)
+            if mesh is not None:
                 log.warning("%s: no valid mesh at about %d vertices (parts of the surface "
                             "as thin as an edge?); meshed with %d", name, vertices,
-                            len(best.vertices))
-                break
-    return best
+                            len(mesh.vertices))
+                return [mesh]
+    return []
