@@ -84,6 +84,7 @@ SCHEMA: dict[str, dict[str, Domain]] = {
     "mesh": {
         "vertices": _range(4, MAX_VERTICES), "edge_length": _range(0),
         "smoothing": _range(0, 20), "relax_iterations": _range(0, 1000),
+        "extractions": _range(1, 20),
         "topology": _choice("auto", "sphere", "keep"), "min_vertices": _range(4, MAX_VERTICES),
     },
     "track": {

@@ -167,7 +167,7 @@ def test_the_remesh_keeps_the_extraction_that_follows_the_organ_best():
               for m in found]
     assert len(set(np.round(scores, 6))) == 3  # three different meshes to choose from
     mesh, record = quad_remesh(verts, tris, vertices=342, candidates=3)
-    first, first_record = quad_remesh(verts, tris, vertices=342, candidates=1)
+    _, first_record = quad_remesh(verts, tris, vertices=342, candidates=1)
     kept = record["surface_to_mesh_p95_mm"] / record["mean_edge_mm"]
     assert kept == pytest.approx(min(scores), rel=1e-9) and kept < scores[0]
     assert first_record["surface_to_mesh_p95_mm"] / first_record["mean_edge_mm"] == (

@@ -155,6 +155,7 @@ def test_correlate_checks_every_input_before_writing(work):
     ("[track]\nkernal_width = 5.0", ("did you mean 'kernel_width'",)),
     ("[fetaure]\nknn = 4", ("did you mean 'feature'",)),
     ("[mesh]\nvertices = 10000000", ("mesh.vertices", "200000")),
+    ("[mesh]\nextractions = 0", ("mesh.extractions", ">= 1")),
 ])
 def test_every_config_value_is_checked_against_its_domain(tmp_path, text, needles):
     seq = cube_sequence(tmp_path)

@@ -47,6 +47,7 @@ def mesh_mask(
     smoothing_mm: float = 0.5,
     topology: str = "auto",
     relax_iterations: int = 10,
+    extractions: int = 3,
     name: str = "mask",
 ) -> tuple[QuadMesh, dict]:
     """The closed, outward, pure-quad mesh (world mm) of the organ in a boolean ``mask``
@@ -59,6 +60,8 @@ def mesh_mask(
     topology : ``auto`` (handles smaller than about one edge are closed or cut, larger ones
         kept), ``sphere`` (genus 0) or ``keep`` (the mask's own topology, or an error).
     relax_iterations : tangential relaxation sweeps, the vertices kept on the surface.
+    extractions : valid Instant Meshes extractions compared; the one closest to the surface
+        is kept (:func:`bladder4d.mesh.remesh.quad_remesh`'s ``candidates``).
     name : how messages name the mask.
 
     Returns
@@ -82,6 +85,7 @@ def mesh_mask(
         raw = solid_surface(solid, affine) if smoothing_mm > 0 else None
         return quad_remesh(verts, tris, vertices=vertices, edge_length=edge_length_mm,
                            relax_iterations=relax_iterations, name=name,
+                           candidates=extractions,
                            other_goals=other_goals, guide=guide, measured_on=raw)
 
     # an edge too short for any mesh is refused here, not taken for a failed extraction

@@ -250,9 +250,9 @@ def _extract(verts: np.ndarray, tris: np.ndarray, vertices: int, expected_chi: i
              candidates: int) -> list[QuadMesh]:
     """Valid Instant Meshes extractions (closed, manifold, no valence-2 vertex, Euler
     characteristic ``expected_chi``) of a triangle surface: the first ``candidates`` within
-    10 % of ``vertices``, at neighbouring goals; else the last valid one of up to eight goals
-    (then of larger goals when ``other_goals``); else none. The Euler characteristics of
-    closed invalid extractions are added to ``reached``."""
+    10 % of ``vertices``, at neighbouring goals; else the last valid one of up to eight goals;
+    else, when ``other_goals``, as many of larger goals and their neighbours; else none. The
+    Euler characteristics of closed invalid extractions are added to ``reached``."""
     request = max(4, vertices // 4)
     sizes: list[int] = []  # vertex count of each extraction, valid or not
 
@@ -289,13 +289,20 @@ def _extract(verts: np.ndarray, tris: np.ndarray, vertices: int, expected_chi: i
     if last is not None:
         return [last]
     if other_goals:
-        # parts of the surface about as thin as an edge (a lobe, a neck): other, larger goals
+        # parts of the surface about as thin as an edge (a lobe, a neck): other, larger
+        # goals, each with its neighbours, up to ``candidates`` valid ones of the first
+        # that gives any
         base = max(4, vertices // 4)
-        for goal in (int(round(base * f)) + k for f in (1.3, 1.7, 2.2, 3.0) for k in range(3)):
-            mesh = attempt(goal)
-            if mesh is not None:
+        for factor in (1.3, 1.7, 2.2, 3.0):
+            for k in range(max(3, candidates)):
+                mesh = attempt(int(round(base * factor)) + k)
+                if mesh is not None:
+                    found.append(mesh)
+                    if len(found) == candidates:
+                        break
+            if found:
                 log.warning("%s: no valid mesh at about %d vertices (parts of the surface "
                             "as thin as an edge?); meshed with %d", name, vertices,
-                            len(mesh.vertices))
-                return [mesh]
+                            len(found[0].vertices))
+                return found
     return []

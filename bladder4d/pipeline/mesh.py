@@ -45,13 +45,14 @@ def mesh_from(source: Path, config: dict, frame: int = 0, label: int | None = No
         verts, tris = load_mesh_file(source)
         mesh, record = quad_remesh(verts, tris, vertices=m["vertices"],
                                    edge_length=m["edge_length"],
-                                   relax_iterations=m["relax_iterations"], name=str(source))
+                                   relax_iterations=m["relax_iterations"], name=str(source),
+                                   candidates=m["extractions"])
         return mesh, record, None
     seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
     mesh, record = mesh_mask(seq.frame(frame), seq.affine, vertices=m["vertices"],
                              edge_length_mm=m["edge_length"], smoothing_mm=m["smoothing"],
                              topology=m["topology"], relax_iterations=m["relax_iterations"],
-                             name=f"{source} frame {frame}")
+                             extractions=m["extractions"], name=f"{source} frame {frame}")
     return mesh, record, seq
 
 
