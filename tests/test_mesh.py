@@ -175,6 +175,43 @@ def test_the_remesh_keeps_the_extraction_that_follows_the_organ_best():
     assert mesh.is_closed_manifold and mesh.euler_characteristic == 2
 
 
+def test_the_larger_goals_fallback_also_keeps_the_closest_of_its_neighbours(monkeypatch,
+                                                                          caplog):
+    """Where no extraction near the count asked is valid (forced here: Instant Meshes' goals
+    below 2.2x the first are answered with an empty mesh), the larger goals are tried, their
+    neighbouring goals compared as the first ones are, and the closest kept, with a
+    warning."""
+    from bladder4d.geometry import TriangleSurface
+    from bladder4d.mesh import remesh
+
+    n = 64
+    g = np.indices((n, n, n)).astype(float) - (n - 1) / 2
+    solid = (((g[0] / 26) ** 2 + (g[1] / 12) ** 2 + (g[2] / 12) ** 2 <= 1)
+             | ((g[0] - 10) ** 2 + (g[1] - 8) ** 2 + g[2] ** 2 <= 11**2))
+    verts, tris = mask_surface(solid, np.eye(4), 0.5)
+    surface = TriangleSurface(verts, tris)
+    real, goals = remesh.instant_meshes, []
+
+    def first_goals_fail(v, t, request):
+        goals.append(request)
+        if request < 2.2 * (342 // 4):
+            return QuadMesh(np.zeros((0, 3)), np.zeros((0, 4), dtype=np.int64))
+        return real(v, t, request)
+
+    monkeypatch.setattr(remesh, "instant_meshes", first_goals_fail)
+    found = remesh._extract(verts, tris, 342, 2, set(), other_goals=True, name="lobe",
+                            candidates=3)
+    assert len(found) >= 2 and min(goals) < 2.2 * 85 <= max(goals)
+    scores = [remesh._relative_coverage(remesh.relax_on_surface(m, surface, 10), surface)
+              for m in found]
+    with caplog.at_level("WARNING", logger="bladder4d"):
+        mesh, record = quad_remesh(verts, tris, vertices=342, candidates=3)
+    assert "no valid mesh at about 342 vertices" in caplog.text
+    kept = record["surface_to_mesh_p95_mm"] / record["mean_edge_mm"]
+    assert kept == pytest.approx(min(scores), rel=1e-9) and kept < scores[0]
+    assert mesh.is_closed_manifold and mesh.euler_characteristic == 2
+
+
 def test_bad_inputs(tmp_path):
     cfg = config.defaults()
     specks = np.zeros((20, 20, 20), np.uint8)

@@ -1026,7 +1026,7 @@ def test_a_wall_around_a_lumen_is_tracked_as_the_organ_it_bounds(tmp_path):
     affine = np.diag([1.0, -1.0, 1.5, 1.0])
     motion = phantom.organ_motion(solid, affine, "breathing", 5, 4)
     # one mesh, the wall's, for both: which of Instant Meshes' extractions a surface gets
-    # changes the tracking error of an organ this small by up to ~0.1 mm (docs/choices.md)
+    # changes the tracking error of an organ this small by up to 0.09 mm (docs/choices.md)
     mesh = tmp_path / "mesh.h5"
     worst = {}
     for name, organ in (("wall", wall), ("solid", solid)):
