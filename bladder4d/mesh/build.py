@@ -10,7 +10,7 @@ import numpy as np
 from bladder4d.errors import BadInput
 from bladder4d.io.nifti import voxel_sizes
 from bladder4d.mesh.quadmesh import QuadMesh
-from bladder4d.mesh.remesh import quad_remesh, vertex_goal
+from bladder4d.mesh.remesh import CANDIDATES, quad_remesh, vertex_goal
 from bladder4d.mesh.surface import border_voxels, solid_surface
 from bladder4d.mesh.topology import describe_repair, organ_surface
 
@@ -47,7 +47,7 @@ def mesh_mask(
     smoothing_mm: float = 0.5,
     topology: str = "auto",
     relax_iterations: int = 10,
-    extractions: int = 3,
+    extractions: int = CANDIDATES,
     name: str = "mask",
 ) -> tuple[QuadMesh, dict]:
     """The closed, outward, pure-quad mesh (world mm) of the organ in a boolean ``mask``

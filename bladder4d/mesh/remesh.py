@@ -201,8 +201,9 @@ def quad_remesh(
     vertices instead of 490). ``measured_on``: the surface (vertices, triangles) the quality
     record's distances are measured against (default: the surface meshed), e.g. the
     unsmoothed marching-cubes surface of a mask. ``candidates``: how many valid extractions
-    at neighbouring vertex goals are made; the one whose 95th-percentile distance from that
-    surface is smallest is kept. Returns the mesh and its quality record.
+    at neighbouring vertex goals are made; the one kept has the smallest 95th percentile of
+    that surface's distance from it over its mean edge. Returns the mesh and its quality
+    record.
     Raises BadInput when no valid mesh comes out, after trying larger vertex goals too when
     ``other_goals``.
     """
