@@ -170,6 +170,8 @@ def test_the_remesh_keeps_the_extraction_that_follows_the_organ_best():
     _, first_record = quad_remesh(verts, tris, vertices=342, candidates=1)
     kept = record["surface_to_mesh_p95_mm"] / record["mean_edge_mm"]
     assert kept == pytest.approx(min(scores), rel=1e-9) and kept < scores[0]
+    assert record["extractions_p95_per_edge"] == pytest.approx(scores, abs=1e-4)
+    assert first_record["extractions_p95_per_edge"] == pytest.approx(scores[:1], abs=1e-4)
     assert first_record["surface_to_mesh_p95_mm"] / first_record["mean_edge_mm"] == (
         pytest.approx(scores[0], rel=1e-9))
     assert mesh.is_closed_manifold and mesh.euler_characteristic == 2

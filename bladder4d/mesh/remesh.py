@@ -239,8 +239,10 @@ def quad_remesh(
         relaxed.append(mesh)
     # extractions at neighbouring goals differ in where their singularities fall, and so in
     # how closely they follow the organ's narrow parts: keep the one that follows it best
-    mesh = min(relaxed, key=lambda m: _relative_coverage(m, measured))
+    scores = [_relative_coverage(m, measured) for m in relaxed]
+    mesh = relaxed[int(np.argmin(scores))]
     record = quality(mesh, measured)
+    record["extractions_p95_per_edge"] = [round(x, 4) for x in scores]
     record["expected_euler_characteristic"] = int(expected_chi)
     record["seconds"] = time.perf_counter() - started
     return mesh, record
