@@ -147,24 +147,39 @@ def test_a_coarse_guide_gives_a_mesh_on_the_full_surface():
     assert record["surface_distance_max_mm"] < 0.05  # on the full surface, not the guide's
 
 
-def test_the_remesh_keeps_the_extraction_that_follows_the_organ_best():
-    """Of the valid extractions at neighbouring goals, the mesh kept is the one whose 95th
-    percentile of surface-to-mesh distance, over its mean edge, is the smallest."""
+def _lobed_body():
+    """An elongated body with a lobe, whose valid extractions differ in how closely they
+    follow the fold between: its marching-cubes surface (vertices, triangles) and that
+    surface as a TriangleSurface."""
     from bladder4d.geometry import TriangleSurface
-    from bladder4d.mesh import remesh
 
     n = 64
     g = np.indices((n, n, n)).astype(float) - (n - 1) / 2
-    # an elongated body with a lobe: extractions differ in how they follow the fold between
     solid = (((g[0] / 26) ** 2 + (g[1] / 12) ** 2 + (g[2] / 12) ** 2 <= 1)
              | ((g[0] - 10) ** 2 + (g[1] - 8) ** 2 + g[2] ** 2 <= 11**2))
     verts, tris = mask_surface(solid, np.eye(4), 0.5)
-    surface = TriangleSurface(verts, tris)
+    return verts, tris, TriangleSurface(verts, tris)
+
+
+def _relaxed_scores(found, surface):
+    """Each extraction's surface-to-mesh 95th percentile over its mean edge, relaxed onto
+    the surface as the remesh relaxes it."""
+    from bladder4d.mesh import quality, remesh
+
+    records = [quality(remesh.relax_on_surface(m, surface, 10), surface) for m in found]
+    return [r["surface_to_mesh_p95_mm"] / r["mean_edge_mm"] for r in records]
+
+
+def test_the_remesh_keeps_the_extraction_that_follows_the_organ_best():
+    """Of the valid extractions at neighbouring goals, the mesh kept is the one whose 95th
+    percentile of surface-to-mesh distance, over its mean edge, is the smallest."""
+    from bladder4d.mesh import remesh
+
+    verts, tris, surface = _lobed_body()
     found = remesh._extract(verts, tris, 342, 2, set(), other_goals=False, name="lobe",
                             candidates=3)
     assert len(found) == 3
-    scores = [remesh._relative_coverage(remesh.relax_on_surface(m, surface, 10), surface)
-              for m in found]
+    scores = _relaxed_scores(found, surface)
     assert len(set(np.round(scores, 6))) == 3  # three different meshes to choose from
     mesh, record = quad_remesh(verts, tris, vertices=342, candidates=3)
     _, first_record = quad_remesh(verts, tris, vertices=342, candidates=1)
@@ -183,15 +198,9 @@ def test_the_larger_goals_fallback_also_keeps_the_closest_of_its_neighbours(monk
     below 2.2x the first are answered with an empty mesh), the larger goals are tried, their
     neighbouring goals compared as the first ones are, and the closest kept, with a
     warning."""
-    from bladder4d.geometry import TriangleSurface
     from bladder4d.mesh import remesh
 
-    n = 64
-    g = np.indices((n, n, n)).astype(float) - (n - 1) / 2
-    solid = (((g[0] / 26) ** 2 + (g[1] / 12) ** 2 + (g[2] / 12) ** 2 <= 1)
-             | ((g[0] - 10) ** 2 + (g[1] - 8) ** 2 + g[2] ** 2 <= 11**2))
-    verts, tris = mask_surface(solid, np.eye(4), 0.5)
-    surface = TriangleSurface(verts, tris)
+    verts, tris, surface = _lobed_body()
     real, goals = remesh.instant_meshes, []
 
     def first_goals_fail(v, t, request):
@@ -204,8 +213,7 @@ def test_the_larger_goals_fallback_also_keeps_the_closest_of_its_neighbours(monk
     found = remesh._extract(verts, tris, 342, 2, set(), other_goals=True, name="lobe",
                             candidates=3)
     assert len(found) >= 2 and min(goals) < 2.2 * 85 <= max(goals)
-    scores = [remesh._relative_coverage(remesh.relax_on_surface(m, surface, 10), surface)
-              for m in found]
+    scores = _relaxed_scores(found, surface)
     with caplog.at_level("WARNING", logger="bladder4d"):
         mesh, record = quad_remesh(verts, tris, vertices=342, candidates=3)
     assert "no valid mesh at about 342 vertices" in caplog.text

@@ -102,26 +102,6 @@ COVERAGE_POINTS = 5_000  # surface vertices (a fixed random subset) measured fro
 CANDIDATES = 3
 
 
-def surface_to_mesh(mesh: QuadMesh, surface: TriangleSurface) -> np.ndarray:
-    """Distances (mm) of the surface's vertices (at most :data:`COVERAGE_POINTS`, a fixed
-    random subset) from the quad mesh: how much of the organ the mesh follows."""
-    points = surface.vertices
-    if len(points) > COVERAGE_POINTS:
-        points = points[np.random.default_rng(0).choice(len(points), COVERAGE_POINTS,
-                                                        replace=False)]
-    # the mesh's triangles are large: more candidates than for the fine surface's queries
-    return TriangleSurface(mesh.vertices, quads_to_triangles(mesh.faces), k=16
-                           ).distance(points)
-
-
-def _relative_coverage(mesh: QuadMesh, surface: TriangleSurface) -> float:
-    """The 95th percentile of :func:`surface_to_mesh` over the mesh's mean edge: how closely
-    the mesh follows the surface for its size (more vertices follow any surface closer)."""
-    ends = mesh.vertices[mesh.edges]
-    edge = np.linalg.norm(ends[:, 0] - ends[:, 1], axis=-1).mean()
-    return float(np.percentile(surface_to_mesh(mesh, surface), 95) / edge)
-
-
 def quality(mesh: QuadMesh, surface: TriangleSurface) -> dict:
     """Counts, topology and shape figures of a quad mesh (distances in mm, angles in degrees).
 
@@ -138,7 +118,13 @@ def quality(mesh: QuadMesh, surface: TriangleSurface) -> dict:
         angles.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
     lengths = np.linalg.norm(v - np.roll(v, -1, axis=1), axis=-1)
     dist = surface.distance(mesh.vertices)
-    coverage = surface_to_mesh(mesh, surface)
+    points = surface.vertices
+    if len(points) > COVERAGE_POINTS:
+        points = points[np.random.default_rng(0).choice(len(points), COVERAGE_POINTS,
+                                                        replace=False)]
+    # the mesh's triangles are large: more candidates than for the fine surface's queries
+    coverage = TriangleSurface(mesh.vertices, quads_to_triangles(mesh.faces), k=16
+                               ).distance(points)
     hist = np.bincount(mesh.valence)
     return {
         "vertices": int(len(mesh.vertices)),
@@ -231,17 +217,19 @@ def quad_remesh(
                        "or mesh.vertices in a --config file for `run`), mesh.topology = "
                        "\"sphere\" removes handles, more mesh.smoothing removes thin parts")
     measured = surface if measured_on is None else TriangleSurface(*measured_on)
-    relaxed = []
+    relaxed, records = [], []
     for mesh in found:
         mesh = relax_on_surface(mesh, surface, relax_iterations)
         if mesh.signed_volume < 0:
             mesh = QuadMesh(mesh.vertices, mesh.faces[:, ::-1].copy())
         relaxed.append(mesh)
+        records.append(quality(mesh, measured))
     # extractions at neighbouring goals differ in where their singularities fall, and so in
     # how closely they follow the organ's narrow parts: keep the one that follows it best
-    scores = [_relative_coverage(m, measured) for m in relaxed]
-    mesh = relaxed[int(np.argmin(scores))]
-    record = quality(mesh, measured)
+    # for its size (more vertices follow any surface closer)
+    scores = [r["surface_to_mesh_p95_mm"] / r["mean_edge_mm"] for r in records]
+    best = int(np.argmin(scores))
+    mesh, record = relaxed[best], records[best]
     record["extractions_p95_per_edge"] = [round(x, 4) for x in scores]
     record["expected_euler_characteristic"] = int(expected_chi)
     record["seconds"] = time.perf_counter() - started
