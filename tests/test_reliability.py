@@ -284,6 +284,15 @@ def test_label_zero_and_negative_masks_are_explained(tmp_path):
     check_refused(tmp_path, "mesh", negative, needles=("no positive voxel",))
 
 
+def test_run_refuses_a_single_frame_before_meshing_it(tmp_path):
+    one = cube_sequence(tmp_path, "one.nii.gz", frames=1)
+    check_refused(tmp_path, "run", one, "-o", tmp_path / "out",
+                  needles=("1 frame(s) selected", "bladder4d mesh"))
+    seq = cube_sequence(tmp_path)
+    check_refused(tmp_path, "run", seq, "--frames", "2", "-o", tmp_path / "out",
+                  needles=("1 frame(s) selected",))
+
+
 def test_truncated_files_are_found_before_any_work(tmp_path):
     good = cube_sequence(tmp_path, frames=6)
     cut = tmp_path / "cut.nii.gz"

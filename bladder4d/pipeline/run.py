@@ -86,6 +86,9 @@ def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: 
     check_outputs([mesh_h5, track_h5, feat_h5], [source])
     seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
     frames = frame_range(frames_text, seq.n_frames)  # checked before mkdir
+    if len(frames) < 2:  # before the mesh stage's work
+        raise BadInput(f"{source}: {len(frames)} frame(s) selected; `run` tracks a sequence of "
+                       "at least 2 (one frame's mesh: `bladder4d mesh`)")
     if check_motion is not None and check_motion not in MOTIONS:
         raise BadInput(f"--self-check {check_motion}: choose from {', '.join(MOTIONS)}")
     if truth is not None:  # before minutes of work
