@@ -39,7 +39,8 @@ def main() -> None:
 @click.option("--jitter", type=click.FloatRange(0), default=None,
               help="Segmentation noise: rms mm of a smooth random offset of each frame's "
                    "boundary (correlation length: phantom.jitter_length).")
-@click.option("--seed", type=int, default=None, help="Random seed of the noise.")
+@click.option("--seed", type=int, default=None,
+              help="Random seed of the noise and of --motion random.")
 @click.option("--from", "source", type=click.Path(path_type=Path), default=None,
               help="Move this organ mask (its --source-frame; --label of a label map) "
                    "instead.")

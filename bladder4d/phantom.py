@@ -39,7 +39,7 @@ class Motion:
     ``push_direction`` d, a twist about the axis ``twist_axis`` u through c by
     ``twist`` (T,) radians per mm along u, and a rigid ``drift`` (T, 3) mm. The twist keeps the
     coordinate along u, so it inverts in closed form; the push part inverts by a contraction
-    (a(t) / w < 1.6, checked by :func:`check_invertible`).
+    (a(t) / w < 1.6; every preset's is at most 1).
     """
 
     centre: np.ndarray
@@ -209,6 +209,9 @@ MOTIONS: dict[str, dict] = {
                 "twist": 0.0, "tilt": 0.0},
     "voiding": {"scaling": (-0.55, -0.50, -0.45), "push": 4.0, "drift": (0.0, 0.0, 0.0),
                 "twist": 0.0, "tilt": 0.0},
+    # the largest of each draw (see :func:`random_spec`)
+    "random": {"scaling": (0.15, 0.15, 0.15), "push": 6.0, "drift": 7.0, "twist": 10.0,
+               "tilt": 12.0},
 }
 """Motion presets of :func:`organ_motion`; every one returns to rest at multiples of the
 period (s(t) = sin^2(pi t / period)). ``contraction`` halves the volume at its peak
@@ -220,7 +223,33 @@ is rigid, local or affine only (with no push, how a method splits the motion int
 part and the rest does not matter, so that ``stretch`` scores the rest of what the frames
 show).
 ``voiding`` leaves an eighth of the volume at its peak (0.45 x 0.50 x 0.55 = 0.12), a
-bladder emptying."""
+bladder emptying. ``random`` draws every part afresh from a seed (:func:`random_spec`): a
+motion that none of the defaults was chosen on."""
+
+# the push of a random motion is at least this share of its largest
+RANDOM_PUSH_FLOOR = 1 / 3
+
+
+def random_spec(seed: int) -> dict:
+    """The ``random`` motion of ``seed``, each part drawn uniformly up to its largest in
+    :data:`MOTIONS` ``["random"]``: a scaling of each of three random orthogonal axes
+    (``axes`` (3, 3), columns) by -15 to +15 %; a push of 2-6 mm at the organ's far end along
+    a random direction (``toward``, unit (3,)), towards its centroid; a rigid drift of 0-7 mm
+    in a random direction; a twist of -10 to +10 degrees over the organ's half-length about
+    a random axis; a tilt of 0-12 degrees about another. Same seed, same motion."""
+    most = MOTIONS["random"]
+    rng = np.random.default_rng(seed)
+
+    def unit() -> np.ndarray:
+        v = rng.normal(size=3)
+        return v / np.linalg.norm(v)
+
+    axes, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    return {"scaling": rng.uniform(-1, 1, 3) * np.asarray(most["scaling"]), "axes": axes,
+            "push": most["push"] * rng.uniform(RANDOM_PUSH_FLOOR, 1), "toward": unit(),
+            "drift": most["drift"] * rng.uniform() * unit(),
+            "twist": most["twist"] * rng.uniform(-1, 1), "twist_axis": unit(),
+            "tilt": most["tilt"] * rng.uniform(), "tilt_axis": unit()}
 
 
 def principal_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -233,29 +262,37 @@ def principal_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
 
 
 def organ_motion(mask: np.ndarray, affine: np.ndarray, preset: str, frames: int,
-                 period: int) -> Motion:
+                 period: int, *, seed: int = 0) -> Motion:
     """A :data:`MOTIONS` preset fitted to an organ: mask (X, Y, Z) bool on ``affine``.
 
     Scaling runs along the organ's principal axes (oblique to the grid in general), the push
     presses the organ's far end along its first axis towards the centroid (Gaussian width a
     quarter of the organ's length, at least 8 mm), the twist turns about the first axis, the
-    tilt about the bisector of the second and third.
+    tilt about the bisector of the second and third. ``random``: the axes, the far end's
+    direction and the twist's and tilt's axes are those that ``seed`` draws
+    (:func:`random_spec`), as are the amounts.
     """
-    spec = MOTIONS[preset]
     inside = apply_affine(affine, np.argwhere(mask).astype(np.float64))
     centre, axes, half = principal_axes(inside)
+    if preset == "random":
+        spec = random_spec(seed)
+        frame, toward = spec["axes"], spec["toward"]
+        twist_axis, tilt_axis = spec["twist_axis"], spec["tilt_axis"]
+    else:
+        spec = MOTIONS[preset]
+        frame, toward, twist_axis = axes, axes[:, 0], axes[:, 0]
+        tilt_axis = (axes[:, 1] + axes[:, 2]) / np.sqrt(2)  # across the long axis
     t = np.arange(frames, dtype=np.float64)
     s = np.sin(np.pi * t / period) ** 2
-    scale = axes @ np.diag(spec["scaling"]) @ axes.T
-    across = (axes[:, 1] + axes[:, 2]) / np.sqrt(2)  # the tilt's axis, across the long axis
-    linear = np.stack([rotation(across, spec["tilt"] * st) @ (np.eye(3) + st * scale)
+    scale = frame @ np.diag(spec["scaling"]) @ frame.T
+    linear = np.stack([rotation(tilt_axis, spec["tilt"] * st) @ (np.eye(3) + st * scale)
                        for st in s])
-    far = inside[np.argmax((inside - centre) @ axes[:, 0])]
+    far = inside[np.argmax((inside - centre) @ toward)]
     direction = (centre - far) / np.linalg.norm(centre - far)
     width = max(8.0, 0.5 * half[0])
     twist = s * np.radians(spec["twist"]) / half[0]
     drift = s[:, None] * np.asarray(spec["drift"], dtype=np.float64)
-    return Motion(centre, linear, spec["push"] * s, far, direction, width, twist, axes[:, 0],
+    return Motion(centre, linear, spec["push"] * s, far, direction, width, twist, twist_axis,
                   drift)
 
 

@@ -1,8 +1,8 @@
 """Tracking on real organ shapes under known motions, with the peers side by side.
 
     python scripts/bench_track_real.py [--organs heart,liver,brain,kidney]
-        [--motions still,breathing,large,contraction,twist,tilt,drift,push,stretch]
-        [--frames 5] [--threads 2] [--config FILE] [--grid G [--own-grid]]
+        [--motions still,breathing,large,contraction,twist,tilt,drift,push,stretch,random]
+        [--seeds 0,1,2] [--frames 5] [--threads 2] [--config FILE] [--grid G [--own-grid]]
         [--grid-offsets 0,0.25,0.5] [--jitter MM] [--period P]
         [--ants ~/ants-env/bin/python] [--ants-runs 3] [--ants-frames peak|all]
         [--deformetrica ~/dfca-env/bin/python] [--effects] [--true-affine]
@@ -12,8 +12,10 @@ component, topology repair as `bladder4d mesh` does it) and moved by each preset
 phantom --from` (bladder4d.phantom.MOTIONS; still frames, breathing-like anisotropic scaling
 with a local push, large motion with rigid drift, a -50 % volume change, a twist, breathing
 with a rigid 12-degree tilt, the large motion's rigid drift alone, breathing's push alone and
-its stretch alone), rasterised on a grid of the organ's own: flipped, anisotropic, oblique (or,
-with --grid, one grid for all: thick oblique slices of 4 or 5 mm; with --own-grid the organ is
+its stretch alone, and a random motion drawn from each of --seeds: every part's axis,
+place and amount drawn afresh, a motion that no default was chosen on), rasterised on a
+grid of the organ's own: flipped, anisotropic, oblique (or, with --grid, one grid for all:
+thick oblique slices of 4 or 5 mm; with --own-grid the organ is
 a mask of that grid first and moves on it, as a user's mask on its own slices does in `phantom
 --from`). The cycle's peak is the last frame (period 2 (frames - 1); with --period P, cycles of
 P frames, the peak the first frame of largest true motion); `still` uses 3 frames. Organs:
@@ -193,6 +195,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--organs", default="heart,liver,brain,kidney")
     ap.add_argument("--motions", default=",".join(phantom.MOTIONS))
+    ap.add_argument("--seeds", default="0",
+                    help="seeds of the random motion, each its own row (--motions random)")
     ap.add_argument("--frames", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--grid", default=None,
@@ -250,10 +254,15 @@ def main() -> None:
         grid = args.grid or GRIDS[organ]
         if args.own_grid:  # the organ as a mask of that grid, then moved on it
             mask, mask_affine = phantom.rasterised(mask, mask_affine, lattice(grid))
-        for motion in args.motions.split(","):
+        # a random motion once for each seed, its row named by it
+        cases = [(m, seed) for m in args.motions.split(",")
+                 for seed in (map(int, args.seeds.split(",")) if m == "random" else [0])]
+        for preset, seed in cases:
+            motion = f"random {seed}" if preset == "random" else preset
             n = 3 if motion == "still" else args.frames
-            known = phantom.organ_motion(mask, mask_affine, motion, n,
-                                         args.period if args.period > 0 else 2 * (n - 1))
+            known = phantom.organ_motion(mask, mask_affine, preset, n,
+                                         args.period if args.period > 0 else 2 * (n - 1),
+                                         seed=seed)
             # ours by its worst frame and at the peak, ANTs as its column scores it
             worst_by_offset = {"ours": [], "ours at the peak": [], "ANTs": []}
             for offset in offsets:

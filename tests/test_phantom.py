@@ -87,6 +87,58 @@ def test_known_motion_of_a_mask_maps_its_surface_onto_every_frame(tmp_path):
     assert 0.09 < peak_volume["voiding"] < 0.16  # an eighth left
 
 
+def test_a_random_motion_is_its_seeds_own_and_within_its_ranges(tmp_path):
+    """`--motion random`: the same seed draws the same motion, another seed another; every
+    draw is at rest at frame 0 and at the period's end, invertible, and within the ranges
+    of MOTIONS["random"]; the command line draws it from --seed and the frames follow it."""
+    import nibabel as nib
+    from click.testing import CliRunner
+
+    from bladder4d.cli import main
+
+    organ = _ellipsoid_organ()
+    affine = np.diag([1.0, 1.0, 1.5, 1.0])
+    points = apply_affine(affine, np.argwhere(organ).astype(float))
+    draw = {seed: phantom.organ_motion(organ, affine, "random", 5, 4, seed=seed)
+            for seed in range(12)}
+    again = phantom.organ_motion(organ, affine, "random", 5, 4, seed=3).to_arrays()
+    assert all(np.array_equal(v, draw[3].to_arrays()[k]) for k, v in again.items())
+    most = phantom.MOTIONS["random"]
+    half = phantom.principal_axes(points)[2][0]  # the twist's length: the half-length, mm
+    turns, pushes = [], []
+    for motion in draw.values():
+        assert np.abs(motion.forward(points, 0) - points).max() < 1e-12
+        assert np.abs(motion.forward(points, 4) - points).max() < 1e-9  # back at rest
+        peak = motion.forward(points, 2)
+        assert np.abs(motion.inverse(peak, 2) - points).max() < 1e-5
+        assert np.linalg.norm(motion.drift[2]) <= most["drift"] + 1e-9
+        assert most["push"] / 3 - 1e-9 <= motion.amplitude[2] <= most["push"] + 1e-9
+        turn, stretch = polar(motion.linear[2])
+        assert np.all(np.abs(np.linalg.eigvalsh(stretch) - 1) <= most["scaling"][0] + 1e-9)
+        turns.append(np.degrees(np.arccos(np.clip((np.trace(turn) - 1) / 2, -1, 1))))
+        assert np.degrees(abs(motion.twist[2]) * half) <= most["twist"] + 1e-6
+        pushes.append(motion.push_direction)
+    assert max(turns) <= most["tilt"] + 1e-6 and np.ptp(turns) > 3
+    assert np.ptp(np.array(pushes), axis=0).max() > 1  # the far end differs between seeds
+    # the command line: --seed draws it, and frame 2 is the organ moved by it
+    nib.save(nib.Nifti1Image(organ.astype(np.uint8), affine), str(tmp_path / "organ.nii.gz"))
+    for seed in (5, 6):
+        result = CliRunner().invoke(main, [
+            "phantom", str(tmp_path / f"r{seed}.nii.gz"), "--from", str(tmp_path / "organ.nii.gz"),
+            "--motion", "random", "--seed", str(seed), "--frames", "3", "--period", "4", "-q"])
+        assert result.exit_code == 0, result.output
+    truth = {seed: read_stage(tmp_path / f"r{seed}_truth.h5", "phantom_truth")
+             for seed in (5, 6)}
+    assert np.allclose(truth[5]["motion/linear"],
+                       phantom.organ_motion(organ, affine, "random", 3, 4, seed=5).linear)
+    assert not np.allclose(truth[5]["motion/drift"], truth[6]["motion/drift"])
+    seq = open_sequence(tmp_path / "r5.nii.gz")
+    motion = phantom.Motion.from_arrays(truth[5].data)
+    v0, _ = mask_surface(seq.frame(0), seq.affine)
+    surface = TriangleSurface(*mask_surface(seq.frame(2), seq.affine))
+    assert surface.distance(motion.forward(v0, 2)).mean() <= 0.25 * 1.17  # an eighth voxel
+
+
 def test_frames_read_the_exact_inverse_wherever_they_depend_on_it(monkeypatch):
     """The frames' voxels are placed by a coarse inverse of the motion first and to 1e-7 mm
     only in the smoothed surface's band: the same frames, voxel for voxel, as from the exact

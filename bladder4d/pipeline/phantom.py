@@ -82,7 +82,8 @@ def make_phantom(output: Path, truth: Path, config: dict, source: Path | None = 
                         "elsewhere on the slices (by a median 10-22 %% on 3-5 mm slices): "
                         "score --grid-offset 0.25, 0.5 and 0.75 too", source,
                         float(np.max(seq.spacing)), float(np.min(seq.spacing)))
-        known = phantom_mod.organ_motion(solid, seq.affine, motion, p["frames"], p["period"])
+        known = phantom_mod.organ_motion(solid, seq.affine, motion, p["frames"], p["period"],
+                                         seed=p["seed"])
         frames, affine = phantom_mod.moving_frames(
             solid, seq.affine, known, jitter_mm=p["jitter"], jitter_length_mm=p["jitter_length"],
             flips=p["noise"], seed=p["seed"], grid_offset=p["grid_offset"])
