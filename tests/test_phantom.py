@@ -136,7 +136,9 @@ def test_a_random_motion_is_its_seeds_own_and_within_its_ranges(tmp_path):
     motion = phantom.Motion.from_arrays(truth[5].data)
     v0, _ = mask_surface(seq.frame(0), seq.affine)
     surface = TriangleSurface(*mask_surface(seq.frame(2), seq.affine))
-    assert surface.distance(motion.forward(v0, 2)).mean() <= 0.25 * 1.17  # an eighth voxel
+    # two binary marching-cubes surfaces, each within about an eighth of the mean voxel
+    # (1.17 mm) of the smooth truth on average
+    assert surface.distance(motion.forward(v0, 2)).mean() <= 0.25 * 1.17
 
 
 def test_frames_read_the_exact_inverse_wherever_they_depend_on_it(monkeypatch):
