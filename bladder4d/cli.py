@@ -46,8 +46,9 @@ def main() -> None:
                    "instead.")
 @click.option("--source-frame", type=click.IntRange(0), default=0, show_default=True,
               help="The frame of --from's sequence to move.")
-@click.option("--motion", type=click.Choice(list(phantom_mod.MOTIONS)), default="breathing",
-              show_default=True, help="Known motion of --from (README: the presets).")
+@click.option("--motion", type=click.Choice(list(phantom_mod.MOTIONS)), default=None,
+              help="Known motion preset (README) of --from's organ (default breathing), or "
+                   "of the built-in organ at rest (default: its own [phantom] motion).")
 @click.option("--label", type=int, default=None, help="Organ label of --from's label map.")
 @click.option("--grid-offset", type=click.FloatRange(0, 1, max_open=True), default=None,
               help="--from: the frames' voxels moved by this fraction of a voxel along each "
@@ -59,7 +60,8 @@ def phantom(destination, truth, frames, period, shape, voxel_size, noise, jitter
     """Write a 4D mask sequence with known motion (OUTPUT.nii.gz) and its truth file.
 
     By default a synthetic bladder-like organ; with --from, your own organ mask moved by a
-    known motion, so that `run` and `score` show how well tracking works on your anatomy.
+    known motion, so that `run` and `score` show how well tracking works on your anatomy
+    (--motion alone moves the synthetic organ by that preset instead).
     """
     cfg = config_mod.load(config_path, {"phantom": {
         "frames": frames, "period": period, "shape": list(shape) if shape else None,

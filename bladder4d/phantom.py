@@ -184,6 +184,14 @@ def make_frames(p: dict) -> tuple[np.ndarray, np.ndarray, Motion]:
     return frames, affine, motion
 
 
+def rest_mask(p: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The phantom's organ at rest on its grid, without noise: (X, Y, Z) bool, (4, 4) affine."""
+    shape = tuple(int(n) for n in p["shape"])
+    affine = phantom_affine(shape, p["voxel_size"])
+    ijk = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1).reshape(-1, 3)
+    return reference_level(apply_affine(affine, ijk), p).reshape(shape) < 0, affine
+
+
 # ------------------------------------------------------------- known motions of a user's mask
 MOTIONS: dict[str, dict] = {
     # relative scaling along the organ's principal axes at the cycle's peak, push amplitude

@@ -430,3 +430,37 @@ def test_the_frames_can_lie_on_the_masks_voxels_moved_by_part_of_a_voxel(tmp_pat
     assert built_in.exit_code == 1 and "--from" in built_in.output
     assert len(built_in.output.strip().splitlines()) == 1
     assert not (tmp_path / "x.nii.gz").exists()
+
+
+def test_a_motion_preset_moves_the_built_in_organ_when_no_mask_is_given(tmp_path):
+    """`phantom OUT --motion drift` without --from: the built-in organ at rest, moved by the
+    preset on its own grid (not the built-in phantom's own motion, silently)."""
+    from click.testing import CliRunner
+
+    from bladder4d.cli import main
+
+    runner = CliRunner()
+    own = runner.invoke(main, ["phantom", str(tmp_path / "own.nii.gz"), "--frames", "5",
+                               "--period", "8", "-q"])
+    moved = runner.invoke(main, ["phantom", str(tmp_path / "drift.nii.gz"), "--motion", "drift",
+                                 "--frames", "5", "--period", "8", "-q"])
+    assert own.exit_code == 0 and moved.exit_code == 0, own.output + moved.output
+    from bladder4d import config
+
+    rest, _ = phantom.rest_mask(config.load()["phantom"])
+    built = open_sequence(tmp_path / "own.nii.gz")
+    drifted = open_sequence(tmp_path / "drift.nii.gz")
+    assert np.array_equal(built.frame(0), rest)  # the same organ at rest
+
+    def centroid_mm(sequence, t):
+        return sequence.world(np.argwhere(sequence.frame(t)).astype(float)).mean(0)
+
+    assert drifted.frame(0).sum() == rest.sum()  # frame 0: the organ's own voxels
+    assert np.allclose(centroid_mm(drifted, 0), centroid_mm(built, 0), atol=1e-6)
+    peak = np.array(phantom.MOTIONS["drift"]["drift"])  # a rigid drift, the whole of it at 4
+    assert np.allclose(centroid_mm(drifted, 4) - centroid_mm(drifted, 0), peak, atol=0.1)
+    own_motion = centroid_mm(built, 4) - centroid_mm(built, 0)  # its breathing, no 7 mm drift
+    assert np.linalg.norm(own_motion - peak) > 5.0
+    truth = read_stage(tmp_path / "drift_truth.h5", "phantom_truth")
+    assert truth.attrs["motion"] == "drift" and np.abs(truth["motion/drift"]).max() > 4.0
+    assert read_stage(tmp_path / "own_truth.h5", "phantom_truth").attrs["motion"] == "phantom"
