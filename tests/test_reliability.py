@@ -483,3 +483,17 @@ def test_a_stage_sent_sigterm_stops_with_one_line_and_keeps_its_checkpoint(tmp_p
     assert "terminated (SIGTERM)" in lines[-1] and "Traceback" not in stderr, stderr
     assert not out.exists() and partial.exists()
     assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_run_refuses_an_organ_too_thin_for_the_feature_before_tracking_it(tmp_path):
+    """A plate two 1.5 mm slices thick meshes, but a 1 mm erosion leaves nothing of it: `run`
+    says so after the mesh, not after the track's minutes."""
+    data = np.zeros((30, 36, 12, 2), np.uint8)
+    data[6:24, 5:31, 5:7] = 1
+    seq = tmp_path / "plate.nii.gz"
+    nib.save(nib.Nifti1Image(data, np.diag([1.0, 1.0, 1.5, 1.0])), str(seq))
+    out = tmp_path / "out"
+    refused(invoke("run", seq, "-o", out, "--config", "configs/quick.toml"),
+            "erosion leaves nothing")
+    assert (out / "mesh.h5").exists()  # checked on the organ as meshed (a wall: its lumen filled)
+    assert not (out / "track.h5").exists() and not (out / "features.h5").exists()

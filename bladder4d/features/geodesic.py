@@ -278,9 +278,10 @@ def _inner_boundary(work: np.ndarray, spacing: np.ndarray, length: float, *, ero
             below = (smoothed_depth(work, spacing, sigma_mm=smoothing * depth) if smoothing > 0
                      else depth_below_surface(work, spacing))
         if smoothing > 0 and not (below > depth).any():  # a wall thinner than the smoothing
-            log.warning("%s: thinner than the depth smoothing (sigma %.2f mm); the raw depth "
-                        "is used", name, smoothing * depth)
             below = depth_below_surface(work, spacing)
+            if (below > depth).any():  # said where the raw depth does leave an inner boundary
+                log.warning("%s: thinner than the depth smoothing (sigma %.2f mm); the raw "
+                            "depth is used", name, smoothing * depth)
         box = bounding_box(work, pad=1)
         below = below[box]
         inner = np.zeros_like(work)

@@ -18,7 +18,7 @@ from bladder4d.mesh.surface import has_thick_slices
 from bladder4d.phantom import MOTIONS, THICK_SLICES
 from bladder4d.pipeline.common import check_outputs
 from bladder4d.pipeline.correlate import correlate_stage
-from bladder4d.pipeline.feature import feature_stage
+from bladder4d.pipeline.feature import check_feature_of_mesh_frame, feature_stage
 from bladder4d.pipeline.mesh import mesh_frame, mesh_stage
 from bladder4d.pipeline.phantom import make_phantom
 from bladder4d.pipeline.score import TRUTH_SCORES, read_truth, score_stage
@@ -114,12 +114,16 @@ def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: 
     # an output of other frames is not current: the mesh lies on the first frame tracked
     if not fresh(mesh_h5, "mesh", [source], lambda: mesh_frame(mesh_h5) == frames[0]):
         mesh_stage(source, mesh_h5, config, frames[0], label, None)
+    features_fresh = track_h5.exists() and fresh(feat_h5, "features", [source, track_h5])
+    if not features_fresh:  # before the track's minutes: a mask the feature cannot take
+        check_feature_of_mesh_frame(source, config, mesh_h5, label)
     if not fresh(track_h5, "track", [source, mesh_h5],
                  lambda: tracked_frames() == list(frames)):
         # a run killed mid-track continues its checkpoint when it is of these inputs
         track_stage(source, track_h5, config, mesh_h5, frames_text, label, True, progress,
                     strict_resume=False)
-    if not fresh(feat_h5, "features", [source, track_h5]):
+    if not features_fresh or done["track"] == "computed":
+        done["features"] = "computed"
         feature_stage(source, feat_h5, config, track_h5, None, None, None, label, "cpu", progress,
                       resume=True, strict_resume=False)  # and its checkpoint, as the track's
     # of the frame meshed, the first tracked
