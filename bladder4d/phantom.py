@@ -31,15 +31,17 @@ from bladder4d.mesh.surface import distances_inside, finer_grid
 class Motion:
     """A known, invertible motion of world points (mm), one map per frame t:
 
-        Phi_t(X) = c + drift(t) + Twist_t( L(t) (X - c) + a(t) g(X) d ),
-        g(X) = exp(-|X - p|^2 / (2 w^2)),
+        Phi_t(X) = c + drift(t) + Twist_t( L(t) (X - c) + sum_k a_k(t) g_k(X) d_k ),
+        g_k(X) = exp(-|X - p_k|^2 / (2 w_k^2)),
 
     with ``linear`` L(t) (T, 3, 3) (breathing-like scaling, any invertible matrix),
-    ``amplitude`` a(t) (T,) mm of a local push at ``push_centre`` p along the unit
-    ``push_direction`` d, a twist about the axis ``twist_axis`` u through c by
-    ``twist`` (T,) radians per mm along u, and a rigid ``drift`` (T, 3) mm. The twist keeps the
-    coordinate along u, so it inverts in closed form; the push part inverts by a contraction
-    (a(t) / w < 1.6; every preset's is at most 1).
+    ``amplitude`` a(t) (T,) mm of a local push at ``push_centre`` p (3,) along the unit
+    ``push_direction`` d (3,) of Gaussian width ``push_width`` w mm, or of K pushes (a (T, K),
+    p and d (K, 3), w (K,)), a twist about the axis ``twist_axis`` u through c by ``twist``
+    (T,) radians per mm along u, and a rigid ``drift`` (T, 3) mm. The twist keeps the
+    coordinate along u, so it inverts in closed form; the pushes invert by a contraction
+    (their sum's slope, at most sum_k |a_k| / w_k exp(-1/2), below 1 with the linear part
+    undone; every preset's is at most 0.61).
     """
 
     centre: np.ndarray
@@ -56,8 +58,23 @@ class Motion:
     def n_frames(self) -> int:
         return len(self.amplitude)
 
-    def _bump(self, points: np.ndarray) -> np.ndarray:
-        return np.exp(-((points - self.push_centre) ** 2).sum(-1) / (2 * self.push_width**2))
+    def _pushes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The pushes as K of them: a (T, K), p (K, 3), d (K, 3), w (K,)."""
+        return (np.asarray(self.amplitude, dtype=np.float64).reshape(self.n_frames, -1),
+                np.asarray(self.push_centre, dtype=np.float64).reshape(-1, 3),
+                np.asarray(self.push_direction, dtype=np.float64).reshape(-1, 3),
+                np.asarray(self.push_width, dtype=np.float64).reshape(-1))
+
+    def _pushed(self, points: np.ndarray, t: int, directions: np.ndarray) -> np.ndarray:
+        """sum_k a_k(t) g_k(points) ``directions``_k: (N, 3) for points (N, 3)."""
+        a, centres, _, widths = self._pushes()
+        bumps = np.exp(-((points[:, None, :] - centres) ** 2).sum(-1) / (2 * widths**2))
+        return (bumps * a[t]) @ directions
+
+    @property
+    def largest_push_mm(self) -> float:
+        """How far the pushes together move a point at most, mm."""
+        return float(np.abs(self._pushes()[0]).sum(1).max())
 
     def _twist(self, rel: np.ndarray, t: int, sign: float) -> np.ndarray:
         """Rotate (N, 3) offsets from c about u by sign * twist(t) * (offset . u)."""
@@ -77,7 +94,7 @@ class Motion:
         """Phi_t: frame-0 world points (N, 3) -> their true positions at frame t (N, 3)."""
         points = np.asarray(points, dtype=np.float64)
         inner = ((points - self.centre) @ self.linear[t].T
-                 + self.amplitude[t] * self._bump(points)[:, None] * self.push_direction)
+                 + self._pushed(points, t, self._pushes()[2]))
         return self.centre + self._drift(t) + self._twist(inner, t, 1.0)
 
     def inverse(self, points: np.ndarray, t: int, tol: float = 1e-7) -> np.ndarray:
@@ -87,11 +104,11 @@ class Motion:
         inner = self._twist(points - self.centre - self._drift(t), t, -1.0)
         inv = np.linalg.inv(self.linear[t]).T
         ref = self.centre + inner @ inv
-        if self.amplitude[t] == 0:
+        if not np.any(self._pushes()[0][t]):
             return ref
-        push = self.amplitude[t] * (self.push_direction @ inv)
+        pushes = self._pushes()[2] @ inv  # each push's direction with the linear part undone
         for _ in range(200):
-            new = self.centre + inner @ inv - self._bump(ref)[:, None] * push
+            new = self.centre + inner @ inv - self._pushed(ref, t, pushes)
             if np.abs(new - ref).max() < tol:
                 return new
             ref = new
@@ -107,7 +124,7 @@ class Motion:
             "motion/centre": self.centre, "motion/linear": self.linear,
             "motion/amplitude": self.amplitude, "motion/push_centre": self.push_centre,
             "motion/push_direction": self.push_direction,
-            "motion/push_width": np.float64(self.push_width),
+            "motion/push_width": np.asarray(self.push_width, dtype=np.float64),
             "motion/twist": np.zeros(t) if self.twist is None else self.twist,
             "motion/twist_axis": (np.array([0.0, 0.0, 1.0]) if self.twist_axis is None
                                   else self.twist_axis),
@@ -121,8 +138,13 @@ class Motion:
                   else np.stack([np.diag(s) for s in data["motion/scale"]]))
         return cls(data["motion/centre"], linear, data["motion/amplitude"],
                    data["motion/push_centre"], data["motion/push_direction"],
-                   float(data["motion/push_width"]), data.get("motion/twist"),
+                   _scalar_or_array(data["motion/push_width"]), data.get("motion/twist"),
                    data.get("motion/twist_axis"), data.get("motion/drift"))
+
+
+def _scalar_or_array(value) -> float | np.ndarray:
+    value = np.asarray(value, dtype=np.float64)
+    return float(value) if value.ndim == 0 else value
 
 
 def phantom_affine(shape, voxel_size) -> np.ndarray:
@@ -220,6 +242,9 @@ MOTIONS: dict[str, dict] = {
     # the largest of each draw (see :func:`random_spec`)
     "random": {"scaling": (0.15, 0.15, 0.15), "push": 6.0, "drift": 7.0, "twist": 10.0,
                "tilt": 12.0},
+    # local pushes only, at random places and in random directions (see :func:`bumps_spec`):
+    # their count, amplitudes (mm) and widths (a share of the organ's half-length, mm at least)
+    "bumps": {"pushes": 4, "push": (1.5, 4.0), "width": (0.3, 0.6), "min_width": 6.0},
 }
 """Motion presets of :func:`organ_motion`; every one returns to rest at multiples of the
 period (s(t) = sin^2(pi t / period)). ``contraction`` halves the volume at its peak
@@ -232,7 +257,16 @@ part and the rest does not matter, so that ``stretch`` scores the rest of what t
 show).
 ``voiding`` leaves an eighth of the volume at its peak (0.45 x 0.50 x 0.55 = 0.12), a
 bladder emptying. ``random`` draws every part afresh from a seed (:func:`random_spec`): a
-motion that none of the defaults was chosen on."""
+motion that none of the defaults was chosen on. ``bumps`` is a motion of another kind than
+all these: a few local pushes at random places of the surface, each in a random direction
+(across the surface, along it, or both), with no scaling, turn or drift of the whole
+(:func:`bumps_spec`)."""
+
+# the pushes of ``bumps`` together move no neighbourhood by more than this slope (their sum's
+# largest gradient bound, sum_k a_k / w_k exp(-1/2)), as a preset's push does at most: the
+# motion stays a diffeomorphism with a contracting inverse
+
+BUMPS_MAX_SLOPE = 0.6
 
 # the push of a random motion is at least this share of its largest
 RANDOM_PUSH_FLOOR = 1 / 3
@@ -260,6 +294,39 @@ def random_spec(seed: int) -> dict:
             "tilt": most["tilt"] * rng.uniform(), "tilt_axis": unit()}
 
 
+def bumps_spec(seed: int) -> dict:
+    """The ``bumps`` motion of ``seed``: K = :data:`MOTIONS` ``["bumps"]["pushes"]`` pushes,
+    each at a surface point chosen by ``place`` (K,) in [0, 1), along a random unit
+    ``direction`` (K, 3), of 1.5-4 mm (``amplitude`` (K,)) and a width of 0.3-0.6 of the
+    organ's half-length (``width_share`` (K,)). Same seed, same motion."""
+    most = MOTIONS["bumps"]
+    rng = np.random.default_rng(seed)
+    k = int(most["pushes"])
+    direction = rng.normal(size=(k, 3))
+    return {"place": rng.uniform(size=k),
+            "direction": direction / np.linalg.norm(direction, axis=1, keepdims=True),
+            "amplitude": rng.uniform(*most["push"], size=k),
+            "width_share": rng.uniform(*most["width"], size=k)}
+
+
+def _bumps_motion(mask: np.ndarray, affine: np.ndarray, centre: np.ndarray, half: np.ndarray,
+                  s: np.ndarray, seed: int) -> Motion:
+    """:func:`bumps_spec`'s pushes on the surface of ``mask``, over the cycle ``s`` (T,)."""
+    spec = bumps_spec(seed)
+    shell = mask & ~ndimage.binary_erosion(mask)
+    surface = apply_affine(affine, np.argwhere(shell).astype(np.float64))
+    places = surface[(spec["place"] * len(surface)).astype(int)]
+    widths = np.maximum(MOTIONS["bumps"]["min_width"], spec["width_share"] * half[0])
+    amplitude = spec["amplitude"]
+    slope = float((amplitude / widths).sum()) * np.exp(-0.5)
+    if slope > BUMPS_MAX_SLOPE:  # a small organ: the same pushes, less far
+        amplitude = amplitude * BUMPS_MAX_SLOPE / slope
+    n = len(s)
+    return Motion(centre, np.repeat(np.eye(3)[None], n, axis=0), s[:, None] * amplitude,
+                  places, spec["direction"], widths, np.zeros(n), np.array([0.0, 0.0, 1.0]),
+                  np.zeros((n, 3)))
+
+
 def principal_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Centroid (3,), unit principal axes as columns (3, 3), largest first, and the
     half-lengths (3,) mm (2 standard deviations) of world points (N, 3)."""
@@ -278,10 +345,16 @@ def organ_motion(mask: np.ndarray, affine: np.ndarray, preset: str, frames: int,
     quarter of the organ's length, at least 8 mm), the twist turns about the first axis, the
     tilt about the bisector of the second and third. ``random``: the axes, the far end's
     direction and the twist's and tilt's axes are those that ``seed`` draws
-    (:func:`random_spec`), as are the amounts.
+    (:func:`random_spec`), as are the amounts. ``bumps``: the pushes that ``seed`` draws
+    (:func:`bumps_spec`) at points of the mask's boundary voxels, their amplitudes scaled
+    down where their slope together would exceed :data:`BUMPS_MAX_SLOPE`.
     """
     inside = apply_affine(affine, np.argwhere(mask).astype(np.float64))
     centre, axes, half = principal_axes(inside)
+    t = np.arange(frames, dtype=np.float64)
+    s = np.sin(np.pi * t / period) ** 2
+    if preset == "bumps":
+        return _bumps_motion(mask, affine, centre, half, s, seed)
     if preset == "random":
         spec = random_spec(seed)
         frame, toward = spec["axes"], spec["toward"]
@@ -290,8 +363,6 @@ def organ_motion(mask: np.ndarray, affine: np.ndarray, preset: str, frames: int,
         spec = MOTIONS[preset]
         frame, toward, twist_axis = axes, axes[:, 0], axes[:, 0]
         tilt_axis = (axes[:, 1] + axes[:, 2]) / np.sqrt(2)  # across the long axis
-    t = np.arange(frames, dtype=np.float64)
-    s = np.sin(np.pi * t / period) ** 2
     scale = frame @ np.diag(spec["scaling"]) @ frame.T
     linear = np.stack([rotation(tilt_axis, spec["tilt"] * st) @ (np.eye(3) + st * scale)
                        for st in s])
@@ -360,7 +431,7 @@ def moving_frames(mask: np.ndarray, affine: np.ndarray, motion: Motion, *,
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
                          for z in (lo[2], hi[2])])
     reach = np.concatenate([motion.forward(corners, t) for t in range(motion.n_frames)])
-    grow = margin_mm + float(np.abs(motion.amplitude).max()) + 3 * jitter_mm
+    grow = margin_mm + motion.largest_push_mm + 3 * jitter_mm
     ijk = apply_affine(np.linalg.inv(lattice), reach)
     steps = grow / np.sqrt((lattice[:3, :3] ** 2).sum(0))
     start = np.floor(ijk.min(0) - steps).astype(int)

@@ -1,7 +1,7 @@
 """Tracking on real organ shapes under known motions, with the peers side by side.
 
     python scripts/bench_track_real.py [--organs heart,liver,brain,kidney]
-        [--motions still,breathing,large,contraction,twist,tilt,drift,push,stretch,random]
+        [--motions still,breathing,large,contraction,twist,tilt,drift,push,stretch,random,bumps]
         [--seeds 0,1,2] [--frames 5] [--threads 2] [--config FILE] [--grid G [--own-grid]]
         [--grid-offsets 0,0.25,0.5] [--jitter MM] [--period P]
         [--ants ~/ants-env/bin/python] [--ants-runs 3] [--ants-frames peak|all]
@@ -13,7 +13,8 @@ phantom --from` (bladder4d.phantom.MOTIONS; still frames, breathing-like anisotr
 with a local push, large motion with rigid drift, a -50 % volume change, a twist, breathing
 with a rigid 12-degree tilt, the large motion's rigid drift alone, breathing's push alone and
 its stretch alone, and a random motion drawn from each of --seeds: every part's axis,
-place and amount drawn afresh, a motion that no default was chosen on), rasterised on a
+place and amount drawn afresh, a motion that no default was chosen on; `bumps`, a few local
+pushes at random places in random directions, from each seed too), rasterised on a
 grid of the organ's own: flipped, anisotropic, oblique (or, with --grid, one grid for all:
 thick oblique slices of 4 or 5 mm; with --own-grid the organ is
 a mask of that grid first and moves on it, as a user's mask on its own slices does in `phantom
@@ -92,6 +93,9 @@ from bladder4d.tracking.sequence import track_frames
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "frog"
 # the paper authors' bladder-like synthetic shapes (../shared/data/dynpelvis, 1 mm)
+# the presets drawn from a seed: one row a seed (--seeds)
+DRAWN = ("random", "bumps")
+
 DYNPELVIS = {"sphere": "sphere_example.nii.gz", "ellipsoid": "ellipsoid_example.nii.gz",
              "torus": "torus2.nii.gz"}
 # held-out shapes with a handle: meshed and tracked with it
@@ -196,7 +200,7 @@ def main() -> None:
     ap.add_argument("--organs", default="heart,liver,brain,kidney")
     ap.add_argument("--motions", default=",".join(phantom.MOTIONS))
     ap.add_argument("--seeds", default="0",
-                    help="seeds of the random motion, each its own row (--motions random)")
+                    help="seeds of the drawn motions, each its own row (--motions random,bumps)")
     ap.add_argument("--frames", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--grid", default=None,
@@ -254,11 +258,11 @@ def main() -> None:
         grid = args.grid or GRIDS[organ]
         if args.own_grid:  # the organ as a mask of that grid, then moved on it
             mask, mask_affine = phantom.rasterised(mask, mask_affine, lattice(grid))
-        # a random motion once for each seed, its row named by it
+        # a drawn motion once for each seed, its row named by it
         cases = [(m, seed) for m in args.motions.split(",")
-                 for seed in (map(int, args.seeds.split(",")) if m == "random" else [0])]
+                 for seed in (map(int, args.seeds.split(",")) if m in DRAWN else [0])]
         for preset, seed in cases:
-            motion = f"random {seed}" if preset == "random" else preset
+            motion = f"{preset} {seed}" if preset in DRAWN else preset
             n = 3 if motion == "still" else args.frames
             known = phantom.organ_motion(mask, mask_affine, preset, n,
                                          args.period if args.period > 0 else 2 * (n - 1),

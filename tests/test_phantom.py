@@ -464,3 +464,63 @@ def test_a_motion_preset_moves_the_built_in_organ_when_no_mask_is_given(tmp_path
     truth = read_stage(tmp_path / "drift_truth.h5", "phantom_truth")
     assert truth.attrs["motion"] == "drift" and np.abs(truth["motion/drift"]).max() > 4.0
     assert read_stage(tmp_path / "own_truth.h5", "phantom_truth").attrs["motion"] == "phantom"
+
+
+def test_bumps_are_local_pushes_on_the_surface_in_random_directions(tmp_path):
+    """`--motion bumps`: K pushes of the seed's own, centred on the organ's boundary, each
+    along its own direction; no scaling, turn or drift of the whole; at rest at frame 0 and
+    at the period's end, invertible, the slope bound kept; the truth file carries the K
+    pushes, and the frames follow them."""
+    import nibabel as nib
+    from click.testing import CliRunner
+
+    from bladder4d.cli import main
+
+    organ = _ellipsoid_organ()
+    affine = np.diag([1.0, 1.0, 1.5, 1.0])
+    points = apply_affine(affine, np.argwhere(organ).astype(float))
+    shell = apply_affine(affine, np.argwhere(organ & ~ndimage.binary_erosion(organ)).astype(float))
+    most = phantom.MOTIONS["bumps"]
+    k = most["pushes"]
+    draws = [phantom.organ_motion(organ, affine, "bumps", 5, 4, seed=seed) for seed in range(6)]
+    for motion in draws:
+        assert motion.amplitude.shape == (5, k) and motion.push_centre.shape == (k, 3)
+        assert np.allclose(np.linalg.norm(motion.push_direction, axis=1), 1.0)
+        # each centre a boundary voxel of the organ; each push within its range
+        assert np.abs(shell[:, None] - motion.push_centre).sum(-1).min(0).max() < 1e-9
+        assert np.all(motion.amplitude[2] <= most["push"][1] + 1e-9)
+        slope = (motion.amplitude[2] / motion.push_width).sum() * np.exp(-0.5)
+        assert slope <= phantom.BUMPS_MAX_SLOPE + 1e-9
+        assert np.allclose(motion.linear, np.eye(3)) and not np.any(motion.drift)
+        assert np.abs(motion.forward(points, 4) - points).max() < 1e-9  # back at rest
+        peak = motion.forward(points, 2)
+        assert np.abs(motion.inverse(peak, 2) - points).max() < 1e-5
+        moved = np.linalg.norm(peak - points, axis=1)
+        # local: each push's own place moves by its amplitude, less what the others' tails
+        # can take off there; points far from all of them barely move
+        a, w = motion.amplitude[2], motion.push_width
+        centres = motion.push_centre
+        gap = np.linalg.norm(centres[:, None] - centres, axis=-1)
+        tails = (a * np.exp(-gap**2 / (2 * w**2))).sum(1) - a  # the others' at each centre
+        there = np.linalg.norm(motion.forward(centres, 2) - centres, axis=1)
+        assert np.all(there >= a - tails - 1e-9)
+        far = np.linalg.norm(points[:, None] - centres, axis=-1).min(1) > 2 * w.max()
+        assert far.any() and moved[far].max() <= a.sum() * np.exp(-2) + 1e-9
+    # another seed, other places
+    assert not np.allclose(draws[0].push_centre, draws[1].push_centre)
+    # the command line and the truth file: K pushes written and read back
+    nib.save(nib.Nifti1Image(organ.astype(np.uint8), affine), str(tmp_path / "organ.nii.gz"))
+    result = CliRunner().invoke(main, [
+        "phantom", str(tmp_path / "b.nii.gz"), "--from", str(tmp_path / "organ.nii.gz"),
+        "--motion", "bumps", "--seed", "4", "--frames", "3", "--period", "4", "-q"])
+    assert result.exit_code == 0, result.output
+    truth = read_stage(tmp_path / "b_truth.h5", "phantom_truth")
+    motion = phantom.Motion.from_arrays(truth.data)
+    expected = phantom.organ_motion(organ, affine, "bumps", 3, 4, seed=4)
+    assert np.allclose(motion.push_width, expected.push_width)
+    assert truth.attrs["motion"] == "bumps"
+    seq = open_sequence(tmp_path / "b.nii.gz")
+    v0, _ = mask_surface(seq.frame(0), seq.affine)
+    surface = TriangleSurface(*mask_surface(seq.frame(2), seq.affine))
+    assert np.linalg.norm(motion.forward(v0, 2) - v0, axis=1).max() > 1.0  # it moves
+    assert surface.distance(motion.forward(v0, 2)).mean() <= 0.25 * 1.17  # as for random
