@@ -40,7 +40,7 @@ def main() -> None:
               help="Segmentation noise: rms mm of a smooth random offset of each frame's "
                    "boundary (correlation length: phantom.jitter_length).")
 @click.option("--seed", type=int, default=None,
-              help="Random seed of the noise and of --motion random.")
+              help="Random seed of the noise and of --motion random and bumps.")
 @click.option("--from", "source", type=click.Path(path_type=Path), default=None,
               help="Move this organ mask (its --source-frame; --label of a label map) "
                    "instead.")

@@ -265,7 +265,6 @@ all these: a few local pushes at random places of the surface, each in a random 
 # the pushes of ``bumps`` together move no neighbourhood by more than this slope (their sum's
 # largest gradient bound, sum_k a_k / w_k exp(-1/2)), as a preset's push does at most: the
 # motion stays a diffeomorphism with a contracting inverse
-
 BUMPS_MAX_SLOPE = 0.6
 
 # the push of a random motion is at least this share of its largest
