@@ -52,8 +52,9 @@ def main() -> None:
 @click.option("--label", type=int, default=None, help="Organ label of --from's label map.")
 @click.option("--grid-offset", type=click.FloatRange(0, 1, max_open=True), default=None,
               help="--from or --motion: the frames' voxels moved by this fraction of a voxel "
-                   "along each axis (default 0: the mask's own voxels). On thick slices, where the slices "
-                   "fall on the organ changes how well its motion can be tracked.")
+                   "along each axis (default 0: the mask's own voxels). On thick slices, "
+                   "where the slices fall on the organ changes how well its motion can be "
+                   "tracked.")
 @common
 def phantom(destination, truth, frames, period, shape, voxel_size, noise, jitter, seed, source,
             source_frame, motion, label, grid_offset, config_path, output, **_):
