@@ -120,13 +120,15 @@ def lattice(kind: str) -> np.ndarray:
         out[:3, :3] = rotation([0.3, -1, 0.5], 35) @ np.diag([0.9, 0.9, 4.0])
     elif kind == "oblique 0.8x0.8x5":
         out[:3, :3] = rotation([1, -0.5, 0.2], 50) @ np.diag([0.8, 0.8, 5.0])
+    elif kind == "oblique 1x1x8":  # a cine's thick slices
+        out[:3, :3] = rotation([0.4, 1, -0.3], 20) @ np.diag([1.0, 1.0, 8.0])
     elif kind == "native 1x1x1.5":
         out[:3, :3] = np.diag([1.0, 1.0, 1.5])
     elif kind == "aligned 1x1x3":
         out[:3, :3] = np.diag([1.0, 1.0, 3.0])
     else:
         known = sorted({*GRIDS.values(), "oblique 0.9x0.9x4", "oblique 0.8x0.8x5",
-                        "aligned 1x1x3"})
+                        "oblique 1x1x8", "aligned 1x1x3"})
         raise SystemExit(f"unknown grid {kind!r}: one of {', '.join(known)}")
     return out
 
