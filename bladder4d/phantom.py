@@ -180,13 +180,18 @@ def make_motion(p: dict) -> Motion:
     return Motion(centre, linear, p["push"] * s, push_centre, direction, float(p["push_width"]))
 
 
-def make_frames(p: dict) -> tuple[np.ndarray, np.ndarray, Motion]:
-    """Rasterise the phantom: (X, Y, Z, T) uint8 masks, the (4, 4) affine and the motion."""
+def _phantom_grid(p: dict) -> tuple[tuple[int, ...], np.ndarray, np.ndarray]:
+    """The phantom's grid: its shape, (4, 4) affine and every voxel centre (N, 3) world mm."""
     shape = tuple(int(n) for n in p["shape"])
     affine = phantom_affine(shape, p["voxel_size"])
-    motion = make_motion(p)
     ijk = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1).reshape(-1, 3)
-    world = apply_affine(affine, ijk)
+    return shape, affine, apply_affine(affine, ijk)
+
+
+def make_frames(p: dict) -> tuple[np.ndarray, np.ndarray, Motion]:
+    """Rasterise the phantom: (X, Y, Z, T) uint8 masks, the (4, 4) affine and the motion."""
+    shape, affine, world = _phantom_grid(p)
+    motion = make_motion(p)
     rng = np.random.default_rng(p["seed"])
     frames = np.zeros((*shape, motion.n_frames), dtype=np.uint8)
     for t in range(motion.n_frames):
@@ -208,10 +213,8 @@ def make_frames(p: dict) -> tuple[np.ndarray, np.ndarray, Motion]:
 
 def rest_mask(p: dict) -> tuple[np.ndarray, np.ndarray]:
     """The phantom's organ at rest on its grid, without noise: (X, Y, Z) bool, (4, 4) affine."""
-    shape = tuple(int(n) for n in p["shape"])
-    affine = phantom_affine(shape, p["voxel_size"])
-    ijk = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1).reshape(-1, 3)
-    return reference_level(apply_affine(affine, ijk), p).reshape(shape) < 0, affine
+    shape, affine, world = _phantom_grid(p)
+    return reference_level(world, p).reshape(shape) < 0, affine
 
 
 # ------------------------------------------------------------- known motions of a user's mask

@@ -92,10 +92,9 @@ from bladder4d.mesh.topology import organ_solid
 from bladder4d.tracking.sequence import track_frames
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "frog"
-# the paper authors' bladder-like synthetic shapes (../shared/data/dynpelvis, 1 mm)
 # the presets drawn from a seed: one row a seed (--seeds)
 DRAWN = ("random", "bumps")
-
+# the paper authors' bladder-like synthetic shapes (../shared/data/dynpelvis, 1 mm)
 DYNPELVIS = {"sphere": "sphere_example.nii.gz", "ellipsoid": "ellipsoid_example.nii.gz",
              "torus": "torus2.nii.gz"}
 # held-out shapes with a handle: meshed and tracked with it

@@ -163,14 +163,12 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
             "seconds": time.perf_counter() - started}
 
 
-def check_feature_of_mesh_frame(source: Path, config: dict, mesh_path: Path,
-                                label: int | None) -> None:
-    """Raise BadInput where the feature cannot be computed on the frame that ``mesh_path`` was
-    made from (an organ thinner than the erosion, an inner boundary that reaches the sphere):
-    that frame's field solved once, so that `run` refuses before the tracking's minutes
-    rather than after them."""
-    seq = open_sequence(source, label=label, threshold=config["input"]["threshold"])
-    _, frame_ids, _, _, quality = _points(source, seq, None, mesh_path, None)
+def check_feature_of_mesh_frame(seq, config: dict, mesh_path: Path) -> None:
+    """Raise BadInput where the feature cannot be computed on the frame of the open sequence
+    ``seq`` that ``mesh_path`` was made from (an organ thinner than the erosion, an inner
+    boundary that reaches the sphere): that frame's field solved once, so that `run`
+    refuses before the tracking's minutes rather than after them."""
+    _, frame_ids, _, _, quality = _points(seq.name, seq, None, mesh_path, None)
     t = int(frame_ids[0])
     geodesic_field(_organ_frame(seq, t, _lumen_of(quality)), seq.affine,
                    **feature_options(config), name=f"{seq.name} frame {t}")

@@ -116,7 +116,7 @@ def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: 
         mesh_stage(source, mesh_h5, config, frames[0], label, None)
     features_fresh = track_h5.exists() and fresh(feat_h5, "features", [source, track_h5])
     if not features_fresh:  # before the track's minutes: a mask the feature cannot take
-        check_feature_of_mesh_frame(source, config, mesh_h5, label)
+        check_feature_of_mesh_frame(seq, config, mesh_h5)
     if not fresh(track_h5, "track", [source, mesh_h5],
                  lambda: tracked_frames() == list(frames)):
         # a run killed mid-track continues its checkpoint when it is of these inputs
