@@ -25,8 +25,10 @@ lung and spleen), stomach (a wall around its lumen: tracked as the organ it boun
 filled); sphere and ellipsoid: the bladder-like synthetic shapes of ../shared/data/dynpelvis
 (289 and 65 mL, 1 mm), held out of every choice. Also held out: two genus-1 shapes kept genus 1
 (`mesh.topology = "auto"`), the frog's duodenum (a loop, label 3) and the dynPelvis torus (44
-mL), and the Stanford bunny (../shared/data/meshes, scaled to 75 mm, capped and voxelised at 1
-mm as `bladder4d mesh` reads a surface file).
+mL), the Stanford bunny (../shared/data/meshes, scaled to 75 mm, capped and voxelised at 1
+mm as `bladder4d mesh` reads a surface file), the frog's eye retina (`retina`, label 4, a wall
+filled as the eye it bounds) and the other one of its paired organs (`lung2`, `eye2`,
+`retina2`: the second-largest part of the label).
 
 Printed per organ and motion: the worst-frame mean and the max vertex error against the
 truth (mm), the mean contour error of the worst frame, seconds per frame (track stage: the
@@ -72,6 +74,7 @@ from pathlib import Path
 import nibabel as nib
 import numpy as np
 import torch
+from scipy import ndimage
 
 from bladder4d import config, phantom, pipeline
 from bladder4d.analysis.known_motion import (
@@ -103,7 +106,10 @@ GENUS_ONE = {"duodenum", "torus"}
 BUNNY = DATA.parent / "meshes" / "stanford_bunny.ply"
 BUNNY_MM = 500.0
 ORGANS = {"heart": 6, "liver": 10, "stomach": 15, "kidney": 8, "spleen": 14, "brain": 2,
-          "eye": 5, "ileum": 7, "intestine": 9, "lung": 11, "duodenum": 3}
+          "eye": 5, "ileum": 7, "intestine": 9, "lung": 11, "duodenum": 3, "retina": 4}
+# held out too: the other one of a paired organ (the second-largest part of its label), a
+# real shape of its own that no choice was made on
+SECOND = {"lung2": 11, "eye2": 5, "retina2": 4}
 
 
 def lattice(kind: str) -> np.ndarray:
@@ -138,7 +144,9 @@ GRIDS = {"heart": "flipped 1x1x1.5", "liver": "native 1x1x1.5", "brain": "obliqu
          "ileum": "flipped 1x1x2.5", "intestine": "oblique 1.2x1.2x3", "lung": "flipped 1x1x1.5",
          "sphere": "oblique 1.2x1.2x3", "ellipsoid": "oblique 1.2x1.2x3",
          "duodenum": "oblique 0.9x0.9x4", "torus": "flipped 1x1x2.5",
-         "bunny": "oblique 1.2x1.2x3"}
+         "bunny": "oblique 1.2x1.2x3", "retina": "oblique 0.9x0.9x4",
+         "retina2": "flipped 1x1x2.5", "lung2": "oblique 0.9x0.9x4",
+         "eye2": "flipped 1x1x2.5"}
 
 
 def bunny_mask() -> tuple[np.ndarray, np.ndarray]:
@@ -158,11 +166,16 @@ def frog_labels(needed_by: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def organ_mask(labels: np.ndarray, affine: np.ndarray, label: int | str, cfg: dict,
-               topology: str = "sphere"):
+               topology: str = "sphere", part: int = 0):
     """The organ (a frog label, a dynPelvis file name, or "bunny") cleaned to ``topology``
-    (genus 0 by default) and cropped."""
+    (genus 0 by default) and cropped; ``part`` 1: the second-largest part of a frog label."""
     m = cfg["mesh"]
-    if label == "bunny":
+    if part:
+        parts, _ = ndimage.label(labels == label)
+        sizes = np.bincount(parts.ravel())
+        sizes[0] = 0
+        mask = parts == np.argsort(sizes)[::-1][part]
+    elif label == "bunny":
         mask, affine = bunny_mask()
     elif isinstance(label, str):
         img = nib.load(str(DATA.parent / "dynpelvis" / label))
@@ -253,9 +266,11 @@ def main() -> None:
           f"mean / max (s) |{effects}")
     print("|---|---|---|---|---|---|---|---|" + "---|" * (3 if args.effects else 0))
     for organ in args.organs.split(","):
-        label = "bunny" if organ == "bunny" else DYNPELVIS.get(organ) or ORGANS[organ]
+        label = ("bunny" if organ == "bunny"
+                 else DYNPELVIS.get(organ) or SECOND.get(organ) or ORGANS[organ])
         mask, mask_affine = organ_mask(labels, affine, label, cfg,
-                                       topology="auto" if organ in GENUS_ONE else "sphere")
+                                       topology="auto" if organ in GENUS_ONE else "sphere",
+                                       part=int(organ in SECOND))
         grid = args.grid or GRIDS[organ]
         if args.own_grid:  # the organ as a mask of that grid, then moved on it
             mask, mask_affine = phantom.rasterised(mask, mask_affine, lattice(grid))
