@@ -207,6 +207,17 @@ def correlate(features, feature, reference, vertex_ids, points, truth, output, c
                            truth)
 
 
+def _presets(ctx, param, values: tuple[str, ...]) -> tuple[str, ...]:
+    """The motion presets of a repeatable, comma-separated option, each checked, in order,
+    each once."""
+    presets = [p.strip() for value in values for p in value.split(",") if p.strip()]
+    for preset in presets:
+        if preset not in phantom_mod.MOTIONS:
+            raise click.BadParameter(f"{preset!r} is not a motion preset: choose from "
+                                     f"{', '.join(phantom_mod.MOTIONS)}")
+    return tuple(dict.fromkeys(presets))
+
+
 @main.command()
 @click.argument("source", type=existing, required=False)
 @click.option("--label", type=int, default=None, help="Organ label of a label map.")
@@ -220,13 +231,14 @@ def correlate(features, feature, reference, vertex_ids, points, truth, output, c
               help="0-based row of --manifest (default: $SLURM_ARRAY_TASK_ID).")
 @click.option("--truth", type=click.Path(path_type=Path), default=None,
               help="Phantom truth file of SOURCE: the report adds the vertex error.")
-@click.option("--self-check", "check_motion", type=click.Choice(list(phantom_mod.MOTIONS)),
-              default=None,
-              help="Also track frame 0 moved by this known motion (5 frames, as `phantom "
-                   "--from`) into OUTDIR/self_check; the report gives its vertex error: "
-                   "how well tracking works on this anatomy and grid.")
+@click.option("--self-check", "check_motions", multiple=True, callback=_presets,
+              metavar="PRESET[,PRESET...]",
+              help="Also track frame 0 moved by each of these known motions (5 frames, as "
+                   "`phantom --from`) into OUTDIR/self_check/PRESET; the report gives their "
+                   "vertex errors: how well tracking works on this anatomy and grid. "
+                   "Repeatable.")
 @common
-def run(source, label, frames_text, force, manifest, index, truth, check_motion, output,
+def run(source, label, frames_text, force, manifest, index, truth, check_motions, output,
         config_path, progress, **_):
     """The whole pipeline (mesh, track, feature, correlate) with the defaults -> OUTDIR.
 
@@ -250,13 +262,13 @@ def run(source, label, frames_text, force, manifest, index, truth, check_motion,
         cfg = config_mod.load(subject.config)
         return pipeline.run_all(subject.sequence, Path(output) / subject.name, cfg,
                                 subject.label if label is None else label, force, progress,
-                                frames_text=frames_text, check_motion=check_motion)
+                                frames_text=frames_text, check_motions=check_motions)
     if source is None:
         raise click.UsageError("missing SOURCE (or --manifest with --index)")
     cfg = config_mod.load(config_path)
     outdir = Path(output) if output else default_output(source, "_bladder4d")
     return pipeline.run_all(Path(source), outdir, cfg, label, force, progress, truth,
-                            frames_text=frames_text, check_motion=check_motion)
+                            frames_text=frames_text, check_motions=check_motions)
 
 
 @main.command()

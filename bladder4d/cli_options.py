@@ -147,20 +147,28 @@ def _json_default(value):
 SHOWN_VALUES = 12
 
 
+def _four_digits(record: dict) -> dict:
+    return {k: float(f"{v:.4g}") if isinstance(v, float) else v for k, v in record.items()}
+
+
 def _human(summary: dict) -> str:
-    lines = []
+    lines, newline = [], "\n"
     for key, value in summary.items():
         if isinstance(value, float):
             value = f"{value:.4g}"
-        elif isinstance(value, dict):  # e.g. the stages, the self-check: floats to 4 digits
-            value = json.dumps({k: float(f"{v:.4g}") if isinstance(v, float) else v
-                                for k, v in value.items()}, default=_json_default)
+        elif isinstance(value, dict):  # e.g. the stages: floats to 4 digits
+            value = json.dumps(_four_digits(value), default=_json_default)
+        elif value and isinstance(value, list) and all(isinstance(v, dict) for v in value):
+            # e.g. the self-checks, one record a motion, each on a line of its own
+            value = "".join(f"\n    {json.dumps(_four_digits(v), default=_json_default)}"
+                            for v in value)
         elif isinstance(value, list) and len(value) > SHOWN_VALUES:
             half = SHOWN_VALUES // 2
             value = (f"[{', '.join(map(str, value[:half]))}, ..., "
                      f"{', '.join(map(str, value[-half:]))}] ({len(value)} values; --json "
                      "for all)")
-        lines.append(f"  {key}: {value}")
+        value = str(value)
+        lines.append(f"  {key}:{'' if value.startswith(newline) else ' '}{value}")
     return "\n".join(lines)
 
 

@@ -130,6 +130,21 @@ def test_a_long_per_frame_list_is_shown_by_its_ends_on_stderr():
     assert "0.2," not in text and len(text.splitlines()[0]) < 200
     assert "  frames: [0, 1, 2]" in text  # a short list as it is
     assert SHOWN_VALUES < 400
-    nested = _human({"self_check": {"motion": "drift", "vertex_error_max_mm": 0.123456789}})
-    assert nested == '  self_check: {"motion": "drift", "vertex_error_max_mm": 0.1235}'
+    nested = _human({"stages": {"mesh": "computed", "seconds": 0.123456789}})
+    assert nested == '  stages: {"mesh": "computed", "seconds": 0.1235}'
+    records = _human({"self_check": [{"motion": "drift", "vertex_error_max_mm": 0.123456789},
+                                     {"motion": "large", "error": "too small"}]})
+    assert records == ('  self_check:\n    {"motion": "drift", "vertex_error_max_mm": 0.1235}'
+                       '\n    {"motion": "large", "error": "too small"}')
+
+
+def test_self_check_presets_are_checked_before_any_work(tmp_path):
+    from bladder4d.cli import _presets
+
+    assert _presets(None, None, ("breathing,drift", "large", "drift")) == (
+        "breathing", "drift", "large")  # comma lists, repeated flags, each once in order
+    result = invoke("run", tmp_path / "none.nii.gz", "-o", tmp_path / "out",
+                    "--self-check", "breathing,wobble")
+    assert result.exit_code == 2 and "'wobble' is not a motion preset" in result.output
+    assert not (tmp_path / "out").exists()
 

@@ -328,13 +328,13 @@ def test_the_self_check_scores_tracking_on_the_subjects_own_first_frame(tracked,
     source, out, seq, cfg = tracked[0], tmp_path / "out", tracked[2], tracked[4]
     shutil.copytree(source, out)
     summary = pipeline.run_all(seq, out, cfg, None, False, progress=False,
-                               check_motion="contraction")
+                               check_motions=("contraction",))
     assert summary["stages"]["track"] == "skipped (up to date)"  # the subject's own work kept
-    check = summary["self_check"]
+    [check] = summary["self_check"]
     assert (check["motion"], check["frame"], check["frames"]) == ("contraction", 0, 5)
     # the score is that of the self-check's own track against its own truth
-    track_file = out / "self_check" / "track.h5"
-    truth_file = out / "self_check" / "seq_truth.h5"
+    track_file = out / "self_check" / "contraction" / "track.h5"
+    truth_file = out / "self_check" / "contraction" / "seq_truth.h5"
     scored = pipeline.score_stage(track_file, truth_file, None)
     assert check["vertex_error_worst_frame_mean_mm"] == scored["vertex_error_worst_frame_mean_mm"]
     # and tracking did its work: at most 35 % of the error of leaving the vertices at rest
@@ -345,12 +345,23 @@ def test_the_self_check_scores_tracking_on_the_subjects_own_first_frame(tracked,
     assert at_rest > 0.5  # the motion moves the organ
     assert check["vertex_error_worst_frame_mean_mm"] < 0.35 * at_rest
     page = (out / "correlate" / "report.html").read_text()
-    assert "Self-check on this anatomy" in page and "contraction motion" in page
-    # asked again: the same phantom, so its stages are up to date
+    assert "Self-check on this anatomy: contraction" in page and "contraction motion" in page
+    # asked again with a second motion: the first's phantom is the same, its stages up to
+    # date; each motion has its own folder, score and row of the report
     made = track_file.stat().st_mtime_ns
     again = pipeline.run_all(seq, out, cfg, None, False, progress=False,
-                             check_motion="contraction")
-    assert track_file.stat().st_mtime_ns == made and again["self_check"] == check
+                             check_motions=("contraction", "drift"))
+    assert track_file.stat().st_mtime_ns == made
+    assert [c["motion"] for c in again["self_check"]] == ["contraction", "drift"]
+    assert again["self_check"][0] == check
+    drift = again["self_check"][1]
+    scored = pipeline.score_stage(out / "self_check" / "drift" / "track.h5",
+                                  out / "self_check" / "drift" / "seq_truth.h5", None)
+    assert drift["vertex_error_worst_frame_mean_mm"] == scored["vertex_error_worst_frame_mean_mm"]
+    assert 0 < drift["vertex_error_worst_frame_mean_mm"] < 0.35 * 7.0  # of a 7 mm drift
+    page = (out / "correlate" / "report.html").read_text()
+    assert "Self-check on this anatomy: contraction" in page
+    assert "Self-check on this anatomy: drift" in page
 
     # an organ too small for the motion: named, and the subject's own results still come
     def too_small(*args, **kwargs):
@@ -358,9 +369,9 @@ def test_the_self_check_scores_tracking_on_the_subjects_own_first_frame(tracked,
 
     monkeypatch.setattr(run_module, "make_phantom", too_small)
     failed = pipeline.run_all(seq, out, cfg, None, False, progress=False,
-                              check_motion="large")
-    assert failed["self_check"] == {"motion": "large",
-                                    "error": "the organ is too small for this motion"}
+                              check_motions=("large",))
+    assert failed["self_check"] == [{"motion": "large",
+                                     "error": "the organ is too small for this motion"}]
     assert "not made: the organ is too small" in (out / "correlate" / "report.html").read_text()
 
 
@@ -377,7 +388,8 @@ def test_on_thick_slices_the_self_check_draws_its_frames_half_a_voxel_off(tmp_pa
     check = self_check(tmp_path / "mask.nii.gz", tmp_path, cfg, None, "drift", False,
                        progress=False)
     assert check["grid_offset"] == SELF_CHECK_OFFSET == 0.5
-    drawn = read_stage(tmp_path / "self_check" / "seq_truth.h5", "phantom_truth")["affine"]
+    drawn = read_stage(tmp_path / "self_check" / "drift" / "seq_truth.h5",
+                       "phantom_truth")["affine"]
     origin = np.linalg.solve(affine, drawn[:, 3])[:3]  # in the input's voxels
     assert np.allclose(origin - np.round(origin - 0.5), 0.5)  # whole voxels cropped, then half
     # the 7 mm drift is tracked: its error is a small share of leaving the vertices at rest

@@ -78,7 +78,7 @@ def _self_check_text(check: dict) -> str:
             + (f"; the affine start alone "
                f"{number(check['affine_start_worst_frame_mean_mm'], 'mm')}"
                if "affine_start_worst_frame_mean_mm" in check else "")
-            + " (see self_check/correlate/report.html)")
+            + f" (see self_check/{check['motion']}/correlate/report.html)")
 
 
 def _strain_text(truth_scores: dict | None) -> str:
@@ -177,9 +177,8 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
                      f"{number(float(np.mean(truth_error)), 'mm')} mean; worst frame "
                      f"{number(float(truth_error[worst]), 'mm')} at {_when(times, unit, worst)}"
                      + _split_text(truth_scores) + _strain_text(truth_scores)))
-    check = summary.get("self_check")
-    if check:
-        rows.append(("Self-check on this anatomy", _self_check_text(check)))
+    for check in summary.get("self_check") or []:
+        rows.append((f"Self-check on this anatomy: {check['motion']}", _self_check_text(check)))
     quality = json.loads(stage.attrs.get("mesh_quality", "{}") or "{}")
     if quality:
         repair = quality.get("topology_repair") or {}

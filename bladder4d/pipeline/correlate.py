@@ -105,13 +105,15 @@ def subject_names(paths: list[Path]) -> list[str]:
 
 def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: int, ring: int,
                       vertex_ids=(), points=(), truth_error: np.ndarray | None = None,
-                      truth_scores: dict | None = None, self_check: dict | None = None) -> dict:
+                      truth_scores: dict | None = None,
+                      self_check: list[dict] | None = None) -> dict:
     """Curves, regional evolution, phases, pictures, VTU series and report of one features
     file, written into ``outdir`` (an existing folder). ``truth_error`` (T,) mm: the mean
     vertex error against a phantom's known motion; ``truth_scores``: its worst frame's parts
     across and along the surface and what it does to the strain (``score``'s
     ``vertex_error_across_mm``, ``vertex_error_along_mm``, ``strain_error_relative`` and
-    ``strain_error_mean``)."""
+    ``strain_error_mean``). ``self_check``: the scores of `run --self-check`, one dict a
+    motion."""
     started = time.perf_counter()
     path = stage.path
     maps = feature_maps(stage)
@@ -284,11 +286,12 @@ def _check_outdir(outdir: Path, paths: list[Path]) -> None:
 
 def correlate_stage(paths: list[Path], outdir: Path, feature: str, reference: int, ring: int,
                     vertex_ids=(), points=(), truth: Path | None = None,
-                    self_check: dict | None = None) -> dict:
+                    self_check: list[dict] | None = None) -> dict:
     """Correlate one features file, or several (one subfolder each and a comparison), into
     ``outdir``. Every input is checked before anything is written, and the folder is
     written whole: a temporary folder beside it, renamed onto it when complete.
-    ``self_check``: the scores of `run --self-check` (one file), shown in the report."""
+    ``self_check``: the scores of `run --self-check` (one file; one dict a motion), shown in
+    the report."""
     stages = [read_features(p, feature, reference, vertex_ids, points) for p in paths]
     if truth is not None and len(paths) > 1:
         raise BadInput("--truth: one features file at a time (the truth is one sequence's)")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -39,23 +40,24 @@ SELF_CHECK_SCORES = ("vertex_error_worst_frame_mean_mm", "vertex_error_max_mm",
 
 def self_check(source: Path, outdir: Path, config: dict, label: int | None, motion: str,
                force: bool, progress: bool = True, frame: int = 0) -> dict:
-    """How well tracking works on this anatomy and grid, into ``outdir``/self_check: ``frame``
-    of ``source`` moved by the known ``motion`` preset over :data:`SELF_CHECK_FRAMES` frames
-    on the source's own grid (`phantom --from`; on thick slices, unless ``[phantom]
-    grid_offset`` says otherwise, moved by :data:`SELF_CHECK_OFFSET` of a voxel, where a
-    scan's frames fall), then the whole pipeline on it with the same ``config`` and that
-    truth (`run --truth`). Returns the scores of `score` (:data:`SELF_CHECK_SCORES`, mm) with
-    ``motion``, ``frame``, ``frames`` and ``grid_offset``; or ``motion`` and ``error`` where
-    it could not be made (an organ too small for the motion), which a warning names: the
-    run's own results do not depend on it."""
-    folder = outdir / "self_check"
+    """How well tracking works on this anatomy and grid, into ``outdir/self_check/motion``:
+    ``frame`` of ``source`` moved by the known ``motion`` preset over
+    :data:`SELF_CHECK_FRAMES` frames on the source's own grid (`phantom --from`; on thick
+    slices, unless ``[phantom] grid_offset`` says otherwise, moved by
+    :data:`SELF_CHECK_OFFSET` of a voxel, where a scan's frames fall), then the whole
+    pipeline on it with the same ``config`` and that truth (`run --truth`). Returns the
+    scores of `score` (:data:`SELF_CHECK_SCORES`, mm) with ``motion``, ``frame``, ``frames``
+    and ``grid_offset``; or ``motion`` and ``error`` where it could not be made (an organ too
+    small for the motion), which a warning names: the run's own results do not depend on
+    it."""
+    folder = outdir / "self_check" / motion
     sequence, truth = folder / "seq.nii.gz", folder / "seq_truth.h5"
     spacing = open_sequence(source, label=label, threshold=config["input"]["threshold"]).spacing
     thick = has_thick_slices(spacing, THICK_SLICES)
     offset = config["phantom"]["grid_offset"] or (SELF_CHECK_OFFSET if thick else 0.0)
     short = {**config, "phantom": {**config["phantom"], "frames": SELF_CHECK_FRAMES,
                                    "period": SELF_CHECK_PERIOD, "grid_offset": offset}}
-    folder.mkdir(exist_ok=True)
+    folder.mkdir(parents=True, exist_ok=True)
     log.info("--self-check %s: frame %d moved by the known motion, tracked into %s", motion,
              frame, folder)
     try:
@@ -73,13 +75,14 @@ def self_check(source: Path, outdir: Path, config: dict, label: int | None, moti
 
 def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: bool,
             progress: bool = True, truth: Path | None = None, *,
-            frames_text: str | None = None, check_motion: str | None = None) -> dict:
+            frames_text: str | None = None,
+            check_motions: Sequence[str] = ()) -> dict:
     """mesh -> track -> feature -> correlate into ``outdir``; a stage whose output exists and
     was made from the same inputs, parameters and frames is skipped (``force`` redoes it).
     ``frames_text``: the frames tracked (:func:`bladder4d.io.nifti.frame_range`; None: all),
     the first of them meshed. With a phantom's ``truth`` file, the report adds the vertex
-    error against the known motion; with ``check_motion`` (a preset of
-    :data:`bladder4d.phantom.MOTIONS`), the :func:`self_check` of that motion."""
+    error against the known motion; with ``check_motions`` (presets of
+    :data:`bladder4d.phantom.MOTIONS`), the :func:`self_check` of each, in that order."""
     from bladder4d.io.stagefile import same_inputs
 
     mesh_h5, track_h5, feat_h5 = outdir / "mesh.h5", outdir / "track.h5", outdir / "features.h5"
@@ -89,8 +92,9 @@ def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: 
     if len(frames) < 2:  # before the mesh stage's work
         raise BadInput(f"{source}: {len(frames)} frame(s) selected; `run` tracks a sequence of "
                        "at least 2 (one frame's mesh: `bladder4d mesh`)")
-    if check_motion is not None and check_motion not in MOTIONS:
-        raise BadInput(f"--self-check {check_motion}: choose from {', '.join(MOTIONS)}")
+    unknown = [m for m in check_motions if m not in MOTIONS]
+    if unknown:
+        raise BadInput(f"--self-check {unknown[0]}: choose from {', '.join(MOTIONS)}")
     if truth is not None:  # before minutes of work
         read_truth(truth, source, sha256(source), f"the input is {source}",
                    threshold=config["input"]["threshold"])
@@ -127,11 +131,11 @@ def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: 
         feature_stage(source, feat_h5, config, track_h5, None, None, None, label, "cpu", progress,
                       resume=True, strict_resume=False)  # and its checkpoint, as the track's
     # of the frame meshed, the first tracked
-    checked = (self_check(source, outdir, config, label, check_motion, force, progress,
-                          frame=frames[0]) if check_motion is not None else None)
+    checked = [self_check(source, outdir, config, label, motion, force, progress,
+                          frame=frames[0]) for motion in dict.fromkeys(check_motions)]
     summary = correlate_stage([feat_h5], outdir / "correlate", "geodesic",
                               config["correlate"]["reference"], config["correlate"]["ring"],
-                              truth=truth, self_check=checked)
+                              truth=truth, self_check=checked or None)
     done["correlation"] = "computed"
     tr = read_stage(track_h5, "track")
     scored = {k: summary[k] for k in ("vertex_error_worst_frame_mean_mm", *TRUTH_SCORES)
@@ -139,5 +143,5 @@ def run_all(source: Path, outdir: Path, config: dict, label: int | None, force: 
     return {"output": str(outdir), "stages": done, "frames": int(len(tr["frames"])),
             "tracking_error_mean_mm": float(np.mean(tr["error"][1:])),
             "min_correlation": summary["min_correlation"], **scored,
-            **({"self_check": checked} if checked is not None else {}),
+            **({"self_check": checked} if checked else {}),
             "report": str(outdir / "correlate" / "report.html")}
