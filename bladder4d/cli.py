@@ -211,6 +211,9 @@ def _presets(ctx, param, values: tuple[str, ...]) -> tuple[str, ...]:
     """The motion presets of a repeatable, comma-separated option, each checked, in order,
     each once."""
     presets = [p.strip() for value in values for p in value.split(",") if p.strip()]
+    if values and not presets:  # `--self-check ""`: asked for, but none named
+        raise click.BadParameter(f"name a motion preset: choose from "
+                                 f"{', '.join(phantom_mod.MOTIONS)}")
     for preset in presets:
         if preset not in phantom_mod.MOTIONS:
             raise click.BadParameter(f"{preset!r} is not a motion preset: choose from "

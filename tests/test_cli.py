@@ -147,4 +147,7 @@ def test_self_check_presets_are_checked_before_any_work(tmp_path):
                     "--self-check", "breathing,wobble")
     assert result.exit_code == 2 and "'wobble' is not a motion preset" in result.output
     assert not (tmp_path / "out").exists()
+    empty = invoke("run", tmp_path / "none.nii.gz", "-o", tmp_path / "out", "--self-check", " , ")
+    assert empty.exit_code == 2 and "name a motion preset" in empty.output
+    assert not (tmp_path / "out").exists()
 
