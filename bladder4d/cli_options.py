@@ -152,14 +152,16 @@ def _four_digits(record: dict) -> dict:
 
 
 def _human(summary: dict) -> str:
-    lines, newline = [], "\n"
+    lines = []
     for key, value in summary.items():
+        gap = " "  # between the key and its value
         if isinstance(value, float):
             value = f"{value:.4g}"
         elif isinstance(value, dict):  # e.g. the stages: floats to 4 digits
             value = json.dumps(_four_digits(value), default=_json_default)
         elif value and isinstance(value, list) and all(isinstance(v, dict) for v in value):
             # e.g. the self-checks, one record a motion, each on a line of its own
+            gap = ""
             value = "".join(f"\n    {json.dumps(_four_digits(v), default=_json_default)}"
                             for v in value)
         elif isinstance(value, list) and len(value) > SHOWN_VALUES:
@@ -167,8 +169,7 @@ def _human(summary: dict) -> str:
             value = (f"[{', '.join(map(str, value[:half]))}, ..., "
                      f"{', '.join(map(str, value[-half:]))}] ({len(value)} values; --json "
                      "for all)")
-        value = str(value)
-        lines.append(f"  {key}:{'' if value.startswith(newline) else ' '}{value}")
+        lines.append(f"  {key}:{gap}{value}")
     return "\n".join(lines)
 
 
