@@ -52,7 +52,9 @@ def self_check(source: Path, outdir: Path, config: dict, label: int | None, moti
     it."""
     folder = outdir / "self_check" / motion
     sequence, truth = folder / "seq.nii.gz", folder / "seq_truth.h5"
-    spacing = open_sequence(source, label=label, threshold=config["input"]["threshold"]).spacing
+    # the header alone: `run_all` and `make_phantom` each read the file through
+    spacing = open_sequence(source, label=label, threshold=config["input"]["threshold"],
+                            verify=False).spacing
     thick = has_thick_slices(spacing, THICK_SLICES)
     offset = config["phantom"]["grid_offset"] or (SELF_CHECK_OFFSET if thick else 0.0)
     short = {**config, "phantom": {**config["phantom"], "frames": SELF_CHECK_FRAMES,
