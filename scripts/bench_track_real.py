@@ -16,7 +16,7 @@ its stretch alone, and a random motion drawn from each of --seeds: every part's 
 place and amount drawn afresh, a motion that no default was chosen on; `bumps`, a few local
 pushes at random places in random directions, from each seed too), rasterised on a
 grid of the organ's own: flipped, anisotropic, oblique (or, with --grid, one grid for all:
-thick oblique slices of 4 or 5 mm; with --own-grid the organ is
+thick oblique slices of 4 or 5 mm, or turned isotropic 1 mm voxels; with --own-grid the organ is
 a mask of that grid first and moves on it, as a user's mask on its own slices does in `phantom
 --from`). The cycle's peak is the last frame (period 2 (frames - 1); with --period P, cycles of
 P frames, the peak the first frame of largest true motion); `still` uses 3 frames. Organs:
@@ -131,9 +131,11 @@ def lattice(kind: str) -> np.ndarray:
         out[:3, :3] = np.diag([1.0, 1.0, 1.5])
     elif kind == "aligned 1x1x3":
         out[:3, :3] = np.diag([1.0, 1.0, 3.0])
+    elif kind == "oblique 1x1x1":  # the isotropic 1 mm of a 3D dynamic sequence, turned
+        out[:3, :3] = rotation([1, 0.5, -0.3], 30)
     else:
         known = sorted({*GRIDS.values(), "oblique 0.9x0.9x4", "oblique 0.8x0.8x5",
-                        "oblique 1x1x8", "aligned 1x1x3"})
+                        "oblique 1x1x8", "aligned 1x1x3", "oblique 1x1x1"})
         raise SystemExit(f"unknown grid {kind!r}: one of {', '.join(known)}")
     return out
 
@@ -219,7 +221,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--grid", default=None,
                     help="one grid for every organ instead of its own, e.g. 'oblique "
-                         "0.9x0.9x4' or 'oblique 0.8x0.8x5' (thick slices)")
+                         "0.9x0.9x4' or 'oblique 0.8x0.8x5' (thick slices), or 'oblique "
+                         "1x1x1' (the isotropic 1 mm of a 3D dynamic sequence, turned)")
     ap.add_argument("--own-grid", action="store_true",
                     help="rasterise each organ on the grid first and move it there, as "
                          "`phantom --from` moves a user's mask on its own slices (with --grid "
