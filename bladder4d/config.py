@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import copy
 import difflib
-import json
 import math
 import sys
 from dataclasses import dataclass
@@ -230,8 +229,3 @@ def _merge(config: dict, update: dict, origin: str) -> None:
                 raise BadInput(f"{origin}: {section}.{key} = {value!r} is not allowed; "
                                f"it must be {problem}")
             config[section][key] = copy.deepcopy(list(value) if isinstance(value, tuple) else value)
-
-
-def to_json(config: dict) -> str:
-    """Canonical JSON (sorted keys) of a parameter set: stored in every output file."""
-    return json.dumps(config, sort_keys=True)

@@ -136,7 +136,7 @@ def write_stage(
         fh.attrs["format_version"] = FORMAT_VERSION
         fh.attrs["stage"] = stage
         fh.attrs["command"] = " ".join(["bladder4d", *sys.argv[1:]])
-        fh.attrs["config"] = json.dumps(config or {}, sort_keys=True)
+        fh.attrs["config"] = _canonical(config or {})
         fh.attrs["source"] = json.dumps([str(Path(s).resolve()) for s in sources])
         fh.attrs["source_sha256"] = digests
         fh.attrs["created"] = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
@@ -184,10 +184,16 @@ def read_stage(path: str | Path, stage: str | tuple[str, ...]) -> StageFile:
     return StageFile(path, found, data, attrs, units, descriptions)
 
 
+def _canonical(config: dict) -> str:
+    """The parameter set as JSON with sorted keys: stored in a stage file, and compared with
+    a later run's to tell whether the file is that run's work."""
+    return json.dumps(config, sort_keys=True)
+
+
 def inputs_differ(made: StageFile, config: dict, sources: list[Path]) -> str | None:
     """Why the stage file ``made`` is not the work of this config on these inputs (their
     content hashes), in a few words; None when it is."""
-    if made.attrs.get("config") != json.dumps(config, sort_keys=True):
+    if made.attrs.get("config") != _canonical(config):
         return "a run with other parameters"
     if made.attrs.get("source_sha256") != json.dumps([sha256(s) for s in sources]):
         return "another input (its content differs)"
