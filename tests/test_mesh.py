@@ -338,6 +338,20 @@ def test_an_organ_cut_by_the_field_of_view_is_meshed_and_named(caplog):
     assert cut.euler_characteristic == 2 and cut.vertices[:, 2].max() <= 23.5
 
 
+def test_edges_finer_than_the_voxels_are_named(caplog):
+    """A mesh asked for more vertices than its voxels carry (edges under half a voxel) is
+    made and named in a warning; one at a voxel-scale count is not."""
+    from tests.conftest import ball
+
+    organ = ball(20, 6.0)
+    with caplog.at_level("WARNING", logger="bladder4d"):
+        _, coarse = mesh_mask(organ, np.eye(4), vertices=200, name="coarse")
+        fine_mesh, fine = mesh_mask(organ, np.eye(4), vertices=3000, name="fine")
+    assert coarse["mean_edge_mm"] > 0.5 and "coarse: the mesh's" not in caplog.text
+    assert fine["mean_edge_mm"] < 0.5 and fine_mesh.is_closed_manifold
+    assert "fine: the mesh's" in caplog.text and "under half its 1 mm voxels" in caplog.text
+
+
 def _porous_shell(n: int = 40) -> tuple[np.ndarray, np.ndarray]:
     """The 3-voxel wall of a domed ball, open at both ends along z (openings of radius 4, as
     a stomach's are) with four pores through it, and the solid the wall bounds (its lumen

@@ -29,6 +29,10 @@ GUIDE_TRIANGLES_PER_VERTEX = 40
 # a part of the organ farther than this many mean edges from the mesh is named in a warning:
 # the mesh cuts it off (a tail or lobe thinner than an edge)
 CUT_OFF_EDGES = 2.0
+# edges shorter than this share of the finest voxel side are named in a warning: the mask
+# holds no detail finer than its voxels, and tracking and the feature cost grows with the
+# vertex count
+FINE_EDGE_VOXELS = 0.5
 
 
 def guide_step(triangles: int, vertices: int) -> int:
@@ -130,5 +134,11 @@ def mesh_mask(
                     name, record["surface_to_mesh_max_mm"], record["surface_to_mesh_p95_mm"],
                     record["mean_edge_mm"])
     record["voxel_size_mm"] = [float(s) for s in voxel_sizes(affine)]
+    finest = min(record["voxel_size_mm"])
+    if record["mean_edge_mm"] < FINE_EDGE_VOXELS * finest:
+        log.warning("%s: the mesh's %.2f mm edges are under half its %.2g mm voxels, finer "
+                    "than any detail the mask holds; tracking time grows with its %d vertices "
+                    "(--vertices or --edge-length set fewer)", name, record["mean_edge_mm"],
+                    finest, len(mesh.vertices))
     record["topology_repair"] = repair
     return mesh, record
