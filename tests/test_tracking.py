@@ -231,6 +231,29 @@ def test_a_small_organ_on_thick_slices_is_tracked_better_by_a_kernel_of_four_sli
     assert worst[0.0] < worst[9.0] - 0.05
 
 
+def test_a_real_organ_on_isotropic_1mm_voxels_is_tracked_within_the_breathing_goal(tmp_path):
+    """The frog spleen breathing (+-10 % along its axes and a 5 mm push) on 1 mm voxels turned
+    by 30 degrees, the grid of a 3D dynamic sequence: the worst-frame mean vertex error is
+    within the 0.5 mm goal for small breathing motion and under a third of the error of
+    leaving the vertices at rest (0.21 mm of 1.13 when measured; *Isotropic 1 mm voxels* in
+    docs/accuracy.md)."""
+    from bladder4d import config, phantom, pipeline
+    from scripts.bench_track_real import lattice
+
+    cfg = config.load()
+    mask, mask_affine = frog_organ(14, cfg)
+    known = phantom.organ_motion(mask, mask_affine, "breathing", 5, 8)
+    frames, out_affine = phantom.moving_frames(mask, mask_affine, known,
+                                               grid_affine=lattice("oblique 1x1x1"))
+    seq, _ = known_motion_files(tmp_path, frames, out_affine, known)
+    pipeline.track_stage(seq, tmp_path / "track.h5", cfg, None, None, None, False, False)
+    tracked = read_stage(tmp_path / "track.h5", "track")["trajectories"]
+    true = known.trajectories(tracked[0])
+    worst = np.linalg.norm(tracked - true, axis=-1).mean(1).max()
+    at_rest = np.linalg.norm(true - tracked[0], axis=-1).mean(1).max()
+    assert worst <= 0.5 and worst < at_rest / 3
+
+
 def test_the_bench_tracks_from_the_truths_affine_part_in_world_millimetres(tmp_path):
     """`bench_track_real.py --true-affine`: with the truth's affine part in place of the
     affine start, a 2 mL ellipsoid that is only stretched and shifted (no push: the affine
