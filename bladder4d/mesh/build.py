@@ -30,8 +30,7 @@ GUIDE_TRIANGLES_PER_VERTEX = 40
 # the mesh cuts it off (a tail or lobe thinner than an edge)
 CUT_OFF_EDGES = 2.0
 # edges shorter than this share of the finest voxel side are named in a warning: the mask
-# holds no detail finer than its voxels, and tracking and the feature cost grows with the
-# vertex count
+# holds no detail finer than its voxels, and the cost of tracking grows with the vertex count
 FINE_EDGE_VOXELS = 0.5
 
 
