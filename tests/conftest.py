@@ -79,6 +79,20 @@ def frog_organ(label: int, cfg: dict) -> tuple[np.ndarray, np.ndarray]:
     return organ_mask(np.asarray(image.dataobj), image.affine, label, cfg)
 
 
+def frog_known_motion(folder: Path, label: int, motion: str, grid: str, cfg: dict):
+    """The frog's organ ``label`` moved by the ``motion`` preset over five frames (a cycle of
+    eight: the peak the last), drawn on the benchmark grid ``grid`` (`bench_track_real.py`'s
+    :func:`lattice`) and written with its truth into ``folder``: (sequence path, truth path,
+    the motion)."""
+    from bladder4d import phantom
+    from scripts.bench_track_real import lattice
+
+    mask, mask_affine = frog_organ(label, cfg)
+    known = phantom.organ_motion(mask, mask_affine, motion, 5, 8)
+    frames, affine = phantom.moving_frames(mask, mask_affine, known, grid_affine=lattice(grid))
+    return (*known_motion_files(folder, frames, affine, known), known)
+
+
 def worst_frame_errors(seq: Path, truth: Path, cfg: dict, key: str, values, folder: Path
                        ) -> dict:
     """{value: worst-frame mean vertex error (mm)} of `track` then `score` on ``seq`` against

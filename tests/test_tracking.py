@@ -6,7 +6,12 @@ from bladder4d import pipeline
 from bladder4d.errors import BadInput
 from bladder4d.io import read_stage
 from bladder4d.tracking import hamiltonian, hamiltonian_rhs, shoot
-from tests.conftest import frog_organ, known_motion_files, worst_frame_errors
+from tests.conftest import (
+    frog_known_motion,
+    frog_organ,
+    known_motion_files,
+    worst_frame_errors,
+)
 
 
 def test_gaussian_kernel_equals_the_direct_exponential():
@@ -217,15 +222,10 @@ def test_a_small_organ_on_thick_slices_is_tracked_better_by_a_kernel_of_four_sli
     mean vertex error is lower than with three slices (9 mm), whose flow follows the
     staircase that each frame's slices cut from the organ (0.57 against 0.67 mm when
     measured; docs/choices.md)."""
-    from bladder4d import config, phantom
-    from scripts.bench_track_real import lattice
+    from bladder4d import config
 
     cfg = config.load()
-    mask, mask_affine = frog_organ(14, cfg)
-    known = phantom.organ_motion(mask, mask_affine, "drift", 5, 8)
-    frames, out_affine = phantom.moving_frames(mask, mask_affine, known,
-                                               grid_affine=lattice("oblique 1.2x1.2x3"))
-    seq, truth = known_motion_files(tmp_path, frames, out_affine, known)
+    seq, truth, _ = frog_known_motion(tmp_path, 14, "drift", "oblique 1.2x1.2x3", cfg)
     assert cfg["track"]["kernel_width"] == 0  # automatic
     worst = worst_frame_errors(seq, truth, cfg, "kernel_width", (0.0, 9.0), tmp_path)
     assert worst[0.0] < worst[9.0] - 0.05
@@ -237,15 +237,10 @@ def test_a_real_organ_on_isotropic_1mm_voxels_is_tracked_within_the_breathing_go
     within the 0.5 mm goal for small breathing motion and under a third of the error of
     leaving the vertices at rest (0.21 mm of 1.13 when measured; *Isotropic 1 mm voxels* in
     docs/accuracy.md)."""
-    from bladder4d import config, phantom, pipeline
-    from scripts.bench_track_real import lattice
+    from bladder4d import config
 
     cfg = config.load()
-    mask, mask_affine = frog_organ(14, cfg)
-    known = phantom.organ_motion(mask, mask_affine, "breathing", 5, 8)
-    frames, out_affine = phantom.moving_frames(mask, mask_affine, known,
-                                               grid_affine=lattice("oblique 1x1x1"))
-    seq, _ = known_motion_files(tmp_path, frames, out_affine, known)
+    seq, _, known = frog_known_motion(tmp_path, 14, "breathing", "oblique 1x1x1", cfg)
     pipeline.track_stage(seq, tmp_path / "track.h5", cfg, None, None, None, False, False)
     tracked = read_stage(tmp_path / "track.h5", "track")["trajectories"]
     true = known.trajectories(tracked[0])
@@ -479,15 +474,11 @@ def test_a_round_organ_drifting_across_thick_slices_is_not_turned(tmp_path):
     """The frog's eye (one unseen axis) drifting 7 mm across oblique 1.2 x 1.2 x 3 mm
     slices: the contours' voxel-scale differences turn it about its own axis unless that
     turn is held at none (worst-frame mean vertex error measured 0.75 against 1.22 mm)."""
-    from bladder4d import config, phantom
-    from scripts.bench_track_real import GRIDS, ORGANS, lattice
+    from bladder4d import config
+    from scripts.bench_track_real import GRIDS, ORGANS
 
     cfg = config.load()
-    mask, mask_affine = frog_organ(ORGANS["eye"], cfg)
-    known = phantom.organ_motion(mask, mask_affine, "drift", 5, 8)
-    frames, affine = phantom.moving_frames(mask, mask_affine, known,
-                                           grid_affine=lattice(GRIDS["eye"]))
-    seq, truth = known_motion_files(tmp_path, frames, affine, known)
+    seq, truth, _ = frog_known_motion(tmp_path, ORGANS["eye"], "drift", GRIDS["eye"], cfg)
     worst = worst_frame_errors(seq, truth, cfg, "unseen_rotation", (0.075, 0.0), tmp_path)
     assert worst[0.075] <= 0.85
     assert worst[0.075] < 0.8 * worst[0.0]
