@@ -713,6 +713,57 @@ def test_a_frame_whose_segmentation_failed_is_named(tmp_path, caplog):
     assert volume[2] < volume[1] / 2 and volume[3] > 2 * volume[2]
 
 
+def test_an_organ_moved_beyond_the_attachment_s_reach_is_followed(tmp_path, caplog):
+    """A patient's move of 18 mm between frames (past the widest attachment kernel, 1.3
+    radii of the organ) is followed whole: the affine start is tried from the move of the
+    contour's centre too. And a mesh folded up on part of a frame's contour, whose own
+    vertices lie on it, is named in a warning by the contour's distance to the mesh."""
+    import nibabel as nib
+
+    from bladder4d.geometry import TriangleSurface
+    from bladder4d.io import open_sequence
+    from bladder4d.mesh.surface import solid_surface
+    from bladder4d.tracking.sequence import TrackState, contour_to_mesh, warn_frames
+    from tests.conftest import quick_config
+
+    grid = np.indices((64, 64, 64)).astype(float)
+
+    def organ(shift_voxels):  # an ellipsoid of semi-axes 16 / 13.5 / 12 mm
+        return ((grid[0] - 32) / 1.2) ** 2 + (grid[1] - 20 - shift_voxels) ** 2 \
+            + ((grid[2] - 32) / 0.9) ** 2 <= 81
+
+    affine = np.diag([1.5, 1.5, 1.5, 1.0])
+    frames = np.stack([organ(12 if t == 2 else 0) for t in range(4)], -1).astype(np.uint8)
+    nib.save(nib.Nifti1Image(frames, affine), str(tmp_path / "seq.nii.gz"))
+    with caplog.at_level("WARNING", logger="bladder4d"):
+        pipeline.track_stage(tmp_path / "seq.nii.gz", tmp_path / "t.h5", quick_config(), None,
+                             None, None, False, False)
+    track = read_stage(tmp_path / "t.h5", "track")
+    moved = track["trajectories"]
+    error = np.linalg.norm(moved[2] - moved[0] - [0.0, 18.0, 0.0], axis=1)
+    assert error.mean() < 0.1  # measured 0.03 (without the centre's start: 15 mm, folded up)
+    assert np.abs(moved[[1, 3]] - moved[0]).max() < 0.05  # back at rest
+    assert "leaves part of the contour" not in caplog.text
+    back = track["diagnostics/error_back"]
+    assert abs(back[2] - back[0]) < 0.1
+
+    # the mesh folded up on the side of frame 2's organ that frame 0's overlaps: its
+    # vertices near that contour, the far side of the contour far from the mesh
+    contour = TriangleSurface(*solid_surface(frames[..., 2] > 0, affine))
+    folded = moved[0] + (moved[0].mean(0) + [0.0, 6.0, 0.0] - moved[0]) * 0.7
+    state = TrackState()
+    for t, vertices in enumerate([moved[0], moved[1], folded]):
+        state.add(t, vertices, np.eye(4), np.zeros((1, 3)),
+                  error_back=contour_to_mesh(contour, vertices, track["faces"]).mean(),
+                  error=0.1)
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="bladder4d"):
+        warn_frames(state, open_sequence(tmp_path / "seq.nii.gz"))
+    assert "1 frame(s) where the mesh leaves part of the contour" in caplog.text
+    assert caplog.text.rstrip().endswith("2: a motion beyond the registration's reach, or a "
+                                         "failed segmentation")
+
+
 def test_frames_where_the_organ_leaves_the_field_of_view_are_named(tmp_path, caplog):
     """An organ that drifts out through the image's top face is cut there: those frames (and
     no others) are named in one warning and counted in the track file."""

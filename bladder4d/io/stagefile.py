@@ -44,7 +44,7 @@ UNITS = {
     "geodesic_change_true": "1", "geodesic_correlation_tracked": "1",
     "geodesic_correlation_true": "1", "covariance/omnivariance": "mm^2",
     "anisotropy": "1", "linearity": "1", "planarity": "1", "sphericity": "1",
-    "curvature": "1", "error_max": "mm", "error_p95": "mm", "loss": "mm^2",
+    "curvature": "1", "error_max": "mm", "error_p95": "mm", "error_back": "mm", "loss": "mm^2",
     "attachment": "mm^2", "iterations": "count", "seconds": "s", "retries": "count",
     "inverted_quads": "count", "repair_voxels": "count", "border_voxels": "count",
     "laplace_iterations": "count", "working_voxel_mm": "mm",

@@ -298,6 +298,12 @@ def robust_affine(source: Target, target: Target, params: torch.Tensor, *, radiu
     return theta.to(params.dtype)
 
 
+def _centre_of_area(summary: Target) -> torch.Tensor:
+    """(3,) mm: the area-weighted mean of a contour summary's cell centres."""
+    area = summary.cell_normals.norm(dim=1)
+    return (area @ summary.cell_centres) / area.sum().clamp_min(1e-12)
+
+
 def _best_start(objective, candidates: Sequence[torch.Tensor]) -> tuple[torch.Tensor, float]:
     """The candidate start with the lowest objective, and that objective: a warm start is used
     only where it beats the identity, so that a frame equal to the reference comes back to
@@ -339,9 +345,10 @@ def register(
        of ``attachment_widths_mm`` plus ``affine_regularity`` times the mean square of its
        twelve numbers in mm (the columns of A - I scaled by the organ's rms radius, and b):
        the prior that settles what the attachment cannot see, such as a rotation of a nearly
-       round organ. From the identity or the warm start ``affine`` (4, 4), whichever fits
-       better. With ``affine_robust``, then refit so that a local change of shape does not
-       bend it (:func:`robust_affine`). Rotations about the axes that the reference
+       round organ. From the identity, the shift of the contour's centre of area or the
+       warm start ``affine`` (4, 4), whichever fits best. With ``affine_robust``, then
+       refit so that a local change of shape does not bend it (:func:`robust_affine`).
+       Rotations about the axes that the reference
        contour barely shows (:func:`unseen_rotations` at ``unseen_rotation``; 0: none) are
        held at none: the affine has none about them, and the flow's net turn about them is
        undone at the end (what a round organ's contours cannot show is left at rest, not
@@ -391,8 +398,13 @@ def register(
             return (attach(centres, tensors, targets[0], attachment_widths_mm[0])
                     + affine_regularity * p.pow(2).mean())
 
-        candidates = [identity] + ([_as_params(affine.to(dtype), radius)]
-                                   if affine is not None else [])
+        # a shift of the contour's centre of area is a start too: an organ moved by more
+        # than the widest attachment kernel (a patient's move between frames) lies beyond the
+        # fit's reach from the identity, which folded the mesh up on the overlap
+        shift = identity.clone()
+        shift[9:] = _centre_of_area(targets[0]) - _centre_of_area(sources[0])
+        candidates = [identity, shift] + ([_as_params(affine.to(dtype), radius)]
+                                          if affine is not None else [])
         params, iterations, retries = _solve(fit, candidates, "the affine start", **stop)
         params = _without_rotations(params, unseen)
         if affine_robust:

@@ -11,7 +11,12 @@ import numpy as np
 import torch
 
 from bladder4d.errors import BadInput, EmptyFrame, RunFailed
-from bladder4d.geometry import SMALL_ORGAN_VOXELS, TriangleSurface, voxels_across
+from bladder4d.geometry import (
+    SMALL_ORGAN_VOXELS,
+    TriangleSurface,
+    quads_to_triangles,
+    voxels_across,
+)
 from bladder4d.io.nifti import Sequence, voxel_sizes
 from bladder4d.mesh import QuadMesh, inverted_faces
 from bladder4d.mesh.quadmesh import vertex_normals
@@ -316,13 +321,32 @@ class _FrameTargets:
                                           max_ratio=self.weight_ratio)
 
 
-def frame_figures(dist: np.ndarray, solid: np.ndarray, repair: int,
+# contour points at most, of a frame's raw contour, whose distance to the tracked mesh is
+# measured (a fixed stride through them: a large organ's contour has 10^5)
+BACK_POINTS = 4000
+
+
+def contour_to_mesh(contour: TriangleSurface, vertices: np.ndarray,
+                    faces: np.ndarray) -> np.ndarray:
+    """Distances (mm) from points of the raw ``contour`` (at most :data:`BACK_POINTS`, evenly
+    through its vertices) to the quad mesh (``vertices`` (N, 3) mm, ``faces`` (F, 4)): the
+    contour error the other way, which is large where the mesh does not reach part of the
+    contour (a mesh folded up on part of it lies on the contour, close by the vertices'
+    own distances)."""
+    stride = max(1, -(-len(contour.vertices) // BACK_POINTS))
+    mesh = TriangleSurface(vertices, quads_to_triangles(faces))
+    return mesh.distance(contour.vertices[::stride])
+
+
+def frame_figures(dist: np.ndarray, back: np.ndarray, solid: np.ndarray, repair: int,
                   spacing: np.ndarray) -> dict[str, float]:
     """A frame's diagnostics of its contour and mask: the vertices' distances to the raw
-    contour ``dist`` (mm), the repair's voxels, the mask's volume (mm^3, voxels of
+    contour ``dist`` (mm), the contour's distances to the mesh ``back`` (mm,
+    :func:`contour_to_mesh`), the repair's voxels, the mask's volume (mm^3, voxels of
     ``spacing`` mm) and its voxels on the image border."""
     return {"error": dist.mean(), "error_max": dist.max(),
-            "error_p95": np.percentile(dist, 95), "repair_voxels": repair,
+            "error_p95": np.percentile(dist, 95), "error_back": back.mean(),
+            "repair_voxels": repair,
             "mask_volume": solid.sum() * float(np.prod(spacing)),
             "border_voxels": border_voxels(solid)}
 
@@ -505,7 +529,8 @@ def track_frames(
                       np.zeros((len(control_points(mesh.vertices)), 3)), loss=0.0,
                       attachment=0.0, iterations=0, seconds=time.perf_counter() - started,
                       retries=0, inverted_quads=0,
-                      **frame_figures(dist, solid, repair, seq.spacing))
+                      **frame_figures(dist, contour_to_mesh(raw, mesh.vertices, mesh.faces),
+                                      solid, repair, seq.spacing))
             if on_frame:
                 on_frame(state)
             continue
@@ -544,7 +569,8 @@ def track_frames(
                   attachment=result.attachment, iterations=result.iterations,
                   seconds=time.perf_counter() - started, retries=result.retries,
                   inverted_quads=len(inverted),
-                  **frame_figures(dist, solid, repair, seq.spacing))
+                  **frame_figures(dist, contour_to_mesh(raw, vertices, mesh.faces), solid,
+                                  repair, seq.spacing))
         if not anchored:
             reference, reference_frame = target, t
         if on_frame:
@@ -589,14 +615,16 @@ def volume_outliers(volumes: list[float], *, window: int = 5,
 
 
 def warn_frames(state: TrackState, seq: Sequence) -> None:
-    """One warning line naming the frames left out (their mask empty), one for the frames
-    whose topology was repaired, one naming the frames whose mean contour error is above
-    :func:`contour_tolerance`, one naming the frames where the organ reaches the image
-    border (cut by the field of view), one when the organ is small for its voxels
-    (:func:`voxels_across` of the reference frame under :data:`SMALL_ORGAN_VOXELS`), and one
-    naming the frames whose mask volume jumps (:func:`volume_jumps`): the mesh follows the
-    masks, so a frame segmented wrongly is tracked wrongly with a small contour error.
-    ``state`` ordered."""
+    """One warning line naming the frames left out (their mask empty), one for the frames whose
+    topology was repaired, one naming the frames whose mean contour error is above
+    :func:`contour_tolerance`, one naming the frames whose contour lies further from the
+    mesh than the reference frame's by more than that (:func:`contour_to_mesh`: a mesh
+    folded up on part of the contour has a small contour error), one naming the frames where
+    the organ reaches the image border (cut by the field of view), one when the organ is
+    small for its voxels (:func:`voxels_across` of the reference frame under
+    :data:`SMALL_ORGAN_VOXELS`), and one naming the frames whose mask volume jumps
+    (:func:`volume_jumps`): the mesh follows the masks, so a frame segmented wrongly is
+    tracked wrongly with a small contour error. ``state`` ordered."""
     if state.skipped:
         log.warning("%s: %d empty frame(s) left out (no voxel inside the mask): %s: check their "
                     "segmentation", seq.name, len(state.skipped), _listed(sorted(state.skipped)))
@@ -610,6 +638,17 @@ def warn_frames(state: TrackState, seq: Sequence) -> None:
     if far:
         log.warning("%s: %d frame(s) with a mean contour error above %.2f mm (half a voxel): "
                     "%s", seq.name, len(far), limit, _listed(far))
+    back = state.diagnostics.get("error_back", [])
+    if len(back) == len(state.frames):  # an older checkpoint lacks them
+        # against the reference frame's: a coarse mesh's chords, and the thin parts it
+        # smooths over, keep the contour off the mesh by as much as a voxel at rest
+        short = [f for f, b in zip(state.frames, back, strict=True) if b - back[0] > limit]
+        if short:
+            log.warning("%s: %d frame(s) where the mesh leaves part of the contour (the "
+                        "contour's mean distance to the mesh more than %.2f mm above frame "
+                        "%d's): %s: a motion beyond the registration's reach, or a failed "
+                        "segmentation", seq.name, len(short), limit, state.frames[0],
+                        _listed(short))
     border = state.diagnostics.get("border_voxels", [])
     cut = ([f for f, n in zip(state.frames, border, strict=True) if n]
            if len(border) == len(state.frames) else [])  # an older checkpoint lacks them
