@@ -322,8 +322,9 @@ class _FrameTargets:
 
 
 # contour points at most, of a frame's raw contour, whose distance to the tracked mesh is
-# measured (a fixed stride through them: a large organ's contour has 10^5)
-BACK_POINTS = 4000
+# measured (a fixed stride through them: a 289 mL sphere's contour on 1 mm voxels has
+# 32,000; these take 4-5 ms)
+BACK_POINTS = 1000
 
 
 def contour_to_mesh(contour: TriangleSurface, vertices: np.ndarray,
