@@ -345,14 +345,14 @@ def register(
        of ``attachment_widths_mm`` plus ``affine_regularity`` times the mean square of its
        twelve numbers in mm (the columns of A - I scaled by the organ's rms radius, and b):
        the prior that settles what the attachment cannot see, such as a rotation of a nearly
-       round organ. From the identity, the shift of the contour's centre of area or the
-       warm start ``affine`` (4, 4), whichever fits best. With ``affine_robust``, then
-       refit so that a local change of shape does not bend it (:func:`robust_affine`).
-       Rotations about the axes that the reference
-       contour barely shows (:func:`unseen_rotations` at ``unseen_rotation``; 0: none) are
-       held at none: the affine has none about them, and the flow's net turn about them is
-       undone at the end (what a round organ's contours cannot show is left at rest, not
-       taken from the contours' voxel-scale differences).
+       round organ. From the identity, the warm start ``affine`` (4, 4) or, where the
+       contour's centre of area moved by more than that width, that shift, whichever fits
+       best. With ``affine_robust``, then refit so that a local change of shape does not
+       bend it (:func:`robust_affine`). Rotations about the axes that the reference contour
+       barely shows (:func:`unseen_rotations` at ``unseen_rotation``; 0: none) are held at
+       none: the affine has none about them, and the flow's net turn about them is undone at
+       the end (what a round organ's contours cannot show is left at rest, not taken from
+       the contours' voxel-scale differences).
     2. LDDMM: momenta at the moved ``controls`` (C, 3) mm minimising
        attachment(flow(A source + b), target) + ``regularity`` * mu^T K(q, q) mu / C, with the
        Gaussian deformation kernel of ``kernel_width_mm`` (K = exp(-|x-y|^2 / sigma^2)) and the
@@ -398,13 +398,15 @@ def register(
             return (attach(centres, tensors, targets[0], attachment_widths_mm[0])
                     + affine_regularity * p.pow(2).mean())
 
-        # a shift of the contour's centre of area is a start too: an organ moved by more
-        # than the widest attachment kernel (a patient's move between frames) lies beyond the
-        # fit's reach from the identity, which folded the mesh up on the overlap
+        candidates = [identity] + ([_as_params(affine.to(dtype), radius)]
+                                   if affine is not None else [])
+        # an organ whose contour's centre of area moved by more than the widest attachment
+        # kernel (a patient's move between frames) lies beyond the fit's reach from the
+        # identity, which folded the mesh up on the overlap: that shift is a start too
         shift = identity.clone()
         shift[9:] = _centre_of_area(targets[0]) - _centre_of_area(sources[0])
-        candidates = [identity, shift] + ([_as_params(affine.to(dtype), radius)]
-                                          if affine is not None else [])
+        if float(shift[9:].norm()) > attachment_widths_mm[0]:
+            candidates.append(shift)
         params, iterations, retries = _solve(fit, candidates, "the affine start", **stop)
         params = _without_rotations(params, unseen)
         if affine_robust:
