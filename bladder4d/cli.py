@@ -189,7 +189,8 @@ def _point(text: str) -> tuple[float, float, float]:
 @main.command()
 @click.argument("features", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--feature", default="geodesic", help="Feature of the regional curves and maps.")
-@click.option("--reference", type=click.IntRange(0), default=None, help="Reference frame index.")
+@click.option("--reference", type=click.IntRange(0), default=None,
+              help="Reference frame: its place among the tracked frames (0: the first).")
 @click.option("--vertex", "vertex_ids", type=int, multiple=True, help="Vertex id (repeatable).")
 @click.option("--point", "points", multiple=True, help="World point X,Y,Z mm -> nearest vertex.")
 @click.option("--truth", type=click.Path(path_type=Path), default=None,

@@ -1,6 +1,7 @@
 """What a researcher reads: units in every file, a time axis that says what it is, phases
 from the masks, a readable report, stable dataset names, and logs that work off a terminal."""
 
+import html
 import json
 import re
 import shutil
@@ -106,6 +107,33 @@ def test_the_report_is_readable(tracked):
     for link in ("correlation.csv", "series/series.pvd"):
         assert f'href="{link}"' in text
     assert "<details><summary>Parameters" in page
+
+
+def test_frames_are_named_by_their_number_in_the_sequence(phantom_files, tmp_path):
+    """A run of --frames 3:8 names each frame by its number in the sequence, not by its row
+    of the files: the lowest correlation, the phases, the worst contour error; and the report
+    says how far the contour lies from the mesh."""
+    seq, _, _ = phantom_files
+    result = invoke("run", seq, "-o", tmp_path / "out", "--config", "configs/quick.toml",
+                    "--frames", "3:8", "-q", "--json")
+    assert result.exit_code == 0, result.output
+    corr = read_stage(tmp_path / "out" / "correlate" / "correlation.h5", "correlation")
+    frames = corr["frames"]
+    assert list(frames) == [3, 4, 5, 6, 7]
+    lowest = int(frames[np.argmin(corr["correlation/geodesic"])])
+    assert set(json.loads(corr.attrs["phases"]).values()) <= set(frames.tolist())
+    page = html.unescape((tmp_path / "out" / "correlate" / "report.html").read_text())
+    assert re.search(rf"r = [0-9.]+ at frame {lowest}\b", page)
+    assert "rest: frame 3" in page and "with frame 3's" in page
+    feats = read_stage(tmp_path / "out" / "features.h5", "features")
+    worst = int(frames[np.argmax(feats["track_error"])])
+    assert re.search(rf"worst [0-9.]+ mm at frame {worst}\b", page)
+    assert feats["track_error_back"].shape == (5,)
+    assert "Tracking: the contour's distance to the mesh" in page
+    assert "the mesh reaches the whole contour" in page
+    again = invoke("correlate", tmp_path / "out" / "features.h5", "-o", tmp_path / "c", "-q",
+                   "--json")
+    assert json.loads(again.output.strip().splitlines()[-1])["min_correlation_frame"] == lowest
 
 
 def test_a_header_without_a_time_unit_gives_frames(phantom_files, tmp_path):

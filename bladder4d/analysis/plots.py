@@ -119,10 +119,13 @@ PANEL_ASPECT = (0.5, 1.8)
 
 
 def mesh_maps(path: Path, vertices: np.ndarray, faces: np.ndarray, frames: dict[str, int],
-              values: np.ndarray, feature: str) -> Path:
+              values: np.ndarray, feature: str, frame_numbers: np.ndarray | None = None
+              ) -> Path:
     """The mesh coloured by the feature at each named frame (the first is the rest; one row
     each), seen from the front and from the back, and for the others the difference to the
-    rest (blue - to red +, like the paper's Fig. 8). World mm on the axes (RAS+)."""
+    rest (blue - to red +, like the paper's Fig. 8). World mm on the axes (RAS+). ``frames``
+    are rows of ``vertices`` (T, N, 3) and ``values`` (T, N); ``frame_numbers`` (T,), the
+    rows' frames in the sequence, label them (default: the rows)."""
     names = list(frames)
     rest = values[frames[names[0]]]
     shown = np.concatenate([vertices[t] for t in frames.values()])
@@ -151,7 +154,8 @@ def mesh_maps(path: Path, vertices: np.ndarray, faces: np.ndarray, frames: dict[
     for row, name in enumerate(names):
         t = frames[name]
         box = grid[row, 0].get_position(fig)
-        fig.text(0.3 * margin_left / width, (box.y0 + box.y1) / 2, f"{name}, frame {t}",
+        number = t if frame_numbers is None else int(frame_numbers[t])
+        fig.text(0.3 * margin_left / width, (box.y0 + box.y1) / 2, f"{name}, frame {number}",
                  rotation=90, ha="center", va="center", fontsize=9)
         panels = [(values[t], "viridis", feature_norm)]
         if row:
@@ -176,17 +180,20 @@ def mesh_maps(path: Path, vertices: np.ndarray, faces: np.ndarray, frames: dict[
 
 def quality_plot(path: Path, time: np.ndarray, time_label: str, volumes: dict[str, np.ndarray],
                  phases: dict[str, int], contour_error: np.ndarray | None,
-                 tolerance_mm: float | None, truth_error: np.ndarray | None = None) -> Path:
+                 tolerance_mm: float | None, truth_error: np.ndarray | None = None,
+                 frame_numbers: np.ndarray | None = None) -> Path:
     """The organ's volume over time with the phases marked, and the tracking's per-frame
     contour error against its tolerance (half a voxel), with the vertex error against a
-    known motion when there is one."""
+    known motion when there is one. ``phases`` are rows of ``time`` (T,); ``frame_numbers``
+    (T,), the rows' frames in the sequence, label them (default: the rows)."""
     rows = 2 if contour_error is not None or truth_error is not None else 1
     fig, axes = plt.subplots(rows, 1, figsize=(9.5, 3.4 * rows), sharex=True, squeeze=False)
     ax = axes[0, 0]
     for (name, volume), (colour, line) in zip(volumes.items(), cycle(STYLES)):
         ax.plot(time, volume / 1000.0, color=colour, ls=line, label=name)
     for (name, t), (colour, _) in zip(phases.items(), cycle(STYLES[3:])):
-        ax.axvline(time[t], color=colour, ls="--", lw=1, label=f"{name} (frame {t})")
+        number = t if frame_numbers is None else int(frame_numbers[t])
+        ax.axvline(time[t], color=colour, ls="--", lw=1, label=f"{name} (frame {number})")
     ax.set_ylabel("volume (mL)")
     ax.set_title("organ volume; phases from the mask volume, and the feature's lowest "
                  "correlation", fontsize=10)

@@ -32,10 +32,18 @@ def number(value, unit: str = "", digits: int = 3) -> str:
     return f"{text} {unit}".strip()
 
 
-def _when(times: np.ndarray, unit: str, frame: int | None) -> str:
-    if frame is None:
+def _when(frames: np.ndarray, times: np.ndarray, unit: str, row: int | None) -> str:
+    """The frame at ``row`` of a stage file's (T,) ``frames`` and ``times``, by its number in
+    the sequence (a run of ``--frames A:B``, or with a frame left out, does not start at 0 or
+    count by 1) and its time."""
+    if row is None:
         return "–"
-    return f"frame {frame}" + (f" (t = {times[frame]:.3g} s)" if unit == "s" else "")
+    return f"frame {int(frames[row])}" + (f" (t = {times[row]:.3g} s)" if unit == "s" else "")
+
+
+def _row(frames: np.ndarray, frame: int | None) -> int | None:
+    """The row of a stage file's ``frames`` that holds ``frame`` (a frame number)."""
+    return None if frame is None else int(np.flatnonzero(np.asarray(frames) == frame)[0])
 
 
 def _figure(png: Path, caption: str) -> str:
@@ -100,7 +108,8 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
     """One subject: the summary with units, tracking and mesh quality, the figures with
     captions, a per-frame table, links to the data files and the parameters (folded)."""
     data = stage.data
-    phases = summary["phases"]
+    frames = stage["frames"]
+    phases = summary["phases"]  # frame numbers
     volume = data.get("mask_volume")
     error = data.get("track_error")
     rows = [("Input", str(stage.path)),
@@ -111,8 +120,9 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
             ("Mesh vertices", str(summary["vertices"])),
             (f"Lowest correlation of the {summary['feature']} feature",
              f"r = {number(summary['min_correlation'], digits=4)} at "
-             f"{_when(times, unit, summary['min_correlation_frame'])}")]
-    phase_text = "; ".join(f"{name}: {_when(times, unit, t)}" for name, t in phases.items())
+             f"{_when(frames, times, unit, _row(frames, summary['min_correlation_frame']))}")]
+    phase_text = "; ".join(f"{name}: {_when(frames, times, unit, _row(frames, t))}"
+                           for name, t in phases.items())
     left_out = summary.get("phases_left_out") or {}
     at_rest = [name for name, why in left_out.items() if why == AT_REST]
     in_noise = [name for name, why in left_out.items() if why == IN_NOISE]
@@ -151,14 +161,30 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
         worst = int(np.argmax(error))
         rows.append(("Tracking: mean contour error",
                      f"{number(float(np.mean(error[1:])), 'mm')} over the frames; worst "
-                     f"{number(float(error[worst]), 'mm')} at {_when(times, unit, worst)}"))
+                     f"{number(float(error[worst]), 'mm')} at {_when(frames, times, unit, worst)}"))
+    back = data.get("track_error_back")
+    if back is not None and len(back) > 1 and spacing is not None:
+        limit = 0.5 * float(np.mean(spacing))  # half a voxel, as `track` warns
+        short = [i for i in range(1, len(back)) if back[i] - back[0] > limit]
+        rows.append(("Tracking: the contour's distance to the mesh",
+                     f"{number(float(np.mean(back[1:])), 'mm')} over the frames against "
+                     f"{number(float(back[0]), 'mm')} at {_when(frames, times, unit, 0)}, "
+                     "where the mesh was made (its chords, and what it smooths over); "
+                     + (f"more than {number(limit, 'mm')} (half a voxel) above that at "
+                        f"{len(short)} frame(s): "
+                        + ", ".join(_when(frames, times, unit, i) for i in short[:10])
+                        + (" ..." if len(short) > 10 else "")
+                        + ": there the mesh leaves part of the contour, a motion beyond the "
+                        "registration's reach or a failed segmentation" if short else
+                        f"no frame more than {number(limit, 'mm')} (half a voxel) above that: "
+                        "the mesh reaches the whole contour")))
     shift = data.get("track_temporal_shift")
     if shift is not None and len(shift) > 1:
         most = int(np.argmax(shift))
         rows.append(("Tracking: smoothed over time",
                      (f"the vertices moved by {number(float(np.mean(shift[1:])), 'mm')} on "
                       f"average, at most {number(float(shift[most]), 'mm')} at "
-                      f"{_when(times, unit, most)}" if shift[most] > 0 else
+                      f"{_when(frames, times, unit, most)}" if shift[most] > 0 else
                       "not at all: the cross-validation on the trajectories asked for none")
                      + " (track.temporal_smoothing; docs/choices.md)"))
     kernel = stage.attrs.get("track_kernel_width_mm")
@@ -175,7 +201,8 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
         worst = int(np.argmax(truth_error))
         rows.append(("Vertex error against the known motion",
                      f"{number(float(np.mean(truth_error)), 'mm')} mean; worst frame "
-                     f"{number(float(truth_error[worst]), 'mm')} at {_when(times, unit, worst)}"
+                     f"{number(float(truth_error[worst]), 'mm')} at "
+                     f"{_when(frames, times, unit, worst)}"
                      + _split_text(truth_scores) + _strain_text(truth_scores)))
     for check in summary.get("self_check") or []:
         rows.append((f"Self-check on this anatomy: {check['motion']}", _self_check_text(check)))

@@ -35,7 +35,7 @@ from bladder4d.mesh import QuadMesh
 from bladder4d.pipeline.score import TRUTH_SCORES, against_truth
 
 PER_VERTEX_SKIP = ("vertices", "faces", "frames", "time", "radius", "l0", "l1",
-                   "mask_volume", "track_error", "track_temporal_shift")
+                   "mask_volume", "track_error", "track_error_back", "track_temporal_shift")
 
 
 def feature_maps(stage: StageFile) -> dict[str, np.ndarray]:
@@ -165,9 +165,13 @@ def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: i
                          f"{STRAIN_TYPE[n]:g}, mean over the vertices" for n in deformation})
     descriptions.update({f"deformation/{n}_sd": f"{n}: standard deviation over the vertices"
                          for n in deformation})
+    # the phases' rows of the stage file, by their frame numbers for the reader (a run of
+    # --frames A:B, or one with a frame left out, does not count from 0 by 1)
+    frames = stage["frames"]
+    phase_numbers = {name: int(frames[row]) for name, row in phase_frames.items()}
     write_stage(outdir / "correlation.h5", "correlation", data, sources=[path],
                 config=stage.config, units={"time": unit},
-                attrs={"phases": phase_frames, "feature": feature,
+                attrs={"phases": phase_numbers, "feature": feature,
                        "phases_from": phase_source or "none (no volume)",
                        "descriptions": descriptions})
     with atomic_path(outdir / "correlation.csv") as tmp, open(tmp, "w", newline="") as fh:
@@ -178,7 +182,8 @@ def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: i
                              *(f"{curves[k][i]:.8g}" for k in curves)])
     figures = [(plots.correlation_plot(outdir / "correlation.png", times, shown, label,
                                        feature, deformation),
-                f"Pearson correlation of each frame's feature map with frame {reference}'s. "
+                "Pearson correlation of each frame's feature map with frame "
+                f"{int(frames[reference])}'s. "
                 f"Top: the {feature} feature on its own scale. Middle: against the other "
                 "features" + (f" (not shown: {'; '.join(f'{k}, {v}' for k, v in left_out.items())})"
                               if left_out else "") + ". Bottom: strain-type features as their "
@@ -187,14 +192,15 @@ def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: i
                                     {regions[k][1]: v for k, v in regional.items()}, feature,
                                     label),
                 f"The {feature} feature around chosen vertices (mean over the vertex and its "
-                f"{ring}-ring), divided by its value at frame {reference}.")]
+                f"{ring}-ring), divided by its value at frame {int(frames[reference])}.")]
     if volumes:
         error = stage.data.get("track_error")
         spacing = stage.attrs.get("voxel_size_mm")
         tolerance = 0.5 * float(np.mean(json.loads(spacing))) if spacing else None
         figures.append((plots.quality_plot(outdir / "quality.png", times, label, volumes,
                                            {k: v for k, v in phase_frames.items()
-                                            if k != "rest"}, error, tolerance, truth_error),
+                                            if k != "rest"}, error, tolerance, truth_error,
+                                           frame_numbers=frames),
                         "Top: the organ's volume; the phases are its smallest (max "
                         "inspiration) and largest (max expiration) mask volume other than the "
                         "reference frame, where it differs from the reference's by more than "
@@ -206,7 +212,7 @@ def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: i
                            if truth_error is not None else ".")))
     if faces is not None:
         figures.append((plots.mesh_maps(outdir / "maps.png", vertices, faces, phase_frames,
-                                        maps[feature], feature),
+                                        maps[feature], feature, frame_numbers=frames),
                         f"The {feature} feature on the tracked mesh at the rest frame and the "
                         "phases, from the front and the back (world mm, RAS+: R right, A "
                         "anterior, S superior), and its difference to the rest."))
@@ -216,8 +222,9 @@ def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: i
         "output": str(outdir), "frames": n_frames, "vertices": int(vertices.shape[1]),
         "feature": feature, "time_unit": unit,
         "min_correlation": float(np.nanmin(corr)) if np.isfinite(corr).any() else None,
-        "min_correlation_frame": int(np.nanargmin(corr)) if np.isfinite(corr).any() else None,
-        "phases": phase_frames, "phases_from": phase_source, "phases_left_out": left_out,
+        "min_correlation_frame": (int(frames[np.nanargmin(corr)]) if np.isfinite(corr).any()
+                                  else None),
+        "phases": phase_numbers, "phases_from": phase_source, "phases_left_out": left_out,
         "stable_vertex": stable,
         "deforming_vertex": deforming, "seconds": time.perf_counter() - started,
     }
