@@ -1,3 +1,6 @@
+import html
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -711,6 +714,14 @@ def test_a_frame_whose_segmentation_failed_is_named(tmp_path, caplog):
     volume = read_stage(tmp_path / "t.h5", "track")["diagnostics/mask_volume"]
     assert volume[0] == pytest.approx(organ.sum() * 1.5, rel=0.02)
     assert volume[2] < volume[1] / 2 and volume[3] > 2 * volume[2]
+    # the report names them too
+    pipeline.feature_stage(tmp_path / "seq.nii.gz", tmp_path / "f.h5", quick_config(),
+                           tmp_path / "t.h5", None, None, None, None, progress=False)
+    pipeline.correlate_stage([tmp_path / "f.h5"], tmp_path / "c", "geodesic", 0, 1)
+    page = html.unescape((tmp_path / "c" / "report.html").read_text())
+    assert ("Mask volume jumps</th><td>more than 2x from the frame before, or more than 1.25x "
+            "from both neighbours, at frame 2, frame 3: check their segmentation") in page
+    assert "Frames cut by the field of view" not in page
 
 
 def test_an_organ_moved_beyond_the_attachment_s_reach_is_followed(tmp_path, caplog):
@@ -792,6 +803,14 @@ def test_frames_where_the_organ_leaves_the_field_of_view_are_named(tmp_path, cap
     assert "small for its voxels" not in caplog.text  # 8.4 voxels of 1.5 mm
     counted = read_stage(tmp_path / "t.h5", "track")["diagnostics/border_voxels"]
     assert [t for t in range(5) if counted[t] > 0] == cut
+    # the report names them too
+    pipeline.feature_stage(tmp_path / "seq.nii.gz", tmp_path / "f.h5", quick_config(),
+                           tmp_path / "t.h5", None, None, None, None, progress=False)
+    pipeline.correlate_stage([tmp_path / "f.h5"], tmp_path / "c", "geodesic", 0, 1)
+    page = html.unescape((tmp_path / "c" / "report.html").read_text())
+    named = re.findall(r"frame (\d+)", page.split("Frames cut by the field of view")[1]
+                       .split("</td>")[0])
+    assert [int(t) for t in named] == cut
 
 
 def test_an_organ_small_for_its_slices_is_named(tmp_path, caplog):

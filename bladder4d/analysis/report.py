@@ -13,6 +13,7 @@ from bladder4d import __version__
 from bladder4d.analysis.correlation import AT_REST, IN_NOISE
 from bladder4d.geometry import SMALL_ORGAN_VOXELS, voxels_across
 from bladder4d.io import atomic_path
+from bladder4d.tracking.sequence import VOLUME_JUMP, VOLUME_SPIKE, volume_jumps
 
 STYLE = """body{font-family:system-ui,sans-serif;max-width:1000px;margin:2em auto;color:#222}
 table{border-collapse:collapse;margin:1em 0}th,td{padding:.25em .8em;text-align:left;
@@ -39,6 +40,11 @@ def _when(frames: np.ndarray, times: np.ndarray, unit: str, row: int | None) -> 
     if row is None:
         return "–"
     return f"frame {int(frames[row])}" + (f" (t = {times[row]:.3g} s)" if unit == "s" else "")
+
+
+def _listed(items: list[str], most: int = 10) -> str:
+    """The first ``most`` of ``items``, comma-separated, then "..." for the rest."""
+    return ", ".join(items[:most]) + (" ..." if len(items) > most else "")
 
 
 def _row(frames: np.ndarray, frame: int | None) -> int | None:
@@ -172,12 +178,26 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
                      "where the mesh was made (its chords, and what it smooths over); "
                      + (f"more than {number(limit, 'mm')} (half a voxel) above that at "
                         f"{len(short)} frame(s): "
-                        + ", ".join(_when(frames, times, unit, i) for i in short[:10])
-                        + (" ..." if len(short) > 10 else "")
+                        + _listed([_when(frames, times, unit, i) for i in short])
                         + ": there the mesh leaves part of the contour, a motion beyond the "
                         "registration's reach or a failed segmentation" if short else
                         f"no frame more than {number(limit, 'mm')} (half a voxel) above that: "
                         "the mesh reaches the whole contour")))
+    border = data.get("track_border_voxels")
+    cut = [] if border is None else [i for i in range(len(border)) if border[i] > 0]
+    if cut:
+        rows.append(("Frames cut by the field of view",
+                     f"the organ reaches the image border at {len(cut)} frame(s): "
+                     + _listed([_when(frames, times, unit, i) for i in cut])
+                     + ": there the mesh follows the border, not the organ"))
+    if volume is not None and len(volume) > 1:
+        jumps = volume_jumps(list(frames), list(volume))
+        if jumps:
+            rows.append(("Mask volume jumps",
+                         f"more than {VOLUME_JUMP:g}x from the frame before, or more than "
+                         f"{VOLUME_SPIKE:g}x from both neighbours, at "
+                         + _listed([_when(frames, times, unit, _row(frames, t)) for t in jumps])
+                         + ": check their segmentation (the mesh follows the masks)"))
     shift = data.get("track_temporal_shift")
     if shift is not None and len(shift) > 1:
         most = int(np.argmax(shift))

@@ -37,6 +37,7 @@ UNITS = {
     "l0": "mm", "l1": "mm",
     "radius": "mm", "strain": "1", "area_ratio": "1", "elongation": "1",
     "mask_volume": "mm^3", "track_error": "mm", "track_error_back": "mm", "truth_error": "mm",
+    "track_border_voxels": "count",
     "vertex_error_mean": "mm",
     "vertex_error_max": "mm", "vertex_error_across": "mm", "affine_start_error_mean": "mm",
     "registered_error_mean": "mm",

@@ -35,7 +35,8 @@ from bladder4d.mesh import QuadMesh
 from bladder4d.pipeline.score import TRUTH_SCORES, against_truth
 
 PER_VERTEX_SKIP = ("vertices", "faces", "frames", "time", "radius", "l0", "l1",
-                   "mask_volume", "track_error", "track_error_back", "track_temporal_shift")
+                   "mask_volume", "track_error", "track_error_back", "track_border_voxels",
+                   "track_temporal_shift")
 
 
 def feature_maps(stage: StageFile) -> dict[str, np.ndarray]:

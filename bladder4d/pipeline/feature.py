@@ -147,9 +147,10 @@ def feature_stage(source: Path, output: Path, config: dict, track_path: Path | N
         data["faces"] = faces
     if tr is not None:  # the tracking's quality travels on to the report
         data["track_error"] = tr["error"][selected]
-        back = tr.data.get("diagnostics/error_back")
-        if back is not None and len(back) == len(tr["error"]):  # absent in older tracks
-            data["track_error_back"] = back[selected]
+        for key in ("error_back", "border_voxels"):  # absent in older tracks
+            values = tr.data.get(f"diagnostics/{key}")
+            if values is not None and len(values) == len(tr["error"]):
+                data[f"track_{key}"] = values[selected]
         if "diagnostics/temporal_shift" in tr.data:  # smoothed over time
             data["track_temporal_shift"] = tr["diagnostics/temporal_shift"][selected]
         attrs["mesh_quality"] = json.loads(tr.attrs.get("mesh_quality", "{}"))
