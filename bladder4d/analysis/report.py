@@ -13,7 +13,14 @@ from bladder4d import __version__
 from bladder4d.analysis.correlation import AT_REST, IN_NOISE
 from bladder4d.geometry import SMALL_ORGAN_VOXELS, voxels_across
 from bladder4d.io import atomic_path
-from bladder4d.tracking.sequence import VOLUME_JUMP, VOLUME_SPIKE, volume_jumps
+from bladder4d.tracking.sequence import (
+    VOLUME_JUMP,
+    VOLUME_SPIKE,
+    contour_tolerance,
+    leaves_contour,
+    listed,
+    volume_jumps,
+)
 
 STYLE = """body{font-family:system-ui,sans-serif;max-width:1000px;margin:2em auto;color:#222}
 table{border-collapse:collapse;margin:1em 0}th,td{padding:.25em .8em;text-align:left;
@@ -40,11 +47,6 @@ def _when(frames: np.ndarray, times: np.ndarray, unit: str, row: int | None) -> 
     if row is None:
         return "–"
     return f"frame {int(frames[row])}" + (f" (t = {times[row]:.3g} s)" if unit == "s" else "")
-
-
-def _listed(items: list[str], most: int = 10) -> str:
-    """The first ``most`` of ``items``, comma-separated, then "..." for the rest."""
-    return ", ".join(items[:most]) + (" ..." if len(items) > most else "")
 
 
 def _row(frames: np.ndarray, frame: int | None) -> int | None:
@@ -170,15 +172,15 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
                      f"{number(float(error[worst]), 'mm')} at {_when(frames, times, unit, worst)}"))
     back = data.get("track_error_back")
     if back is not None and len(back) > 1 and spacing is not None:
-        limit = 0.5 * float(np.mean(spacing))  # half a voxel, as `track` warns
-        short = [i for i in range(1, len(back)) if back[i] - back[0] > limit]
+        limit = contour_tolerance(spacing)
+        short = leaves_contour(back, spacing)
         rows.append(("Tracking: the contour's distance to the mesh",
                      f"{number(float(np.mean(back[1:])), 'mm')} over the frames against "
                      f"{number(float(back[0]), 'mm')} at {_when(frames, times, unit, 0)}, "
                      "where the mesh was made (its chords, and what it smooths over); "
                      + (f"more than {number(limit, 'mm')} (half a voxel) above that at "
                         f"{len(short)} frame(s): "
-                        + _listed([_when(frames, times, unit, i) for i in short])
+                        + listed([_when(frames, times, unit, i) for i in short])
                         + ": there the mesh leaves part of the contour, a motion beyond the "
                         "registration's reach or a failed segmentation" if short else
                         f"no frame more than {number(limit, 'mm')} (half a voxel) above that: "
@@ -188,15 +190,15 @@ def write_report(path: Path, stage, summary: dict, figures: list[tuple[Path, str
     if cut:
         rows.append(("Frames cut by the field of view",
                      f"the organ reaches the image border at {len(cut)} frame(s): "
-                     + _listed([_when(frames, times, unit, i) for i in cut])
+                     + listed([_when(frames, times, unit, i) for i in cut])
                      + ": there the mesh follows the border, not the organ"))
     if volume is not None and len(volume) > 1:
-        jumps = volume_jumps(list(frames), list(volume))
+        jumps = volume_jumps(list(range(len(volume))), list(volume))  # rows
         if jumps:
             rows.append(("Mask volume jumps",
                          f"more than {VOLUME_JUMP:g}x from the frame before, or more than "
                          f"{VOLUME_SPIKE:g}x from both neighbours, at "
-                         + _listed([_when(frames, times, unit, _row(frames, t)) for t in jumps])
+                         + listed([_when(frames, times, unit, i) for i in jumps])
                          + ": check their segmentation (the mesh follows the masks)"))
     shift = data.get("track_temporal_shift")
     if shift is not None and len(shift) > 1:

@@ -33,6 +33,7 @@ from bladder4d.io.series import write_series
 from bladder4d.io.stagefile import StageFile
 from bladder4d.mesh import QuadMesh
 from bladder4d.pipeline.score import TRUTH_SCORES, against_truth
+from bladder4d.tracking.sequence import contour_tolerance
 
 PER_VERTEX_SKIP = ("vertices", "faces", "frames", "time", "radius", "l0", "l1",
                    "mask_volume", "track_error", "track_error_back", "track_border_voxels",
@@ -197,7 +198,7 @@ def correlate_subject(stage: StageFile, outdir: Path, feature: str, reference: i
     if volumes:
         error = stage.data.get("track_error")
         spacing = stage.attrs.get("voxel_size_mm")
-        tolerance = 0.5 * float(np.mean(json.loads(spacing))) if spacing else None
+        tolerance = contour_tolerance(json.loads(spacing)) if spacing else None
         figures.append((plots.quality_plot(outdir / "quality.png", times, label, volumes,
                                            {k: v for k, v in phase_frames.items()
                                             if k != "rest"}, error, tolerance, truth_error,

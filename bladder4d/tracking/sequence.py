@@ -188,6 +188,16 @@ def contour_tolerance(spacing: np.ndarray) -> float:
     return 0.5 * float(np.mean(spacing))
 
 
+def leaves_contour(error_back: list[float] | np.ndarray, spacing: np.ndarray) -> list[int]:
+    """The rows of ``error_back`` (T,) mm (:func:`contour_to_mesh`'s mean, the reference
+    frame's first) where it exceeds the reference frame's by more than
+    :func:`contour_tolerance`: there the mesh leaves part of the contour. Against the
+    reference's because a coarse mesh's chords, and the thin parts it smooths over, keep the
+    contour off the mesh by as much as a voxel at rest."""
+    limit = contour_tolerance(spacing)
+    return [i for i in range(1, len(error_back)) if error_back[i] - error_back[0] > limit]
+
+
 def track_sequence(seq: Sequence, mesh: QuadMesh, frames: Iterable[int], *,
                    temporal_smoothing: str = "auto", **options) -> TrackState:
     """Track ``mesh`` (on frame ``frames[0]``) through ``frames`` of ``seq``: the
@@ -628,7 +638,7 @@ def warn_frames(state: TrackState, seq: Sequence) -> None:
     tracked wrongly with a small contour error. ``state`` ordered."""
     if state.skipped:
         log.warning("%s: %d empty frame(s) left out (no voxel inside the mask): %s: check their "
-                    "segmentation", seq.name, len(state.skipped), _listed(sorted(state.skipped)))
+                    "segmentation", seq.name, len(state.skipped), listed(sorted(state.skipped)))
     repaired = sum(1 for v in state.diagnostics.get("repair_voxels", []) if v)
     if repaired:
         log.warning("%s: topology repaired below the mesh's resolution on %d frame(s), as for "
@@ -638,25 +648,23 @@ def warn_frames(state: TrackState, seq: Sequence) -> None:
                  if e > limit)
     if far:
         log.warning("%s: %d frame(s) with a mean contour error above %.2f mm (half a voxel): "
-                    "%s", seq.name, len(far), limit, _listed(far))
+                    "%s", seq.name, len(far), limit, listed(far))
     back = state.diagnostics.get("error_back", [])
     if len(back) == len(state.frames):  # an older checkpoint lacks them
-        # against the reference frame's: a coarse mesh's chords, and the thin parts it
-        # smooths over, keep the contour off the mesh by as much as a voxel at rest
-        short = [f for f, b in zip(state.frames, back, strict=True) if b - back[0] > limit]
+        short = [state.frames[i] for i in leaves_contour(back, seq.spacing)]
         if short:
             log.warning("%s: %d frame(s) where the mesh leaves part of the contour (the "
                         "contour's mean distance to the mesh more than %.2f mm above frame "
                         "%d's): %s: a motion beyond the registration's reach, or a failed "
                         "segmentation", seq.name, len(short), limit, state.frames[0],
-                        _listed(short))
+                        listed(short))
     border = state.diagnostics.get("border_voxels", [])
     cut = ([f for f, n in zip(state.frames, border, strict=True) if n]
            if len(border) == len(state.frames) else [])  # an older checkpoint lacks them
     if cut:
         log.warning("%s: the organ reaches the image border on %d frame(s): %s: cut by the "
                     "field of view, the mesh follows the border there", seq.name, len(cut),
-                    _listed(cut))
+                    listed(cut))
     volumes = state.diagnostics.get("mask_volume", [])
     if volumes and len(volumes) == len(state.frames):  # an older checkpoint lacks them
         across = voxels_across(volumes[0], seq.spacing)
@@ -671,12 +679,13 @@ def warn_frames(state: TrackState, seq: Sequence) -> None:
             log.warning("%s: the mask's volume changes more than %gx from the frame before, or "
                         "more than %gx from both neighbours, at frame(s) %s: check their "
                         "segmentation (the mesh follows the masks)", seq.name, VOLUME_JUMP,
-                        VOLUME_SPIKE, _listed(jumps))
+                        VOLUME_SPIKE, listed(jumps))
 
 
-def _listed(frames: list[int], most: int = 10) -> str:
-    """Frame numbers for a warning line: the first ``most``, then "..."."""
-    return ", ".join(map(str, frames[:most])) + (" ..." if len(frames) > most else "")
+def listed(items: list, most: int = 10) -> str:
+    """Frame numbers (or their labels) for a warning or a report line: the first ``most``,
+    comma-separated, then "..."."""
+    return ", ".join(map(str, items[:most])) + (" ..." if len(items) > most else "")
 
 
 def segment_jobs(frames: Iterable[int], segment_frames: int) -> list[list[int]]:
